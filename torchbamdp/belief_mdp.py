@@ -1,0 +1,96 @@
+"""The generative model G(b, a) -> (b', r) of the belief MDP (Sec. III), batched."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .belief import Belief
+from .filters.ekf import EKF
+from .models.base import Model
+from .random import RowRNG
+from .shapes import check_tensor
+
+__all__ = ["BeliefMDP", "sample_gaussian"]
+
+
+def _chol_psd(cov: Tensor) -> Tensor:
+    """A lower factor L with L L^T ~= cov for (B, S, S) PSD matrices, including singular ones."""
+    s = cov.shape[-1]
+    eye = torch.eye(s, dtype=cov.dtype, device=cov.device)
+    scale = torch.diagonal(cov, dim1=-2, dim2=-1).amax(-1).clamp_min(1.0)
+    L, info = torch.linalg.cholesky_ex(cov + (1e-12 * scale)[:, None, None] * eye)
+    if bool((info > 0).any()):  # not PSD to working precision: clip the spectrum
+        w, v = torch.linalg.eigh(0.5 * (cov + cov.transpose(-1, -2)))
+        root = v * w.clamp_min(0).sqrt().unsqueeze(-2)
+        L = torch.where((info > 0)[:, None, None], root, L)
+    return L
+
+
+def sample_gaussian(mean: Tensor, cov: Tensor, rng: RowRNG, tag: tuple[int, ...]) -> Tensor:
+    """One draw from N(mean, cov) per row. mean: (B, S), cov: (B, S, S) -> (B, S)."""
+    z = rng.normal(tag, mean.shape[1], dtype=mean.dtype)
+    return mean + (_chol_psd(cov) @ z.unsqueeze(-1)).squeeze(-1)
+
+
+class BeliefMDP:
+    """G(b, a): the belief-MDP transition of Sec. III, for B beliefs at once.
+
+    One call: (1) sample s ~ b with the parameters held at their lower bounds; (2) s' = f(s, a) + v,
+    v ~ N(0, diag(Q, P_drift)), parameters again held at their bounds; (3) a random observation o = h(s', a) + w, w ~ N(0, R) (not the most likely
+    one); (4) b' = EKF.step(b, a, o); (5) r = R(mean(b), a), the reward at the current belief mean.
+
+    Args:
+        model: the system.
+        filter: the EKF used for the update (default: ``EKF(model)``).
+    """
+
+    def __init__(self, model: Model, filter: EKF | None = None) -> None:
+        self.model = model
+        self.filter = filter if filter is not None else EKF(model)
+
+    def generate(self, belief: Belief, action: Tensor, *, generator: torch.Generator | RowRNG,
+                 tag: tuple[int, ...] = (0,)) -> tuple[Belief, Tensor]:
+        """Sample (b', r) ~ G(b, a).
+
+        Args:
+            belief: (B, S) beliefs.
+            action: Tensor  # (B, U)
+            generator: a ``torch.Generator`` (one seed is drawn from it per call) or a :class:`RowRNG`
+                (then ``tag`` addresses the draw, and each row's result is independent of the others).
+            tag: integers naming this draw within a ``RowRNG``.
+
+        Returns:
+            The next beliefs and the rewards, (B,).
+        """
+        m = self.model
+        belief.validate(s_dim=m.s_dim)
+        check_tensor("action", action, (belief.batch_size, m.u_dim))
+        rng = generator if isinstance(generator, RowRNG) else RowRNG.from_generator(
+            generator, belief.batch_size, device=belief.device)
+        mean, cov, r = self._generate(belief.mean, belief.cov, action, rng, tag)
+        return Belief(mean, cov), r
+
+    def sample_transition(self, mean: Tensor, cov: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
+                          ) -> tuple[Tensor, Tensor]:
+        """Steps (1)-(3): s' (B, S) and o (B, Z)."""
+        m = self.model
+        s = m.clamp_params(sample_gaussian(mean, cov, rng, tag + (1,)))
+        lq = _chol_psd(m.process_noise_cov().unsqueeze(0))[0]
+        s_next = m.clamp_params(m.dynamics(s, u) + rng.normal(tag + (2,), m.s_dim, dtype=mean.dtype) @ lq.T)
+        o = m.observe(s_next, u)
+        rcov = m.measurement_noise_cov()
+        if bool((rcov != 0).any()):
+            lr = _chol_psd(rcov.unsqueeze(0))[0]
+            o = o + rng.normal(tag + (3,), m.z_dim, dtype=mean.dtype) @ lr.T
+        return s_next, o
+
+    def _generate(self, mean: Tensor, cov: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
+                  ) -> tuple[Tensor, Tensor, Tensor]:
+        """Unchecked G on raw tensors: (mean', cov', r)."""
+        r = self.model.reward(mean, u)
+        _, o = self.sample_transition(mean, cov, u, rng, tag)
+        f = self.filter
+        pm, pc = f._predict(mean, cov, u)
+        nm, nc, _ = f._update(pm, pc, u, o)
+        return nm, nc, r

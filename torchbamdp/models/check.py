@@ -1,0 +1,100 @@
+"""``check_model``: a conformance checker for user models, in the spirit of Gymnasium's ``check_env``."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..filters.jacobian import value_and_jacobian
+from .base import REWARDS, Model
+
+__all__ = ["check_model"]
+
+
+def _fail(model: Model, what: str) -> None:
+    raise AssertionError(f"{type(model).__name__}: {what}")
+
+
+def check_model(model: Model, *, batch: int = 5, seed: int = 0) -> None:
+    """Check that ``model`` honours the :class:`~torchbamdp.models.Model` contract.
+
+    Checks: names and dimensions agree; buffer shapes; ``dynamics``/``observe`` return (B, S)/(B, Z)
+    finite tensors of the model's dtype; the parameter block is carried unchanged by ``dynamics``;
+    rows are independent (row 0 alone equals row 0 in the batch); autograd reaches every output (the
+    Jacobians are finite); a declared constant observation Jacobian is constant; noise covariances are
+    symmetric PSD of the right size; the reward is (B,), finite and at most 0 with the model's weights;
+    ``position_index``/``velocity_index`` are valid state indices.
+
+    Raises:
+        AssertionError: naming the first broken rule.
+    """
+    if not isinstance(model, Model):
+        raise TypeError(f"check_model: expected a torchbamdp.models.Model, got {type(model).__name__}")
+    X, P, S, U, Z = model.x_dim, model.p_dim, model.s_dim, model.u_dim, model.z_dim
+    if min(X, U, Z) < 1:
+        _fail(model, f"needs at least one state, action and observation name, got X={X}, U={U}, Z={Z}")
+    if S != X + P:
+        _fail(model, "s_dim must equal x_dim + p_dim")
+    names = model.augmented_names
+    if len(set(names)) != len(names):
+        _fail(model, f"state and parameter names must be distinct, got {names}")
+    for name, n in (("process_noise_std", X), ("measurement_noise_std", Z), ("param_drift_std", P),
+                    ("param_lower", P), ("u_max", U), ("state_reward_weights", X), ("action_reward_weights", U)):
+        t = getattr(model, name)
+        if t.shape != (n,):
+            _fail(model, f"{name} must have shape ({n},), got {tuple(t.shape)}")
+    for idx_name in ("position_index", "velocity_index"):
+        idx = getattr(model, idx_name)
+        if len(idx) != U or not all(0 <= i < X for i in idx):
+            _fail(model, f"{idx_name} must hold {U} indices into the state (0..{X - 1}), got {idx}")
+    if model.reward_kind not in REWARDS:
+        _fail(model, f"reward_kind must be one of {REWARDS}")
+    dtype, dev = model.dtype, model.device
+    g = torch.Generator(device=dev).manual_seed(seed)
+    lb = torch.where(torch.isfinite(model.param_lower), model.param_lower, torch.zeros_like(model.param_lower))
+    x = torch.randn(batch, X, generator=g, dtype=dtype, device=dev)
+    p = lb + 1.0 + torch.rand(batch, P, generator=g, dtype=dtype, device=dev)
+    s = torch.cat([x, p], -1)
+    u = (2 * torch.rand(batch, U, generator=g, dtype=dtype, device=dev) - 1) * model.u_max
+    with torch.no_grad():
+        fs = model.dynamics(s, u)
+        hs = model.observe(s, u)
+    for what, out, n in (("dynamics", fs, S), ("observe", hs, Z)):
+        if not isinstance(out, torch.Tensor) or out.shape != (batch, n):
+            _fail(model, f"{what}(s, u) must return shape ({batch}, {n}), got "
+                         f"{getattr(out, 'shape', type(out).__name__)}")
+        if out.dtype != dtype:
+            _fail(model, f"{what} must return the model's dtype {dtype}, got {out.dtype}")
+        if not bool(torch.isfinite(out).all()):
+            _fail(model, f"{what} returned non-finite values")
+    if not torch.equal(fs[:, X:], s[:, X:]):
+        _fail(model, "dynamics must carry the parameter block unchanged")
+    with torch.no_grad():
+        f0, h0 = model.dynamics(s[:1], u[:1]), model.observe(s[:1], u[:1])
+    if not (torch.allclose(f0, fs[:1], rtol=1e-12, atol=1e-12) and torch.allclose(h0, hs[:1], rtol=1e-12,
+                                                                                   atol=1e-12)):
+        _fail(model, "batch rows must be independent (row 0 alone differs from row 0 in the batch)")
+    _, F = value_and_jacobian(model.dynamics, s, u, S)
+    _, H = value_and_jacobian(model.observe, s, u, Z)
+    if not (bool(torch.isfinite(F).all()) and bool(torch.isfinite(H).all())):
+        _fail(model, "autograd Jacobians must be finite at interior points")
+    if model.constant_observation_jacobian and not torch.allclose(H, H[:1].expand_as(H), rtol=1e-12, atol=1e-12):
+        _fail(model, "declares constant_observation_jacobian but the observation Jacobian varies with s and u")
+    for what, c, n in (("process_noise_cov", model.process_noise_cov(), S),
+                       ("measurement_noise_cov", model.measurement_noise_cov(), Z)):
+        if c.shape != (n, n):
+            _fail(model, f"{what}() must be ({n}, {n}), got {tuple(c.shape)}")
+        if not torch.allclose(c, c.T) or float(torch.linalg.eigvalsh(c)[0]) < -1e-12:
+            _fail(model, f"{what}() must be symmetric positive semi-definite")
+    r = model.reward(s, u)
+    if r.shape != (batch,) or not bool(torch.isfinite(r).all()):
+        _fail(model, f"reward(s, u) must return ({batch},) finite values, got {tuple(r.shape)}")
+    rx = model.reward(s[:, :X], u)
+    if not torch.allclose(r, rx):
+        _fail(model, "reward must accept a state (B, X) or an augmented state (B, S) alike")
+    if bool((model.state_reward_weights <= 0).all() and (model.action_reward_weights <= 0).all()):
+        if bool((r > 0).any()):
+            _fail(model, "with non-positive weights the reward must be <= 0")
+    if not math.isfinite(model.dt) or model.dt <= 0:
+        _fail(model, "dt must be positive")

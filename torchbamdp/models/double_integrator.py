@@ -1,0 +1,67 @@
+"""The 1D double integrator of Sec. V-A with an unknown mass."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .base import Model
+
+__all__ = ["DoubleIntegrator1D"]
+
+B_FORMS = ("paper", "physical")
+
+
+class DoubleIntegrator1D(Model):
+    """A point mass pushed by a force along a line, mass unknown.
+
+    State x = (v, p) (velocity first, as in the paper's A matrix), parameter m, action f, observation
+    (v, p):
+
+        v' = v + dt/m * f
+        p' = p + dt * v + b2(m) * f,      b2 = (dt/m)^2 as printed (``b_form="paper"``)
+                                            or dt^2/(2m) (``b_form="physical"``)
+        m' = m
+
+    The printed b2 = (dt/m)^2 is dimensionally odd (the paper's code marks it as a known issue); it is the
+    default so that results compare with the paper's figures.
+
+    Args:
+        process_noise_std: sigma of Q = sigma^2 I on (v, p). Default 0.1.
+        measurement_noise_std: std of the observation noise; the paper's true system has 0.
+        param_drift_std: std of the random-walk drift of m in the filter (variance 1e-6 by default).
+        reward: ``"l1"`` or ``"l2"``; weights R_pos = -10, R_vel = -3, R_u = -1 (Table I).
+        b_form: ``"paper"`` or ``"physical"``.
+        dt: time step (0.1 s). u_max: force bound (300). mass_lower: lower bound on m (1.0).
+        dtype: float64 by default.
+    """
+
+    state_names = ("v", "p")
+    param_names = ("m",)
+    action_names = ("f",)
+    observation_names = ("v", "p")
+    constant_observation_jacobian = True
+
+    def __init__(self, *, process_noise_std=0.1, measurement_noise_std=0.0, param_drift_std=1e-3,
+                 reward: str = "l1", b_form: str = "paper", dt: float = 0.1, u_max: float = 300.0,
+                 mass_lower: float = 1.0, dtype: torch.dtype = torch.float64) -> None:
+        if b_form not in B_FORMS:
+            raise ValueError(f"b_form: expected one of {B_FORMS}, got {b_form!r}")
+        self.b_form = b_form
+        super().__init__(dt=dt, process_noise_std=process_noise_std, measurement_noise_std=measurement_noise_std,
+                         param_drift_std=param_drift_std, param_lower=[mass_lower], u_max=u_max,
+                         state_reward_weights=[-3.0, -10.0], action_reward_weights=[-1.0],
+                         position_index=[1], velocity_index=[0], reward=reward, dtype=dtype)
+
+    def dynamics(self, s: Tensor, u: Tensor) -> Tensor:
+        v, p, m = s[:, 0], s[:, 1], s[:, 2]
+        f = u[:, 0]
+        a = self.dt / m
+        b2 = a * a if self.b_form == "paper" else self.dt * a / 2
+        return torch.stack([v + a * f, p + self.dt * v + b2 * f, m], dim=-1)
+
+    def observe(self, s: Tensor, u: Tensor) -> Tensor:
+        return s[:, :2]
+
+    def extra_config(self) -> dict:
+        return {"b_form": self.b_form}
