@@ -163,7 +163,8 @@ class EKF(nn.Module):
         y = o - hm  # (B, Z)
         PHt = cov @ H.transpose(-1, -2)  # (B, S, Z)
         S = _sym(H @ PHt + R)  # (B, Z, Z)
-        Kt = torch.linalg.solve(S, PHt.transpose(-1, -2))  # (B, Z, S): K^T = S^-1 H P
+        Kt, _ = torch.linalg.solve_ex(S, PHt.transpose(-1, -2))  # (B, Z, S): K^T = S^-1 H P; a singular row
+        # (a diverged belief) gives non-finite values in that row only, never an exception for the batch
         K = Kt.transpose(-1, -2)
         mean = mean + (K @ y.unsqueeze(-1)).squeeze(-1)
         eye = torch.eye(mean.shape[1], dtype=mean.dtype, device=mean.device)

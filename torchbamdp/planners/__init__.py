@@ -1,0 +1,11 @@
+"""Planners over beliefs: the :class:`Planner` contract, MCTS-DPW, the roll-out controller (and MPC)."""
+
+from .base import PlanResult, Planner
+from .check import check_planner
+from .dpw_config import DPWConfig
+from .mcts_dpw import MCTSDPW
+from .mpc import MPC, MPCConfig
+from .rollout import PositionController
+from .tree import Tree
+
+__all__ = ["Planner", "PlanResult", "DPWConfig", "MCTSDPW", "MPC", "MPCConfig", "PositionController", "Tree", "check_planner"]

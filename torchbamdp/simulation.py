@@ -1,0 +1,159 @@
+"""The closed loop of Algorithm 1: plan on the belief, act on the true system, observe, filter."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import torch
+from torch import Tensor
+
+from .belief import Belief
+from .filters.ekf import EKF
+from .planners.base import Planner
+from .random import RowRNG
+from .scenarios import Scenario
+
+__all__ = ["simulate", "Trajectory", "ORDERS"]
+
+ORDERS = ("propagate-first", "paper")
+_TAG_PROCESS, _TAG_MEAS = 21, 22
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """B closed-loop trials of T steps.
+
+    Attributes:
+        states: Tensor        # (B, T+1, S) true augmented states (parameters constant)
+        means: Tensor         # (B, T+1, S) belief means
+        covs: Tensor          # (B, T+1, S, S) belief covariances
+        actions: Tensor       # (B, T, U)
+        observations: Tensor  # (B, T, Z)
+        rewards: Tensor       # (B, T) R(x_t, u_t) on the true state
+        belief_rewards: Tensor  # (B, T) R(mean_t, u_t) on the belief mean (what the planners optimise)
+        plan_time_s: Tensor   # (T,) wall time of each planning call (whole batch)
+        planner_info: per-step planner ``info`` dicts (length T)
+        config: the settings of the run (scenario, planner, filter, seed, order)
+    """
+
+    states: Tensor
+    means: Tensor
+    covs: Tensor
+    actions: Tensor
+    observations: Tensor
+    rewards: Tensor
+    belief_rewards: Tensor
+    plan_time_s: Tensor
+    planner_info: list = field(default_factory=list)
+    config: dict = field(default_factory=dict)
+
+    @property
+    def total_reward(self) -> Tensor:
+        """(B,) sum of the true-state rewards of each trial."""
+        return self.rewards.sum(1)
+
+    @property
+    def mean_total_reward(self) -> float:
+        return float(self.total_reward.mean())
+
+    @property
+    def sem_total_reward(self) -> float:
+        """Standard error of the mean total reward (NaN for one trial)."""
+        n = self.total_reward.numel()
+        return float(self.total_reward.std() / math.sqrt(n)) if n > 1 else math.nan
+
+    @property
+    def ms_per_step(self) -> float:
+        """Median planning time per step and trial, in milliseconds."""
+        return float(self.plan_time_s.median()) * 1e3 / self.rewards.shape[0]
+
+
+def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None, steps: int | None = None,
+             generator: torch.Generator | None = None, planner_generator: torch.Generator | None = None,
+             trial_ids: Tensor | None = None, order: str = "propagate-first", filter: EKF | None = None,
+             on_step: Callable[[int, dict[str, Any]], None] | None = None) -> Trajectory:
+    """Run Algorithm 1 for ``trials`` trials at once.
+
+    Each step: u_t = planner(b_t); s_{t+1} = f(s_t, u_t) + v_t; o = h(s_{t+1}, u_t) (+ w_t);
+    b_{t+1} = EKF.step(b_t, u_t, o), so the filter sees the measurement of the propagated state
+    (``order="propagate-first"``). ``order="paper"`` follows the listing literally: o = h(s_t, u_t) is
+    measured before propagating and then used to update the predicted belief, which is one step stale.
+
+    The true parameters of each trial are drawn from the scenario's prior and held at the bounds. The
+    environment (true parameters, process and measurement noise) draws from ``generator`` and the planner
+    from ``planner_generator`` (default: a generator seeded from ``generator``), on per-trial streams: for
+    one seed every planner meets the same true parameters and noise sequence (paired comparisons).
+
+    Args:
+        scenario: the experiment (:class:`~torchbamdp.Scenario`).
+        planner: anything satisfying :class:`~torchbamdp.planners.Planner`, built on ``scenario.make_model()``.
+        trials, steps: B and T (default: the scenario's).
+        generator, planner_generator: randomness sources.
+        trial_ids: (B,) ids of the trials' random streams (default ``arange(B)``): trial j run alone with
+            ``trial_ids=[j]`` equals trial j of a batch.
+        order: ``"propagate-first"`` or ``"paper"``.
+        filter: the EKF of the closed loop (default ``EKF(scenario.make_model())``).
+        on_step: called as ``on_step(t, record)`` after each step (progress bars, logging); ``record`` holds
+            the step's tensors.
+    """
+    if order not in ORDERS:
+        raise ValueError(f"order: expected one of {ORDERS}, got {order!r}")
+    B = scenario.trials if trials is None else trials
+    T = scenario.steps if steps is None else steps
+    for name, v in (("trials", B), ("steps", T)):
+        if not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    if generator is None:
+        generator = torch.Generator().manual_seed(0)
+    model = scenario.make_model()
+    truth = scenario.make_model(for_filter=False)
+    ekf = filter if filter is not None else EKF(model)
+    env = RowRNG.from_generator(generator, B, row_ids=trial_ids)
+    if planner_generator is None:
+        planner_generator = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=generator)))
+    if trial_ids is None:
+        trial_ids = torch.arange(B)
+    s = scenario.sample_true_state(B, generator=env, model=model)
+    b = scenario.initial_belief(B)
+    X = model.x_dim
+    lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
+    rstd = truth.measurement_noise_std
+    states, means, covs = [s], [b.mean], [b.cov]
+    acts, obs, rews, brews, times, infos = [], [], [], [], [], []
+    for t in range(T):
+        t0 = time.perf_counter()
+        res = planner.plan(b, generator=planner_generator, row_ids=trial_ids)
+        times.append(time.perf_counter() - t0)
+        u = res.action
+        if u.shape != (B, model.u_dim) or not bool(torch.isfinite(u).all()):
+            raise ValueError(f"planner returned action of shape {tuple(u.shape)} (expected ({B}, {model.u_dim}), "
+                             f"finite)")
+        rews.append(truth.reward(s, u))
+        brews.append(model.reward(b.mean, u))
+        if order == "paper":
+            o = truth.observe(s, u)
+        noise = torch.zeros_like(s)
+        noise[:, :X] = lq * env.normal((_TAG_PROCESS, t), X, dtype=s.dtype)
+        s = truth.dynamics(s, u) + noise
+        if order == "propagate-first":
+            o = truth.observe(s, u)
+        if bool((rstd > 0).any()):
+            o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
+        b = ekf.step(b, u, o)
+        states.append(s)
+        means.append(b.mean)
+        covs.append(b.cov)
+        acts.append(u)
+        obs.append(o)
+        infos.append(res.info)
+        if on_step is not None:
+            on_step(t, {"state": s, "belief": b, "action": u, "observation": o, "reward": rews[-1],
+                        "plan_time_s": times[-1], "info": res.info})
+    cfg = {"scenario": scenario.to_dict(), "planner": planner.config_dict(), "filter": ekf.config_dict(),
+           "order": order, "trials": B, "steps": T}
+    return Trajectory(torch.stack(states, 1), torch.stack(means, 1), torch.stack(covs, 1), torch.stack(acts, 1),
+                      torch.stack(obs, 1), torch.stack(rews, 1), torch.stack(brews, 1),
+                      torch.tensor(times, dtype=torch.float64), infos, cfg)
