@@ -47,6 +47,77 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    """One closed-loop experiment: a table (or JSON) of mean total reward and planning time."""
+    import json
+    import math
+    from pathlib import Path
+
+    from .experiments import make_planner
+    from .scenarios import default_scenario
+    from .simulation import simulate
+
+    torch.set_num_threads(1)
+    sc = default_scenario(args.model).replace(reward=args.reward)
+    if args.process_noise is not None:
+        sc = sc.replace(process_noise_std=args.process_noise)
+    if args.param_std is not None:
+        sc = sc.with_mass_std(args.param_std)
+    model = sc.make_model()
+    planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight)
+
+    def progress(t: int, rec: dict) -> None:
+        if not args.json:
+            done = int(30 * (t + 1) / args.steps)
+            sys.stderr.write(f"\r[{'#' * done}{'.' * (30 - done)}] step {t + 1}/{args.steps} "
+                             f"({rec['plan_time_s'] * 1e3:.0f} ms/plan)")
+            sys.stderr.flush()
+
+    tr = simulate(sc, planner, trials=args.trials, steps=args.steps,
+                  generator=torch.Generator().manual_seed(args.seed), on_step=progress)
+    if not args.json:
+        sys.stderr.write("\n")
+    files = []
+    if args.out is not None:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"{args.model}_{args.planner}_seed{args.seed}.json"
+        path.write_text(json.dumps({"config": tr.config, "total_rewards": tr.total_reward.tolist()}, indent=1))
+        files.append(str(path))
+    summary = {"mean_total_reward": tr.mean_total_reward,
+               "sem": None if math.isnan(tr.sem_total_reward) else tr.sem_total_reward,
+               "ms_per_step": tr.ms_per_step}
+    if args.json:
+        print(json.dumps({"config": tr.config, "total_rewards": tr.total_reward.tolist(), "summary": summary,
+                          "files": files}))
+    else:
+        sem = "nan" if summary["sem"] is None else f"{summary['sem']:.1f}"
+        print(f"{'model':<20} {'planner':<8} {'trials':>6} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
+        print(f"{args.model:<20} {args.planner:<8} {args.trials:>6} {tr.mean_total_reward:>18.1f} {sem:>9} "
+              f"{tr.ms_per_step:>9.2f}")
+    return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .experiments import load_sweep, run_sweep
+
+    torch.set_num_threads(1)
+    try:
+        sw = load_sweep(args.sweep)
+    except ValueError as e:
+        raise _UsageError(str(e)) from None
+    rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed,
+                     out=Path(args.out) if args.out else None, in_flight=args.in_flight,
+                     progress=lambda msg: sys.stderr.write(msg + "\n"))
+    print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
+    for r in rows:
+        print(f"{r['swept']:<18} {r['x']:>10.4g} {r['planner']:<14} {r['mean_total_reward']:>18.1f} "
+              f"{r['sem']:>9.1f} {r['ms_per_step']:>9.2f}")
+    return 0
+
+
 def _positive_int(name: str):
     def conv(text: str) -> int:
         try:
@@ -88,11 +159,52 @@ def build_parser() -> argparse.ArgumentParser:
                    help="process noise sigma on (v, p) (default 0.1)")
     d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     d.set_defaults(func=_demo)
+
+    r = sub.add_parser("run", help="one closed-loop experiment (Algorithm 1) with a planner")
+    r.add_argument("--model", choices=("double-integrator", "planar-manipulation"), default="double-integrator",
+                   help="the system (default double-integrator)")
+    r.add_argument("--planner", choices=("mcts", "mpc", "rollout"), default="mcts",
+                   help="mcts: MCTS-DPW with the paper's preset; mpc: certainty-equivalent MPC; rollout: the "
+                        "roll-out position controller alone (default mcts)")
+    r.add_argument("--trials", type=_positive_int("--trials"), default=10, help="paired trials (default 10)")
+    r.add_argument("--steps", type=_positive_int("--steps"), default=100, help="steps per trial (default 100)")
+    r.add_argument("--process-noise", type=_nonneg_float("--process-noise"), default=None,
+                   help="process noise sigma (default: the scenario's, 0.1)")
+    r.add_argument("--param-std", type=_nonneg_float("--param-std"), default=None,
+                   help="initial mass standard deviation sigma_m (default sqrt(10))")
+    r.add_argument("--reward", choices=("l1", "l2"), default="l1", help="reward function (default l1)")
+    r.add_argument("--iterations", type=_positive_int("--iterations"), default=None,
+                   help="MCTS iterations per step (default: Table I, 2000 in 1D, 100 planar)")
+    r.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
+                   help="MCTS simulations per tree batched together (default n // 20; 1 = MCTS.jl's exact "
+                        "one-at-a-time semantics, slower)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the paired environment noise (default 0)")
+    r.add_argument("--out", default=None, help="folder for the run's result file")
+    r.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    r.set_defaults(func=_run)
+
+    w = sub.add_parser("sweep", help="a named or user-defined sweep, all planners on the same seeds")
+    w.add_argument("sweep", help="1d-process-noise, 1d-mass-uncertainty, 1d-l1-vs-l2, pm-process-noise, "
+                                 "pm-mass-uncertainty, or a JSON file (see torchbamdp.experiments.load_sweep)")
+    w.add_argument("--trials", type=_positive_int("--trials"), default=None, help="trials per case (default 30)")
+    w.add_argument("--steps", type=_positive_int("--steps"), default=None, help="steps per trial (default 100)")
+    w.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
+                   help="MCTS simulations in flight (default n // 20)")
+    w.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    w.add_argument("--out", default=None, help="folder for the result table <sweep>.csv")
+    w.set_defaults(func=_sweep)
     return p
 
 
+def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _sigterm)
     try:
         return args.func(args)
     except _UsageError as e:

@@ -1,0 +1,43 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from torchbamdp.cli import main
+
+
+def test_run_json_reports_paired_rewards(capsys, tmp_path):
+    assert main(["run", "--planner", "rollout", "--trials", "3", "--steps", "5", "--json", "--out",
+                 str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["total_rewards"]) == 3 and out["config"]["trials"] == 3
+    assert out["files"] and json.loads(open(out["files"][0]).read())["total_rewards"] == out["total_rewards"]
+
+
+def test_run_mcts_table(capsys):
+    assert main(["run", "--planner", "mcts", "--iterations", "20", "--trials", "2", "--steps", "2"]) == 0
+    assert "mean total reward" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["run", "--model", "foo"], "--model"),
+    (["run", "--trials", "0"], "--trials"),
+    (["run", "--process-noise", "-1"], "--process-noise"),
+    (["run", "--reward", "l3"], "--reward"),
+    (["sweep", "no-such-sweep"], "sweep"),
+])
+def test_bad_input_exits_2_with_one_line(argv, needle):
+    p = subprocess.run([sys.executable, "-m", "torchbamdp", *argv], capture_output=True, text=True)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in p.stderr
+
+
+def test_sweep_file_writes_csv(tmp_path, capsys):
+    spec = tmp_path / "s.json"
+    spec.write_text(json.dumps({"name": "tiny", "base": {"model": "double-integrator"}, "swept": "process_noise_std",
+                                "values": [0.1, 1.0], "planners": ["mpc", "rollout"]}))
+    assert main(["sweep", str(spec), "--trials", "2", "--steps", "3", "--out", str(tmp_path)]) == 0
+    rows = (tmp_path / "tiny.csv").read_text().strip().splitlines()
+    assert len(rows) == 5 and rows[0].startswith("sweep,model,swept,x,planner")
