@@ -1,6 +1,6 @@
 """Benchmark the batched MCTS-DPW planner (torchbamdp.planners.MCTSDPW) against the sequential numpy baseline.
 
-    cd /work/main && python scripts/bench_planner.py | tee /tmp/bench_planner.txt   # full run (~15 min, 1 thread)
+    cd /work/main && python scripts/bench_planner.py | tee /tmp/bench_planner.txt   # full run (<= ~13 min, 1 thread)
     python scripts/bench_planner.py --quick                                        # fewer repeats, tighter skips
     python scripts/bench_planner.py --one 1d:2000:100:30                           # one configuration (a child)
     python scripts/bench_planner.py --seq 1d:200                                   # one sequential numpy config
@@ -243,7 +243,7 @@ def main(argv=None) -> int:
     ap.add_argument("--split", action="store_true", help="only the wave-split instrumentation")
     ap.add_argument("--quick", action="store_true", help="at most 1 timed call (+1 warm-up under 10 s)")
     ap.add_argument("--max-call-s", type=float, default=150.0, help="skip a configuration estimated above this")
-    ap.add_argument("--budget-s", type=float, default=840.0, help="skip what would end past this total wall time")
+    ap.add_argument("--budget-s", type=float, default=720.0, help="skip what would end past this total wall time")
     args = ap.parse_args(argv)
     if args.one:
         print("RESULT " + json.dumps(run_one(args.one, args.quick, args.max_call_s)), flush=True)
