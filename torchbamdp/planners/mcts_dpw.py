@@ -109,7 +109,8 @@ class MCTSDPW:
         Returns:
             :class:`PlanResult` with ``action`` (B, U), ``value`` (B,) = Q of that action, and ``info``:
             ``root_actions`` (B, Ka, U), ``root_q`` (B, Ka) and ``root_n`` (B, Ka) (NaN / 0 for locked slots),
-            ``tree_size`` (B,), ``max_depth`` (B,), ``iterations`` (int), ``plan_time_s`` (float).
+            ``tree_size`` (B,), ``max_depth`` (B,), ``iterations`` (int), ``void_simulations`` (B,),
+            ``plan_time_s`` (float).
         """
         t_start = time.perf_counter()
         cfg, m = self.config, self.model
@@ -166,6 +167,7 @@ class MCTSDPW:
 
         it = 0
         wave = 0
+        void = torch.zeros(B, dtype=i64, device=dev)
         while it < n_iter:
             if cfg.time_budget_s is not None and wave > 0 and time.perf_counter() - t_start > cfg.time_budget_s:
                 break
@@ -181,6 +183,7 @@ class MCTSDPW:
                 exp_level = torch.full((B,), -1, dtype=i64, device=dev)
                 exp_f = trash_f.clone()
                 exp_slot = torch.zeros(B, dtype=i64, device=dev)
+                dead = torch.zeros(B, dtype=torch.bool, device=dev)
                 for level in range(D):
                     active = active & ~terminal[base + node]
                     if not bool(active.any()):
@@ -196,7 +199,10 @@ class MCTSDPW:
                     ltn = torch.log(nb.to(dt)).unsqueeze(1)
                     plain = ((nrow == 0) & (ltn <= 0)) if c > 0 else torch.ones_like(nrow, dtype=torch.bool)
                     ucb = torch.where(plain, qrow, qrow + c * torch.sqrt(ltn / nrow.to(dt)))
-                    ucb = torch.where(slots < na.unsqueeze(1), ucb, neg_inf)
+                    usable = slots < na.unsqueeze(1)
+                    if W > 1:  # an edge whose children are all in flight and that has no room is blocked
+                        usable = usable & ~((nchild[f] >= Ks) & (nchild_done[f] == 0))
+                    ucb = torch.where(usable, ucb, neg_inf)
                     a = torch.argmax(ucb, dim=1)
                     path_f[:, level] = f
                     path_s[:, level] = a
@@ -212,12 +218,24 @@ class MCTSDPW:
                     exp_f = torch.where(expand, f, exp_f)
                     exp_slot = torch.where(expand, a, exp_slot)
                     go = active & ~expand & (ncd > 0)
+                    dead = dead | (active & ~expand & (ncd == 0))  # W > 1 only: every child still in flight
                     jj = rng.integers((_TAG_CHILD, sim, level), ncd.clamp_min(1))
                     eid = edge_id[f, a].clamp_min(0)
                     child = child_tab[base + eid, jj]
                     path_r[:, level] = torch.where(go, reward[base + child], torch.zeros((), dtype=dt, device=dev))
                     node = torch.where(go, child, node)
                     active = go
+                if bool(dead.any()):
+                    # A void simulation: it reached an edge whose children are all still in flight and that has
+                    # no room for another. Take back its in-flight visits and back up nothing (backing up 0
+                    # would bias Q upwards, rewards being negative).
+                    vf = torch.where(dead.unsqueeze(1), path_f, trash_f.unsqueeze(1)).reshape(-1)
+                    vs = path_s.reshape(-1)
+                    minus = torch.full_like(vf, -1)
+                    visits.index_put_((vf,), minus, accumulate=True)
+                    nsa.index_put_((vf, vs), minus, accumulate=True)
+                    path_f = torch.where(dead.unsqueeze(1), trash_f.unsqueeze(1), path_f)
+                    void += dead.long()
                 # allocate the new children (their beliefs are computed at the end of the wave)
                 has_exp = exp_level >= 0
                 new_id = torch.where(has_exp, n_nodes, trash)
@@ -293,6 +311,7 @@ class MCTSDPW:
             "tree_size": n_nodes.clone(),
             "max_depth": max_depth,
             "iterations": it,
+            "void_simulations": void,
             "plan_time_s": time.perf_counter() - t_start,
         }
         if return_tree:
