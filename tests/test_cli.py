@@ -7,12 +7,17 @@ import pytest
 from torchbamdp.cli import main
 
 
-def test_run_json_reports_paired_rewards(capsys, tmp_path):
+def test_run_json_reports_paired_rewards_and_logs(capsys, tmp_path):
+    from torchbamdp.recording import read_run
+
     assert main(["run", "--planner", "rollout", "--trials", "3", "--steps", "5", "--json", "--out",
                  str(tmp_path)]) == 0
     out = json.loads(capsys.readouterr().out)
     assert len(out["total_rewards"]) == 3 and out["config"]["trials"] == 3
-    assert out["files"] and json.loads(open(out["files"][0]).read())["total_rewards"] == out["total_rewards"]
+    assert len(out["files"]) == 3
+    assert [read_run(f).total_reward for f in out["files"]] == pytest.approx(out["total_rewards"])
+    assert main(["run", "--planner", "rollout", "--trials", "1", "--steps", "2", "--json", "--no-record"]) == 0
+    assert json.loads(capsys.readouterr().out)["files"] == []
 
 
 def test_run_mcts_table(capsys):
@@ -26,6 +31,9 @@ def test_run_mcts_table(capsys):
     (["run", "--process-noise", "-1"], "--process-noise"),
     (["run", "--reward", "l3"], "--reward"),
     (["sweep", "no-such-sweep"], "sweep"),
+    (["inspect", "/no/such/file.mcap"], "no such file"),
+    (["plot", "/no/such/dir"], "no such file"),
+    (["recover", "/no/such/file.mcap"], "no such file"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, needle):
     p = subprocess.run([sys.executable, "-m", "torchbamdp", *argv], capture_output=True, text=True)
@@ -41,3 +49,16 @@ def test_sweep_file_writes_csv(tmp_path, capsys):
     assert main(["sweep", str(spec), "--trials", "2", "--steps", "3", "--out", str(tmp_path)]) == 0
     rows = (tmp_path / "tiny.csv").read_text().strip().splitlines()
     assert len(rows) == 5 and rows[0].startswith("sweep,model,swept,x,planner")
+    capsys.readouterr()
+    assert main(["plot", str(tmp_path), "--out", str(tmp_path / "fig")]) == 0
+    made = capsys.readouterr().out.split()
+    assert any(p.endswith("process_noise_std.png") for p in made) and any(p.endswith(".pdf") for p in made)
+
+
+def test_foreign_and_empty_inputs_exit_2(tmp_path):
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    (tmp_path / "empty").mkdir()
+    for argv in (["inspect", str(bad)], ["plot", str(tmp_path / "empty")]):
+        p = subprocess.run([sys.executable, "-m", "torchbamdp", *argv], capture_output=True, text=True)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr

@@ -73,17 +73,17 @@ def _run(args: argparse.Namespace) -> int:
                              f"({rec['plan_time_s'] * 1e3:.0f} ms/plan)")
             sys.stderr.flush()
 
-    tr = simulate(sc, planner, trials=args.trials, steps=args.steps,
-                  generator=torch.Generator().manual_seed(args.seed), on_step=progress)
+    record: bool | Path = False
+    if not args.no_record:
+        from .recording.writer import default_runs_dir, run_folder_name
+
+        root = Path(args.out) if args.out else default_runs_dir()
+        record = root / run_folder_name(args.model, args.planner, seed=args.seed)
+    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=args.planner,
+                  generator=torch.Generator().manual_seed(args.seed), on_step=progress, record=record)
     if not args.json:
         sys.stderr.write("\n")
-    files = []
-    if args.out is not None:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        path = out / f"{args.model}_{args.planner}_seed{args.seed}.json"
-        path.write_text(json.dumps({"config": tr.config, "total_rewards": tr.total_reward.tolist()}, indent=1))
-        files.append(str(path))
+    files = [str(p) for p in tr.log_paths]
     summary = {"mean_total_reward": tr.mean_total_reward,
                "sem": None if math.isnan(tr.sem_total_reward) else tr.sem_total_reward,
                "ms_per_step": tr.ms_per_step}
@@ -110,11 +110,73 @@ def _sweep(args: argparse.Namespace) -> int:
         raise _UsageError(str(e)) from None
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed,
                      out=Path(args.out) if args.out else None, in_flight=args.in_flight,
-                     progress=lambda msg: sys.stderr.write(msg + "\n"))
+                     record=not args.no_record, progress=lambda msg: sys.stderr.write(msg + "\n"))
     print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
     for r in rows:
         print(f"{r['swept']:<18} {r['x']:>10.4g} {r['planner']:<14} {r['mean_total_reward']:>18.1f} "
               f"{r['sem']:>9.1f} {r['ms_per_step']:>9.2f}")
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    import json
+
+    from .recording import LogError, find_logs, inspect_log
+
+    try:
+        infos = [inspect_log(p) for p in find_logs(args.paths)]
+    except LogError as e:
+        raise _UsageError(str(e)) from None
+    if args.json:
+        print(json.dumps(infos, allow_nan=False, default=str))
+        return 0
+    for info in infos:
+        out = info["outcome"]
+        sc = info["config"].get("scenario", {})
+        print(f"{info['path']}")
+        print(f"  status {out.get('status')}, steps {out.get('steps')}, total reward {out.get('total_reward')}, "
+              f"duration {info['duration_s']} s, {info['messages']} messages")
+        print(f"  model {sc.get('model')}, planner {info['config'].get('planner', {}).get('class')}, "
+              f"process noise {sc.get('process_noise_std')}, reward {sc.get('reward')}, "
+              f"seed {info['run'].get('seed')}, trial {info['run'].get('trial')}")
+        for topic, n in sorted(info["topics"].items()):
+            print(f"    {topic:<14} {n:>6}")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .plots import plot_profiles, plot_sweep
+    from .recording import LogError, find_logs, load_runs, read_run
+
+    try:
+        paths = find_logs(args.paths)
+        table = load_runs(paths)
+    except LogError as e:
+        raise _UsageError(str(e)) from None
+    out = Path(args.out)
+    written = []
+    if "sweep.swept" in table.columns and table["sweep.swept"].notna().any():
+        written += plot_sweep(table[table["sweep.swept"].notna()], out)
+    single = [p for p, s in zip(paths, table.get("sweep.swept", [None] * len(paths))) if not isinstance(s, str)]
+    if single:
+        written += plot_profiles([read_run(p) for p in single[: args.max_profiles]], out)
+    for p in written:
+        print(p)
+    return 0
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from .recording import LogError, read_run, recover
+
+    try:
+        before = read_run(args.file)
+        dst = recover(args.file, args.out)
+    except LogError as e:
+        raise _UsageError(str(e)) from None
+    print(f"{dst}: {before.steps} complete steps kept "
+          f"({'was complete' if before.complete else 'source was unfinished'})")
     return 0
 
 
@@ -179,7 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MCTS simulations per tree batched together (default n // 20; 1 = MCTS.jl's exact "
                         "one-at-a-time semantics, slower)")
     r.add_argument("--seed", type=int, default=0, help="seed of the paired environment noise (default 0)")
-    r.add_argument("--out", default=None, help="folder for the run's result file")
+    r.add_argument("--out", default=None, help="folder under which the run's MCAP folder is written "
+                                                "(default $TORCHBAMDP_RUNS_DIR or ./runs)")
+    r.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
     r.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     r.set_defaults(func=_run)
 
@@ -191,8 +255,28 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
                    help="MCTS simulations in flight (default n // 20)")
     w.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    w.add_argument("--out", default=None, help="folder for the result table <sweep>.csv")
+    w.add_argument("--out", default=None, help="folder for the result table <sweep>.csv and the sweep's MCAP "
+                                                "folder (default: the table is not written, logs go to ./runs)")
+    w.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
     w.set_defaults(func=_sweep)
+
+    i = sub.add_parser("inspect", help="topics, counts, duration, configuration and outcome of MCAP logs")
+    i.add_argument("paths", nargs="+", help="MCAP files or folders")
+    i.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    i.set_defaults(func=_inspect)
+
+    pl = sub.add_parser("plot", help="the paper's figures from logs alone (PNG and PDF)")
+    pl.add_argument("paths", nargs="+", help="MCAP files or folders (sweeps: reward vs swept variable with the "
+                                              "paper's values; single runs: profiles)")
+    pl.add_argument("--out", default="plots", help="output folder (default ./plots)")
+    pl.add_argument("--max-profiles", type=_positive_int("--max-profiles"), default=5,
+                    help="at most this many runs in the profile figure (default 5)")
+    pl.set_defaults(func=_plot)
+
+    rc = sub.add_parser("recover", help="rewrite every complete step of an unfinished log into a valid file")
+    rc.add_argument("file", help="the MCAP file")
+    rc.add_argument("--out", default=None, help="output file (default <name>.recovered.mcap)")
+    rc.set_defaults(func=_recover)
     return p
 
 

@@ -124,11 +124,21 @@ def load_sweep(name_or_file: str) -> Sweep:
 
 
 def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = None, seed: int = 0,
-              out: Path | None = None, in_flight: int | None = None,
+              out: Path | None = None, in_flight: int | None = None, record: bool | Path = True,
               progress: Callable[[str], None] | None = None) -> list[dict]:
-    """Run every case with every planner on the same seed; return (and write as CSV) the result rows."""
+    """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
+
+    With ``record`` (default) every run is logged to MCAP under one folder per sweep (``out`` or
+    ``default_runs_dir()``): ``<sweep folder>/<case index>_<swept>=<x>_<planner>/trial_NNN.mcap``.
+    """
     rows = []
-    for case in sweep.cases:
+    folder = None
+    if record is not False:
+        from .recording.writer import default_runs_dir, run_folder_name
+
+        root = Path(record) if not isinstance(record, bool) else (Path(out) if out is not None else default_runs_dir())
+        folder = root / run_folder_name(f"sweep-{sweep.name}", "all", seed=seed)
+    for ci, case in enumerate(sweep.cases):
         sc = case.scenario
         model = sc.make_model()
         for pname in sweep.planners:
@@ -137,12 +147,17 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
                 label = pname if pname != "mcts" else f"mcts n={planner.config.n_iterations}"
                 if progress:
                     progress(f"{sweep.name}: {case.swept}={case.x:g} {label}")
+                tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
+                rec = False if folder is None else folder / tag
                 tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=steps or sc.steps,
-                                          generator=torch.Generator().manual_seed(seed))
+                                          generator=torch.Generator().manual_seed(seed), record=rec, seed=seed,
+                                          planner_name=label,
+                                          extra_config={"sweep": {"name": sweep.name, "swept": case.swept,
+                                                                  "x": case.x, "planner": label}})
                 rows.append({"sweep": sweep.name, "model": sc.model, "swept": case.swept, "x": case.x,
                              "planner": label, "reward_function": sc.reward, "trials": tr.rewards.shape[0],
                              "mean_total_reward": tr.mean_total_reward, "sem": tr.sem_total_reward,
-                             "ms_per_step": tr.ms_per_step})
+                             "ms_per_step": tr.ms_per_step, "logs": str(rec) if rec else ""})
                 if out is not None:
                     _write_csv(out / f"{sweep.name}.csv", rows)
     return rows

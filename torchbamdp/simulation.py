@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import torch
@@ -36,7 +37,8 @@ class Trajectory:
         belief_rewards: Tensor  # (B, T) R(mean_t, u_t) on the belief mean (what the planners optimise)
         plan_time_s: Tensor   # (T,) wall time of each planning call (whole batch)
         planner_info: per-step planner ``info`` dicts (length T)
-        config: the settings of the run (scenario, planner, filter, seed, order)
+        config: the settings of the run (scenario, model, planner, filter, order)
+        log_paths: the MCAP files written (one per trial; empty when not recording)
     """
 
     states: Tensor
@@ -49,6 +51,7 @@ class Trajectory:
     plan_time_s: Tensor
     planner_info: list = field(default_factory=list)
     config: dict = field(default_factory=dict)
+    log_paths: list = field(default_factory=list)
 
     @property
     def total_reward(self) -> Tensor:
@@ -74,7 +77,9 @@ class Trajectory:
 def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None, steps: int | None = None,
              generator: torch.Generator | None = None, planner_generator: torch.Generator | None = None,
              trial_ids: Tensor | None = None, order: str = "propagate-first", filter: EKF | None = None,
-             on_step: Callable[[int, dict[str, Any]], None] | None = None) -> Trajectory:
+             on_step: Callable[[int, dict[str, Any]], None] | None = None, record: bool | str | Path = True,
+             seed: int | None = None, planner_name: str | None = None, extra_config: dict | None = None
+             ) -> Trajectory:
     """Run Algorithm 1 for ``trials`` trials at once.
 
     Each step: u_t = planner(b_t); s_{t+1} = f(s_t, u_t) + v_t; o = h(s_{t+1}, u_t) (+ w_t);
@@ -98,6 +103,13 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
         filter: the EKF of the closed loop (default ``EKF(scenario.make_model())``).
         on_step: called as ``on_step(t, record)`` after each step (progress bars, logging); ``record`` holds
             the step's tensors.
+        record: MCAP recording (:mod:`torchbamdp.recording`), on by default: ``True`` writes a new folder
+            under :func:`~torchbamdp.recording.default_runs_dir` (``$TORCHBAMDP_RUNS_DIR`` or ``./runs``),
+            a path writes into that folder, ``False`` records nothing. One file per trial, flushed every
+            step; an exception or Ctrl-C marks the files ``interrupted`` and is re-raised.
+        seed: the environment seed, written into the logs when known.
+        planner_name: a label for the planner in logs and folder names (default: its class name).
+        extra_config: more entries for the run's configuration (a sweep's name, swept variable and value).
     """
     if order not in ORDERS:
         raise ValueError(f"order: expected one of {ORDERS}, got {order!r}")
@@ -123,37 +135,61 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     rstd = truth.measurement_noise_std
     states, means, covs = [s], [b.mean], [b.cov]
     acts, obs, rews, brews, times, infos = [], [], [], [], [], []
-    for t in range(T):
-        t0 = time.perf_counter()
-        res = planner.plan(b, generator=planner_generator, row_ids=trial_ids)
-        times.append(time.perf_counter() - t0)
-        u = res.action
-        if u.shape != (B, model.u_dim) or not bool(torch.isfinite(u).all()):
-            raise ValueError(f"planner returned action of shape {tuple(u.shape)} (expected ({B}, {model.u_dim}), "
-                             f"finite)")
-        rews.append(truth.reward(s, u))
-        brews.append(model.reward(b.mean, u))
-        if order == "paper":
-            o = truth.observe(s, u)
-        noise = torch.zeros_like(s)
-        noise[:, :X] = lq * env.normal((_TAG_PROCESS, t), X, dtype=s.dtype)
-        s = truth.dynamics(s, u) + noise
-        if order == "propagate-first":
-            o = truth.observe(s, u)
-        if bool((rstd > 0).any()):
-            o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
-        b = ekf.step(b, u, o)
-        states.append(s)
-        means.append(b.mean)
-        covs.append(b.cov)
-        acts.append(u)
-        obs.append(o)
-        infos.append(res.info)
-        if on_step is not None:
-            on_step(t, {"state": s, "belief": b, "action": u, "observation": o, "reward": rews[-1],
-                        "plan_time_s": times[-1], "info": res.info})
-    cfg = {"scenario": scenario.to_dict(), "planner": planner.config_dict(), "filter": ekf.config_dict(),
-           "order": order, "trials": B, "steps": T}
+    cfg = {"scenario": scenario.to_dict(), "model": model.config(), "planner": planner.config_dict(),
+           "filter": ekf.config_dict(), "order": order, "trials": B, "steps": T, **(extra_config or {})}
+    pname = planner_name or type(planner).__name__
+    recorder = None
+    if record is not False:
+        from .recording.writer import RunRecorder, default_runs_dir, run_folder_name
+
+        folder = Path(record) if not isinstance(record, bool) else \
+            default_runs_dir() / run_folder_name(scenario.model, pname, seed=seed)
+        recorder = RunRecorder(folder, config=cfg, trials=B, dt=model.dt, trial_ids=trial_ids.tolist(), seed=seed,
+                               names={"state": list(model.augmented_names), "action": list(model.action_names),
+                                      "observation": list(model.observation_names)},
+                               scene=scenario.model == "planar-manipulation",
+                               initial={"state": s, "mean": b.mean, "cov": b.cov})
+    try:
+        for t in range(T):
+            t_step = time.perf_counter()
+            res = planner.plan(b, generator=planner_generator, row_ids=trial_ids)
+            times.append(time.perf_counter() - t_step)
+            u = res.action
+            if u.shape != (B, model.u_dim) or not bool(torch.isfinite(u).all()):
+                raise ValueError(f"planner returned action of shape {tuple(u.shape)} (expected "
+                                 f"({B}, {model.u_dim}), finite)")
+            rews.append(truth.reward(s, u))
+            brews.append(model.reward(b.mean, u))
+            if order == "paper":
+                o = truth.observe(s, u)
+            noise = torch.zeros_like(s)
+            noise[:, :X] = lq * env.normal((_TAG_PROCESS, t), X, dtype=s.dtype)
+            s = truth.dynamics(s, u) + noise
+            if order == "propagate-first":
+                o = truth.observe(s, u)
+            if bool((rstd > 0).any()):
+                o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
+            b = ekf.step(b, u, o)
+            states.append(s)
+            means.append(b.mean)
+            covs.append(b.cov)
+            acts.append(u)
+            obs.append(o)
+            infos.append(res.info)
+            rec = {"state": s, "belief": b, "action": u, "observation": o, "reward": rews[-1],
+                   "belief_reward": brews[-1], "plan_time_s": times[-1], "info": res.info, "value": res.value,
+                   "planner_name": pname, "step_wall_s": time.perf_counter() - t_step}
+            if recorder is not None:
+                recorder.write_step(t, rec)
+            if on_step is not None:
+                on_step(t, rec)
+    except BaseException as e:
+        if recorder is not None:
+            recorder.close("interrupted" if isinstance(e, KeyboardInterrupt) else f"error: {type(e).__name__}")
+        raise
+    if recorder is not None:
+        recorder.close("complete")
     return Trajectory(torch.stack(states, 1), torch.stack(means, 1), torch.stack(covs, 1), torch.stack(acts, 1),
                       torch.stack(obs, 1), torch.stack(rews, 1), torch.stack(brews, 1),
-                      torch.tensor(times, dtype=torch.float64), infos, cfg)
+                      torch.tensor(times, dtype=torch.float64), infos, cfg,
+                      recorder.paths if recorder is not None else [])

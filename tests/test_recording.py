@@ -1,0 +1,173 @@
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torchbamdp as tb
+from torchbamdp.planners import DPWConfig, MCTSDPW, MPC, PositionController
+from torchbamdp.recording import (TOPICS, LogError, inspect_log, load_runs, read_run, recover)
+
+
+def _strict_messages(path):
+    from mcap.reader import make_reader
+
+    def no_constants(c):
+        raise ValueError(f"non-standard JSON constant {c}")
+
+    out = []
+    with open(path, "rb") as fh:
+        for schema, channel, msg in make_reader(fh).iter_messages():
+            out.append((channel.topic, schema.name, json.loads(msg.data, parse_constant=no_constants), msg))
+    return out
+
+
+def test_round_trip_equals_the_trajectory(tmp_path):
+    sc = tb.default_scenario().replace(process_noise_std=0.5)
+    model = sc.make_model()
+    tr = tb.simulate(sc, MCTSDPW(model, DPWConfig.paper_1d(n_iterations=20, simulations_in_flight=5)), trials=3,
+                     steps=6, generator=torch.Generator().manual_seed(2), record=tmp_path / "run", seed=2)
+    assert [p.name for p in tr.log_paths] == ["trial_000.mcap", "trial_001.mcap", "trial_002.mcap"]
+    for i, p in enumerate(tr.log_paths):
+        log = read_run(p)
+        assert log.complete and log.outcome["status"] == "complete" and log.outcome["steps"] == 6
+        np.testing.assert_allclose(log.states, tr.states[i].numpy(), rtol=1e-15, atol=0)
+        np.testing.assert_allclose(log.means, tr.means[i].numpy(), rtol=1e-15, atol=0)
+        np.testing.assert_allclose(log.covs, tr.covs[i].numpy(), rtol=1e-15, atol=0)
+        np.testing.assert_allclose(log.actions, tr.actions[i].numpy(), rtol=1e-15)
+        np.testing.assert_allclose(log.observations, tr.observations[i].numpy(), rtol=1e-15)
+        np.testing.assert_allclose(log.rewards, tr.rewards[i].numpy(), rtol=1e-15)
+        assert log.outcome["total_reward"] == pytest.approx(float(tr.total_reward[i]))
+        assert log.run["seed"] == 2 and log.run["trial"] == i
+        assert log.config["planner"]["n_iterations"] == 20 and log.config["scenario"]["process_noise_std"] == 0.5
+        assert log.config["filter"]["bound_mode"] == "project" and "versions" in log.run
+        q = log.planner[0]
+        assert len(q["root_q"]) == DPWConfig.paper_1d(n_iterations=20).action_slots and q["tree_size"] == 21
+        df = read_run(p, dataframe=True)
+        assert len(df) == 6 and "mean.m" in df.columns and "u.f" in df.columns
+
+
+def test_every_message_is_strict_json_with_step_and_sim_time(tmp_path):
+    sc = tb.default_scenario("planar-manipulation")
+    tr = tb.simulate(sc, MPC(sc.make_model()), trials=1, steps=3, record=tmp_path / "r")
+    msgs = _strict_messages(tr.log_paths[0])
+    topics = {t for t, *_ in msgs}
+    assert set(TOPICS) <= topics and {"/scene", "/tf"} <= topics
+    assert {s for t, s, *_ in msgs if t == "/scene"} == {"foxglove.SceneUpdate"}
+    for topic, _, data, msg in msgs:
+        assert msg.log_time == msg.publish_time
+        if topic in TOPICS:
+            assert msg.log_time == round(data["time_s"] * 1e9) and data["time_s"] == pytest.approx((data["step"] + 1)
+                                                                                                   * 0.1)
+    planner = [d for t, _, d, _ in msgs if t == "/planner"]
+    assert all("objective" in d and "status" in d for d in planner)
+    belief = [d for t, _, d, _ in msgs if t == "/belief"][0]
+    assert belief["cov_dim"] == 11 and len(belief["cov"]) == 121 and len(belief["cov_diagonal"]) == 11
+
+
+def test_non_finite_values_are_written_as_null(tmp_path):
+    from torchbamdp.recording import TrialWriter
+
+    w = TrialWriter(tmp_path / "x.mcap", config={"a": 1}, run_info={"trial": 0},
+                    names={"state": ["v", "p", "m"], "action": ["f"], "observation": ["v", "p"]}, dt=0.1)
+    w.write_step(0, {"state": [math.nan, 1.0, 2.0], "mean": [0.0, math.inf, 1.0], "cov": [0.0] * 9,
+                     "action": [1.0], "observation": [0.0, 0.0], "reward": -1.0, "belief_reward": math.nan,
+                     "planner": {"value": math.nan}, "timing": {"plan_s": 0.0}})
+    w.close(status="complete")
+    msgs = {t: d for t, _, d, _ in _strict_messages(tmp_path / "x.mcap")}
+    assert msgs["/true_state"]["values"][0] is None and msgs["/belief"]["mean"][1] is None
+    assert msgs["/reward"]["belief_reward"] is None and msgs["/planner"]["value"] is None
+
+
+_CHILD = r"""
+import sys, time, torch, torchbamdp as tb
+from torchbamdp.planners import PositionController
+sc = tb.default_scenario()
+def slow(t, rec):
+    print("step", t, flush=True)
+    time.sleep(0.05)
+tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=1000, record=sys.argv[1], on_step=slow)
+"""
+
+
+def _run_child(folder: Path, sig: int, wait_steps: int = 6) -> None:
+    p = subprocess.Popen([sys.executable, "-c", _CHILD, str(folder)], stdout=subprocess.PIPE, text=True)
+    seen = 0
+    deadline = time.time() + 60
+    while seen < wait_steps and time.time() < deadline:
+        line = p.stdout.readline()
+        if line.startswith("step"):
+            seen += 1
+    os.kill(p.pid, sig)
+    p.wait(timeout=30)
+    assert seen >= wait_steps
+
+
+def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path):
+    _run_child(tmp_path / "killed", signal.SIGKILL)
+    path = tmp_path / "killed" / "trial_001.mcap"
+    log = read_run(path)
+    assert not log.complete and log.outcome["status"] == "unfinished"
+    assert log.steps >= 5  # every step reported before the kill is readable
+    table = load_runs(tmp_path / "killed")
+    assert set(table["status"]) == {"unfinished"}
+    fixed = recover(path)
+    back = read_run(fixed)
+    assert back.complete and back.outcome["status"] == "recovered" and back.steps == log.steps
+    np.testing.assert_array_equal(back.states, log.states)
+    np.testing.assert_array_equal(back.covs, log.covs)
+    assert inspect_log(fixed)["complete"]
+
+
+def test_sigterm_in_the_cli_marks_the_run_interrupted(tmp_path):
+    code = ("import sys; from torchbamdp.cli import main; "
+            "sys.exit(main(['run', '--planner', 'mcts', '--iterations', '200', '--trials', '2', '--steps', '500', "
+            f"'--out', {str(tmp_path)!r}]))")
+    p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(tmp_path.rglob("*.mcap")):
+        time.sleep(0.2)
+    time.sleep(3.0)
+    p.send_signal(signal.SIGTERM)
+    err = p.communicate(timeout=120)[1]
+    assert p.returncode == 130, err
+    files = sorted(tmp_path.rglob("*.mcap"))
+    assert len(files) == 2
+    for f in files:
+        log = read_run(f)
+        assert log.complete and log.outcome["status"] == "interrupted" and log.steps >= 1
+
+
+def test_load_runs_table_and_bad_files(tmp_path):
+    sc = tb.default_scenario()
+    for noise in (0.1, 1.0):
+        tb.simulate(sc.replace(process_noise_std=noise), PositionController(sc.make_model()), trials=2, steps=4,
+                    record=tmp_path / f"n{noise}")
+    t = load_runs(str(tmp_path / "*" / "*.mcap"))
+    assert len(t) == 4 and set(t["scenario.process_noise_std"]) == {0.1, 1.0}
+    assert set(t["status"]) == {"complete"} and (t["steps"] == 4).all()
+    (tmp_path / "junk.mcap").write_bytes(b"hello")
+    with pytest.raises(LogError, match="not an MCAP file"):
+        read_run(tmp_path / "junk.mcap")
+    with pytest.raises(LogError, match="no such file"):
+        read_run(tmp_path / "missing.mcap")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(LogError, match="holds no .mcap"):
+        load_runs(tmp_path / "empty")
+
+
+def test_recording_is_on_by_default(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHBAMDP_RUNS_DIR", str(tmp_path / "default"))
+    sc = tb.default_scenario()
+    tr = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=2)
+    assert tr.log_paths and tr.log_paths[0].is_relative_to(tmp_path / "default")
+    assert tr.log_paths[0].parent.name.endswith("_double-integrator_PositionController")
+    off = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=2, record=False)
+    assert off.log_paths == []

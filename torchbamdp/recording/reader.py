@@ -1,0 +1,324 @@
+"""Reading torchbamdp MCAP logs: one run back into arrays, many runs into a table, and recovery."""
+
+from __future__ import annotations
+
+import glob as _glob
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from .schemas import TOPICS
+
+__all__ = ["RunLog", "LogError", "read_run", "load_runs", "find_logs", "recover", "inspect_log"]
+
+
+class LogError(ValueError):
+    """A file that is missing, not MCAP, not a torchbamdp log, or damaged beyond reading."""
+
+
+@dataclass(frozen=True)
+class RunLog:
+    """One trial read back from its MCAP file, shaped like a :class:`~torchbamdp.Trajectory` row.
+
+    Attributes:
+        states: np.ndarray        # (T+1, S) true augmented states (row 0 from the metadata)
+        means: np.ndarray         # (T+1, S)
+        covs: np.ndarray          # (T+1, S, S)
+        actions: np.ndarray       # (T, U)
+        observations: np.ndarray  # (T, Z)
+        rewards: np.ndarray       # (T,)
+        belief_rewards: np.ndarray  # (T,)
+        plan_time_s: np.ndarray   # (T,)
+        planner: list of per-step planner statistics dicts
+        config: the run configuration (scenario, model, planner, filter, ...)
+        run: seed, trial, versions, git revision
+        outcome: status, steps, total_reward; ``{"status": "unfinished"}`` for a file cut short
+        complete: False when the file has no summary (the writer was killed) or is unfinished
+        path: the file
+    """
+
+    states: np.ndarray
+    means: np.ndarray
+    covs: np.ndarray
+    actions: np.ndarray
+    observations: np.ndarray
+    rewards: np.ndarray
+    belief_rewards: np.ndarray
+    plan_time_s: np.ndarray
+    planner: list = field(default_factory=list)
+    config: dict = field(default_factory=dict)
+    run: dict = field(default_factory=dict)
+    outcome: dict = field(default_factory=dict)
+    complete: bool = True
+    path: str = ""
+
+    @property
+    def steps(self) -> int:
+        return int(self.rewards.shape[0])
+
+    @property
+    def total_reward(self) -> float:
+        return float(self.rewards.sum())
+
+    def to_dataframe(self):
+        """One row per step: step, time, rewards, actions, state, belief mean and std by name."""
+        import pandas as pd
+
+        names = self.run.get("names") or self.config.get("model", {}).get("state_names", []) + \
+            self.config.get("model", {}).get("param_names", [])
+        act_names = self.config.get("model", {}).get("action_names", [])
+        dt = self.config.get("model", {}).get("dt", 1.0)
+        T = self.steps
+        d: dict[str, Any] = {"step": np.arange(T), "time_s": (np.arange(T) + 1) * dt, "reward": self.rewards,
+                             "belief_reward": self.belief_rewards, "plan_time_s": self.plan_time_s}
+        for j in range(self.actions.shape[1]):
+            d[f"u.{act_names[j] if j < len(act_names) else j}"] = self.actions[:, j]
+        std = np.sqrt(np.clip(np.diagonal(self.covs[1:], axis1=1, axis2=2), 0, None))
+        for j in range(self.states.shape[1]):
+            n = names[j] if j < len(names) else str(j)
+            d[f"true.{n}"] = self.states[1:, j]
+            d[f"mean.{n}"] = self.means[1:, j]
+            d[f"std.{n}"] = std[:, j]
+        return pd.DataFrame(d)
+
+
+def _check_path(path: Path) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise LogError(f"{path}: no such file")
+    if path.is_dir():
+        raise LogError(f"{path}: is a folder (expected an .mcap file)")
+    with path.open("rb") as fh:
+        if fh.read(8) != b"\x89MCAP0\r\n":
+            raise LogError(f"{path}: not an MCAP file (bad magic bytes)")
+    return path
+
+
+def _decode_meta(rec) -> dict:
+    out = {}
+    for k, v in rec.metadata.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def _stream(path: Path):
+    """Yield (kind, record) for every record up to the first damaged one, in file order."""
+    from mcap.records import Channel, Footer, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    channels: dict[int, str] = {}
+    with path.open("rb") as fh:
+        try:
+            for rec in StreamReader(fh, validate_crcs=False).records:
+                if isinstance(rec, Message):
+                    yield "message", (channels.get(rec.channel_id, ""), rec)
+                elif isinstance(rec, Metadata):
+                    yield "metadata", rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Footer):
+                    yield "footer", rec
+        except Exception:  # a truncated file ends in a partial record
+            yield "truncated", None
+
+
+def _collect(path: Path) -> tuple[dict, dict[str, dict[int, dict]], bool]:
+    meta: dict[str, dict] = {}
+    per_topic: dict[str, dict[int, dict]] = {t: {} for t in TOPICS}
+    footer = False
+    for kind, rec in _stream(path):
+        if kind == "metadata":
+            meta[rec.name] = _decode_meta(rec)
+        elif kind == "message":
+            topic, msg = rec
+            if topic in per_topic:
+                m = json.loads(msg.data)
+                per_topic[topic][m["step"]] = m
+        elif kind == "footer":
+            footer = True
+    return meta, per_topic, footer
+
+
+def _arr(x) -> np.ndarray:
+    return np.array([[math.nan if v is None else v for v in row] for row in x], dtype=np.float64)
+
+
+def read_run(path: str | Path, *, dataframe: bool = False):
+    """Read one trial's file into a :class:`RunLog` (or, with ``dataframe=True``, a pandas DataFrame).
+
+    Files cut short (a killed writer) are read up to their last complete step and returned with
+    ``complete=False`` and ``outcome["status"] == "unfinished"``; :func:`recover` rewrites them.
+
+    Raises:
+        LogError: missing file, not MCAP, or not a torchbamdp log.
+    """
+    path = _check_path(Path(path))
+    meta, per_topic, footer = _collect(path)
+    if "config" not in meta or "run" not in meta:
+        raise LogError(f"{path}: not a torchbamdp log (no config/run metadata)")
+    steps = sorted(set.intersection(*(set(v) for v in per_topic.values())))
+    steps = [s for i, s in enumerate(steps) if s == i]  # the complete prefix 0..T-1
+    run = meta["run"]
+    S = len(run.get("initial_state", [])) or (len(per_topic["/belief"][steps[0]]["mean"]) if steps else 0)
+
+    def col(topic, key):
+        return [per_topic[topic][s][key] for s in steps]
+
+    states = _arr([run.get("initial_state", [math.nan] * S)] + col("/true_state", "values"))
+    means = _arr([run.get("initial_mean", [math.nan] * S)] + col("/belief", "mean"))
+    covs = _arr([run.get("initial_cov", [math.nan] * S * S)] + col("/belief", "cov")).reshape(-1, S, S)
+    U = len(meta["config"].get("model", {}).get("action_names", [])) or 1
+    Z = len(meta["config"].get("model", {}).get("observation_names", [])) or 1
+    outcome = meta.get("outcome", {"status": "unfinished", "steps": len(steps)})
+    log = RunLog(
+        states=states, means=means, covs=covs,
+        actions=_arr(col("/action", "values")).reshape(-1, U),
+        observations=_arr(col("/observation", "values")).reshape(-1, Z),
+        rewards=np.array([math.nan if v is None else v for v in col("/reward", "reward")], dtype=np.float64),
+        belief_rewards=np.array([math.nan if v is None else v for v in col("/reward", "belief_reward")],
+                                dtype=np.float64),
+        plan_time_s=np.array(col("/timing", "plan_s_per_trial"), dtype=np.float64),
+        planner=[per_topic["/planner"][s] for s in steps],
+        config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path))
+    return log.to_dataframe() if dataframe else log
+
+
+def find_logs(paths_or_glob: str | Path | Iterable[str | Path]) -> list[Path]:
+    """Expand files, folders (searched recursively for ``*.mcap``) and glob patterns, sorted."""
+    items = [paths_or_glob] if isinstance(paths_or_glob, (str, Path)) else list(paths_or_glob)
+    out: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(p.rglob("*.mcap"))
+            if not found:
+                raise LogError(f"{p}: folder holds no .mcap files")
+            out.extend(found)
+        elif p.exists():
+            out.append(p)
+        else:
+            hits = sorted(Path(h) for h in _glob.glob(str(item), recursive=True))
+            if not hits:
+                raise LogError(f"{item}: no such file, folder or matching pattern")
+            out.extend(h for h in hits if h.is_file())
+    return out
+
+
+def _summary_meta(path: Path) -> tuple[dict, bool, dict]:
+    """Metadata records via the summary's index (no message decoding); (meta, complete, stats)."""
+    from mcap.reader import SeekingReader
+
+    with path.open("rb") as fh:
+        try:
+            reader = SeekingReader(fh, validate_crcs=False)
+            summary = reader.get_summary()
+            meta = {m.name: _decode_meta(m) for m in reader.iter_metadata()}
+            stats = {}
+            if summary is not None and summary.statistics is not None:
+                st = summary.statistics
+                counts = {summary.channels[c].topic: n for c, n in st.channel_message_counts.items()}
+                stats = {"message_count": st.message_count, "start_ns": st.message_start_time,
+                         "end_ns": st.message_end_time, "topic_counts": counts}
+            return meta, summary is not None, stats
+        except Exception:
+            pass
+    meta = {}
+    counts: dict[str, int] = {}
+    for kind, rec in _stream(path):
+        if kind == "metadata":
+            meta[rec.name] = _decode_meta(rec)
+        elif kind == "message":
+            counts[rec[0]] = counts.get(rec[0], 0) + 1
+    return meta, False, {"message_count": sum(counts.values()), "topic_counts": counts}
+
+
+def _flatten(prefix: str, d: Any, out: dict) -> None:
+    if isinstance(d, dict):
+        for k, v in d.items():
+            _flatten(f"{prefix}.{k}" if prefix else k, v, out)
+    elif isinstance(d, list) and len(d) == 1:
+        out[prefix] = d[0]
+    elif isinstance(d, list):
+        out[prefix] = json.dumps(d)
+    else:
+        out[prefix] = d
+
+
+def load_runs(paths_or_glob: str | Path | Iterable[str | Path]):
+    """A pandas DataFrame with one row per trial file: configuration fields and outcome as columns.
+
+    Reads only the metadata records through the summary index, never the step messages, so it is fast
+    over thousands of files. Unfinished files appear with ``status == "unfinished"``.
+    """
+    import pandas as pd
+
+    rows = []
+    for p in find_logs(paths_or_glob):
+        _check_path(p)
+        meta, complete, _ = _summary_meta(p)
+        if "config" not in meta:
+            raise LogError(f"{p}: not a torchbamdp log (no config metadata)")
+        row: dict[str, Any] = {"path": str(p)}
+        _flatten("", {k: v for k, v in meta["config"].items() if k != "model"}, row)
+        run = meta.get("run", {})
+        for k in ("trial", "trials", "seed", "git_revision", "created"):
+            row[k] = run.get(k)
+        out = meta.get("outcome", {"status": "unfinished"})
+        row["status"] = out.get("status", "unfinished") if complete or "outcome" in meta else "unfinished"
+        row["steps"] = out.get("steps")
+        row["total_reward"] = out.get("total_reward")
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def inspect_log(path: str | Path) -> dict:
+    """Topics, message counts, duration, configuration and outcome of one file (plain data)."""
+    path = _check_path(Path(path))
+    meta, complete, stats = _summary_meta(path)
+    if "config" not in meta:
+        raise LogError(f"{path}: not a torchbamdp log (no config metadata)")
+    dur = None
+    if stats.get("end_ns") is not None:
+        dur = (stats["end_ns"] - 0) / 1e9
+    return {"path": str(path), "complete": complete and "outcome" in meta, "topics": stats.get("topic_counts", {}),
+            "messages": stats.get("message_count"), "duration_s": dur, "config": meta["config"],
+            "run": {k: v for k, v in meta.get("run", {}).items() if not k.startswith("initial_")},
+            "outcome": meta.get("outcome", {"status": "unfinished"})}
+
+
+def recover(path: str | Path, out: str | Path | None = None) -> Path:
+    """Rewrite every complete step of a (possibly unfinished) log into a valid, finished file.
+
+    The outcome is ``recovered`` with the number of steps kept. Returns the new file's path
+    (default: ``<name>.recovered.mcap`` beside the input).
+    """
+    from .writer import TrialWriter
+
+    src = _check_path(Path(path))
+    log = read_run(src)
+    dst = Path(out) if out is not None else src.with_suffix(".recovered.mcap")
+    model = log.config.get("model", {})
+    names = {"state": list(model.get("state_names", [])) + list(model.get("param_names", [])),
+             "action": list(model.get("action_names", [])), "observation": list(model.get("observation_names", []))}
+    w = TrialWriter(dst, config=log.config, run_info={**log.run, "recovered_from": str(src)}, names=names,
+                    dt=float(model.get("dt", 1.0)), scene=log.config.get("scenario", {}).get("model")
+                    == "planar-manipulation")
+    try:
+        for t in range(log.steps):
+            p = {k: v for k, v in log.planner[t].items() if k not in ("step", "time_s")}
+            w.write_step(t, {"state": log.states[t + 1].tolist(), "mean": log.means[t + 1].tolist(),
+                             "cov": log.covs[t + 1].flatten().tolist(), "action": log.actions[t].tolist(),
+                             "observation": log.observations[t].tolist(), "reward": float(log.rewards[t]),
+                             "belief_reward": float(log.belief_rewards[t]), "planner": p,
+                             "timing": {"plan_s": float(log.plan_time_s[t]), "plan_s_per_trial":
+                                        float(log.plan_time_s[t]), "step_wall_s": float(log.plan_time_s[t])}})
+    finally:
+        w.close(status="recovered" if not log.complete else log.outcome.get("status", "complete"))
+    return dst
