@@ -181,3 +181,17 @@ def test_closed_loop_paired_and_reproducible():
                       trial_ids=torch.tensor([2]))
     torch.testing.assert_close(one.states[0], a.states[2])
     assert a.total_reward.shape == (4,) and math.isfinite(a.sem_total_reward)
+
+
+def test_mcts_with_the_paper_preset_beats_its_rollout_policy_in_closed_loop():
+    # Paired seeds: the same true masses and noise for both controllers. The paper's 1D preset (n = 2000),
+    # in the batched mode (100 simulations in flight), 6 trials of 40 steps: the un-damped roll-out controller
+    # alone overshoots and keeps oscillating around the goal, which the search avoids.
+    sc = tb.default_scenario().replace(process_noise_std=0.1)
+    model = sc.make_model()
+    kw = dict(trials=6, steps=40, generator=torch.Generator().manual_seed(11), record=False)
+    mcts = tb.simulate(sc, MCTSDPW(model, DPWConfig.paper_1d(simulations_in_flight=100)), **kw)
+    roll = tb.simulate(sc, PositionController(model, 4.0), **kw)
+    diff = mcts.total_reward - roll.total_reward
+    se = float(diff.std() / math.sqrt(diff.numel()))
+    assert float(diff.mean()) > 2 * se, (mcts.total_reward, roll.total_reward)

@@ -171,3 +171,29 @@ def test_recording_is_on_by_default(tmp_path, monkeypatch):
     assert tr.log_paths[0].parent.name.endswith("_double-integrator_PositionController")
     off = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=2, record=False)
     assert off.log_paths == []
+
+
+def test_foxglove_layout_paths_name_real_topics_and_fields():
+    from torchbamdp.recording.schemas import SCHEMAS
+
+    layout = json.loads((Path(__file__).parents[1] / "data" / "foxglove_layout.json").read_text())
+    for key, panel in layout["configById"].items():
+        for p in panel.get("paths", []):
+            topic, field = p["value"].split(".", 1)
+            assert topic in TOPICS, key
+            assert field.split(".")[0].split("[")[0] in SCHEMAS[TOPICS[topic]]["properties"], p["value"]
+        for topic in panel.get("topics", {}):
+            assert topic in ("/scene", "/tf")
+
+
+def test_log_analysis_notebook_runs(tmp_path, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+
+    monkeypatch.setenv("NB_TRIALS", "2")
+    monkeypatch.setenv("NB_STEPS", "5")
+    monkeypatch.setenv("NB_OUT", str(tmp_path / "nb"))
+    nb = nbformat.read(Path(__file__).parents[1] / "notebooks" / "log_analysis.ipynb", as_version=4)
+    NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert "cases written" in outputs and "complete" in outputs

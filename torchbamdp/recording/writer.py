@@ -103,7 +103,9 @@ class TrialWriter:
 
         self.path = Path(path)
         self._fh = open(self.path, "wb")
-        self._w = Writer(self._fh, compression=CompressionType.ZSTD)
+        # Unchunked: every record goes straight to the file, so a flush per step is cheap and a killed writer
+        # loses nothing already flushed; the summary still indexes channels, statistics and metadata.
+        self._w = Writer(self._fh, use_chunking=False, compression=CompressionType.NONE)
         self._w.start(profile=PROFILE, library=f"torchbamdp {_pkg_version()}")
         self._ch: dict[str, int] = {}
         for topic, sname in TOPICS.items():
