@@ -134,17 +134,19 @@ class MCTSDPW:
         # ---- tree storage, flat over (B * N1) ----
         mean = torch.zeros(B * N1, S, dtype=dt, device=dev)
         cov = torch.zeros(B * N1, S, S, dtype=dt, device=dev)
-        visits = torch.zeros(B * N1, dtype=i64, device=dev)
+        # counts are kept as floats (exact below 2**53): they enter the widening and UCB formulas directly
+        visits = torch.zeros(B * N1, dtype=dt, device=dev)
         depth = torch.zeros(B * N1, dtype=i64, device=dev)
         parent = torch.full((B * N1,), -1, dtype=i64, device=dev)
         pslot = torch.full((B * N1,), -1, dtype=i64, device=dev)
         reward = torch.zeros(B * N1, dtype=dt, device=dev)
-        nact = torch.zeros(B * N1, dtype=i64, device=dev)
+        nact = torch.zeros(B * N1, dtype=dt, device=dev)
         terminal = torch.zeros(B * N1, dtype=torch.bool, device=dev)
         actions = torch.zeros(B * N1, Ka, U, dtype=dt, device=dev)
         qsum = torch.zeros(B * N1, Ka, dtype=dt, device=dev)
-        ndone = torch.zeros(B * N1, Ka, dtype=i64, device=dev)
-        nsa = torch.zeros(B * N1, Ka, dtype=i64, device=dev)
+        ndone = torch.zeros(B * N1, Ka, dtype=dt, device=dev)
+        qmean = torch.zeros(B * N1, Ka, dtype=dt, device=dev)  # qsum / ndone, refreshed at each backup
+        nsa = torch.zeros(B * N1, Ka, dtype=dt, device=dev)
         nchild = torch.zeros(B * N1, Ka, dtype=i64, device=dev)
         nchild_done = torch.zeros(B * N1, Ka, dtype=i64, device=dev)
         edge_id = torch.full((B * N1, Ka), -1, dtype=i64, device=dev)
@@ -163,7 +165,8 @@ class MCTSDPW:
         disc_mat = torch.where(lev.unsqueeze(1) >= lev.unsqueeze(0), gamma ** (lev.unsqueeze(1) - lev.unsqueeze(0)),
                                torch.zeros((), dtype=dt, device=dev))  # [k, l] = gamma^(k-l), k >= l
         neg_inf = torch.tensor(-math.inf, dtype=dt, device=dev)
-        one = torch.ones((), dtype=i64, device=dev)
+        one = torch.ones((), dtype=dt, device=dev)
+        zero_r = torch.zeros((), dtype=dt, device=dev)
 
         it = 0
         wave = 0
@@ -184,6 +187,7 @@ class MCTSDPW:
                 exp_f = trash_f.clone()
                 exp_slot = torch.zeros(B, dtype=i64, device=dev)
                 dead = torch.zeros(B, dtype=torch.bool, device=dev)
+                pick = rng.uniform((_TAG_CHILD, sim), D, dtype=dt)  # (B, D): which existing child, per level
                 for level in range(D):
                     active = active & ~terminal[base + node]
                     if not bool(active.any()):
@@ -191,14 +195,13 @@ class MCTSDPW:
                     f = torch.where(active, base + node, trash_f)
                     nb = visits[f]
                     na = nact[f]
-                    widen = active & (na < Ka) & (na.to(dt) <= ka_ * nb.to(dt) ** aa)
-                    na = na + widen.long()
+                    na = na + (active & (na < Ka) & (na <= ka_ * nb ** aa))
                     nact[f] = na
-                    qrow = qsum[f] / ndone[f].clamp_min(1).to(dt)
+                    qrow = qmean[f]
                     nrow = nsa[f]
-                    ltn = torch.log(nb.to(dt)).unsqueeze(1)
+                    ltn = torch.log(nb).unsqueeze(1)
                     plain = ((nrow == 0) & (ltn <= 0)) if c > 0 else torch.ones_like(nrow, dtype=torch.bool)
-                    ucb = torch.where(plain, qrow, qrow + c * torch.sqrt(ltn / nrow.to(dt)))
+                    ucb = torch.where(plain, qrow, qrow + c * torch.sqrt(ltn / nrow))
                     usable = slots < na.unsqueeze(1)
                     if W > 1:  # an edge whose children are all in flight and that has no room is blocked
                         usable = usable & ~((nchild[f] >= Ks) & (nchild_done[f] == 0))
@@ -210,19 +213,19 @@ class MCTSDPW:
                     nc = nchild[f, a]
                     ncd = nchild_done[f, a]
                     room = nc < Ks
-                    widen_s = (nc == 0) | (room & (nc.to(dt) <= ks_ * n_a.to(dt) ** as_)) | (room & (ncd == 0))
+                    widen_s = (nc == 0) | (room & (nc <= ks_ * n_a ** as_)) | (room & (ncd == 0))
                     expand = active & widen_s
-                    visits[f] += active.long()
-                    nsa[f, a] += active.long()
+                    visits[f] += active
+                    nsa[f, a] += active
                     exp_level = torch.where(expand, level, exp_level)
                     exp_f = torch.where(expand, f, exp_f)
                     exp_slot = torch.where(expand, a, exp_slot)
                     go = active & ~expand & (ncd > 0)
                     dead = dead | (active & ~expand & (ncd == 0))  # W > 1 only: every child still in flight
-                    jj = rng.integers((_TAG_CHILD, sim, level), ncd.clamp_min(1))
-                    eid = edge_id[f, a].clamp_min(0)
-                    child = child_tab[base + eid, jj]
-                    path_r[:, level] = torch.where(go, reward[base + child], torch.zeros((), dtype=dt, device=dev))
+                    ncd1 = ncd.clamp_min(1)
+                    jj = torch.minimum((pick[:, level] * ncd1).long(), ncd1 - 1)
+                    child = child_tab[base + edge_id[f, a].clamp_min(0), jj]
+                    path_r[:, level] = torch.where(go, reward[base + child], zero_r)
                     node = torch.where(go, child, node)
                     active = go
                 if bool(dead.any()):
@@ -231,7 +234,7 @@ class MCTSDPW:
                     # would bias Q upwards, rewards being negative).
                     vf = torch.where(dead.unsqueeze(1), path_f, trash_f.unsqueeze(1)).reshape(-1)
                     vs = path_s.reshape(-1)
-                    minus = torch.full_like(vf, -1)
+                    minus = torch.full(vf.shape, -1.0, dtype=dt, device=dev)
                     visits.index_put_((vf,), minus, accumulate=True)
                     nsa.index_put_((vf, vs), minus, accumulate=True)
                     path_f = torch.where(dead.unsqueeze(1), trash_f.unsqueeze(1), path_f)
@@ -288,14 +291,15 @@ class MCTSDPW:
             pf, ps = path_f.reshape(-1), path_s.reshape(-1)
             qsum.index_put_((pf, ps), q.reshape(-1), accumulate=True)
             ndone.index_put_((pf, ps), one.expand(pf.shape[0]), accumulate=True)
+            qmean[pf, ps] = qsum[pf, ps] / ndone[pf, ps].clamp_min(1)
             nchild_done.index_put_((ef, es), hx.long(), accumulate=True)
             it += w_now
             wave += 1
 
         # ---- root decision ----
         r_f = base
-        rq = qsum[r_f] / ndone[r_f].clamp_min(1).to(dt)
-        rn = ndone[r_f]
+        rq = qmean[r_f]
+        rn = ndone[r_f].long()
         unlocked = slots < nact[r_f].unsqueeze(1)
         visited = unlocked & (rn > 0)
         score = rq if cfg.root_action == "max_q" else rn.to(dt)
@@ -321,8 +325,8 @@ class MCTSDPW:
                 return t.view(B, N1, *tail)[:, keep]
 
             info["tree"] = Tree(
-                mean=v2(mean, S), cov=v2(cov, S, S), visits=v2(visits), depth=v2(depth), parent=v2(parent),
-                parent_slot=v2(pslot), reward=v2(reward), n_actions=v2(nact), actions=v2(actions, Ka, U),
-                q=v2(qsum, Ka) / v2(ndone, Ka).clamp_min(1).to(dt), edge_visits=v2(ndone, Ka),
+                mean=v2(mean, S), cov=v2(cov, S, S), visits=v2(visits).long(), depth=v2(depth),
+                parent=v2(parent), parent_slot=v2(pslot), reward=v2(reward), n_actions=v2(nact).long(),
+                actions=v2(actions, Ka, U), q=v2(qmean, Ka), edge_visits=v2(ndone, Ka).long(),
                 n_children=v2(nchild, Ka), size=n_nodes.clone())
         return PlanResult(act, value, info)
