@@ -180,28 +180,25 @@ def _recover(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(name: str):
-    def conv(text: str) -> int:
+def _number(name: str, cast, minimum: float, what: str):
+    """An argparse type: ``cast(text)``, finite and >= ``minimum``, else a one-line error naming the option."""
+    def conv(text: str):
         try:
-            v = int(text)
+            v = cast(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} expects an integer >= 1, got {text!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name} expects an integer >= 1, got {v}")
+            raise argparse.ArgumentTypeError(f"{name} expects {what}, got {text!r}") from None
+        if not (v >= minimum) or v == float("inf"):
+            raise argparse.ArgumentTypeError(f"{name} expects {what}, got {text}")
         return v
     return conv
+
+
+def _positive_int(name: str):
+    return _number(name, int, 1, "an integer >= 1")
 
 
 def _nonneg_float(name: str):
-    def conv(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} expects a number >= 0, got {text!r}") from None
-        if not v >= 0 or v == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} expects a finite number >= 0, got {text}")
-        return v
-    return conv
+    return _number(name, float, 0.0, "a finite number >= 0")
 
 
 class _Parser(argparse.ArgumentParser):

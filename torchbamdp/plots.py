@@ -65,12 +65,7 @@ def plot_sweep(table, out_dir: str | Path, *, name: str = "sweep") -> list[Path]
         ax.set_ylabel("total reward")
         ax.set_title(f"{model}: {swept}")
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        for ext in ("png", "pdf"):
-            p = out_dir / f"{name}_{model}_{swept}.{ext}"
-            fig.savefig(p)
-            paths.append(p)
-        plt.close(fig)
+        paths += _save(fig, out_dir, f"{name}_{model}_{swept}")
     return paths
 
 
@@ -106,12 +101,18 @@ def plot_profiles(logs: Iterable, out_dir: str | Path, *, name: str = "profile")
     axes[3].set_ylabel("mass estimate")
     axes[3].set_xlabel("time [s]")
     axes[0].legend(fontsize=6)
-    fig.tight_layout()
-    out_dir = Path(out_dir)
+    return _save(fig, Path(out_dir), name)
+
+
+def _save(fig, out_dir: Path, stem: str) -> list[Path]:
+    """Write ``fig`` as <stem>.png and <stem>.pdf under ``out_dir`` and close it."""
+    import matplotlib.pyplot as plt
+
     out_dir.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
     paths = []
     for ext in ("png", "pdf"):
-        p = out_dir / f"{name}.{ext}"
+        p = out_dir / f"{stem}.{ext}"
         fig.savefig(p)
         paths.append(p)
     plt.close(fig)
