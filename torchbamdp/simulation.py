@@ -118,6 +118,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     for name, v in (("trials", B), ("steps", T)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    trial_ids = torch.arange(B) if trial_ids is None else torch.as_tensor(trial_ids, dtype=torch.int64)
+    if trial_ids.shape != (B,):
+        raise ValueError(f"trial_ids: expected shape ({B},), got {tuple(trial_ids.shape)}")
     if generator is None:
         generator = torch.Generator().manual_seed(0)
     model = scenario.make_model()
@@ -126,8 +129,6 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     env = RowRNG.from_generator(generator, B, row_ids=trial_ids)
     if planner_generator is None:
         planner_generator = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=generator)))
-    if trial_ids is None:
-        trial_ids = torch.arange(B)
     s = scenario.sample_true_state(B, generator=env, model=model)
     b = scenario.initial_belief(B)
     X = model.x_dim
