@@ -421,7 +421,7 @@ def selftest(seed=0, trials=5):
     for name, tmodel in cases:
         model = make_model(name, sigma=0.1)
         ekf = EKF(tmodel, EKFConfig(bound_mode="clamp"))
-        S, U, Z = model.s_dim, model.u_dim, model.z_dim
+        S = model.s_dim
         print(f"{name}:")
         err_ekf, err_F, err_H, err_f, err_h = 0.0, 0.0, 0.0, 0.0, 0.0
         for _ in range(trials):

@@ -28,7 +28,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["check_tensor", "check_finite", "check_symmetric_psd", "check_batch"]
+__all__ = ["check_tensor", "check_finite", "check_symmetric_psd"]
 
 
 def _fmt(shape: Sequence[int | str | None]) -> str:
@@ -76,10 +76,3 @@ def check_symmetric_psd(name: str, cov: Tensor, *, atol: float = 1e-9) -> Tensor
         raise ValueError(f"{name}: expected positive semi-definite matrices, row {row} has eigenvalue "
                          f"{float(eig[row, 0]):.3g}")
     return cov
-
-
-def check_batch(name: str, x: Tensor, batch: int) -> Tensor:
-    """Check that the leading dimension of ``x`` equals ``batch``."""
-    if x.ndim == 0 or x.shape[0] != batch:
-        raise ValueError(f"{name}: expected batch size {batch} (the belief's), got shape {tuple(x.shape)}")
-    return x

@@ -11,7 +11,6 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
-from .belief import Belief
 from .filters.ekf import EKF
 from .planners.base import Planner
 from .random import RowRNG

@@ -10,7 +10,7 @@ from torch import Tensor, nn
 
 from ..belief import Belief
 from ..models.base import Model
-from ..shapes import check_batch, check_finite, check_symmetric_psd, check_tensor
+from ..shapes import check_finite, check_tensor
 from .jacobian import value_and_jacobian
 
 __all__ = ["EKF", "EKFConfig", "Innovation", "BOUND_MODES"]
