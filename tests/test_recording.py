@@ -197,3 +197,36 @@ def test_log_analysis_notebook_runs(tmp_path, monkeypatch):
     NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
     outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "cases written" in outputs and "complete" in outputs
+
+
+def test_a_diverged_filter_update_does_not_crash_the_run(tmp_path):
+    # An EKF whose update returns NaN for trial 1 at every step: the run goes on, keeps that trial's belief,
+    # and says so in the Trajectory and the log.
+    from torchbamdp.filters import EKF
+
+    class Flaky(EKF):
+        def step(self, belief, u, o):
+            nb = super().step(belief, u, o)
+            mean = nb.mean.clone()
+            mean[1] = float("nan")
+            return tb.Belief(mean, nb.cov)
+
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    tr = tb.simulate(sc, PositionController(model), trials=3, steps=4, filter=Flaky(model), record=tmp_path / "r")
+    assert tr.update_ok[1].tolist() == [False] * 4 and bool(tr.update_ok[[0, 2]].all())
+    assert torch.equal(tr.means[1, 4], tr.means[1, 0]) and bool(torch.isfinite(tr.means).all())
+    assert read_run(tr.log_paths[1]).update_ok.tolist() == [False] * 4
+    assert read_run(tr.log_paths[0]).update_ok.all()
+
+
+def test_innovation_log_likelihood_is_nan_not_an_exception_for_a_singular_s():
+    from torchbamdp.filters import EKF
+    from torchbamdp.models import DoubleIntegrator1D
+
+    ekf = EKF(DoubleIntegrator1D())
+    mean = torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64)
+    _, _, inn = ekf._update(mean, torch.full((1, 3, 3), float("nan"), dtype=torch.float64),
+                            torch.zeros(1, 1, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64),
+                            innovation=True)
+    assert torch.isnan(inn.log_likelihood).all()

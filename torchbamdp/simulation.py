@@ -11,6 +11,7 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
+from .belief import Belief
 from .filters.ekf import EKF
 from .planners.base import Planner
 from .random import RowRNG
@@ -38,6 +39,8 @@ class Trajectory:
         planner_info: per-step planner ``info`` dicts (length T)
         config: the settings of the run (scenario, model, planner, filter, order)
         log_paths: the MCAP files written (one per trial; empty when not recording)
+        update_ok: Tensor     # (B, T) False where the EKF update gave a non-finite belief; the trial then
+            keeps its previous belief for that step instead of crashing the run
     """
 
     states: Tensor
@@ -51,6 +54,7 @@ class Trajectory:
     planner_info: list = field(default_factory=list)
     config: dict = field(default_factory=dict)
     log_paths: list = field(default_factory=list)
+    update_ok: Tensor | None = None  # (B, T) False where the EKF update diverged and the belief was kept
 
     @property
     def total_reward(self) -> Tensor:
@@ -134,7 +138,7 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
     rstd = truth.measurement_noise_std
     states, means, covs = [s], [b.mean], [b.cov]
-    acts, obs, rews, brews, times, infos = [], [], [], [], [], []
+    acts, obs, rews, brews, times, infos, update_ok = [], [], [], [], [], [], []
     cfg = {"scenario": scenario.to_dict(), "model": model.config(), "planner": planner.config_dict(),
            "filter": ekf.config_dict(), "order": order, "trials": B, "steps": T, **(extra_config or {})}
     pname = planner_name or type(planner).__name__
@@ -169,14 +173,21 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                 o = truth.observe(s, u)
             if bool((rstd > 0).any()):
                 o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
-            b = ekf.step(b, u, o)
+            nb = ekf.step(b, u, o)
+            ok = torch.isfinite(nb.mean).all(1) & torch.isfinite(nb.cov).flatten(1).all(1)
+            if not bool(ok.all()):  # a diverged update: keep that trial's previous belief, and say so
+                nb = Belief(torch.where(ok.unsqueeze(1), nb.mean, b.mean),
+                            torch.where(ok.view(-1, 1, 1), nb.cov, b.cov))
+            b = nb
+            update_ok.append(ok)
             states.append(s)
             means.append(b.mean)
             covs.append(b.cov)
             acts.append(u)
             obs.append(o)
             infos.append(res.info)
-            rec = {"state": s, "belief": b, "action": u, "observation": o, "reward": rews[-1],
+            rec = {"state": s, "belief": b, "update_ok": ok, "action": u, "observation": o,
+                   "reward": rews[-1],
                    "belief_reward": brews[-1], "plan_time_s": times[-1], "info": res.info, "value": res.value,
                    "planner_name": pname, "step_wall_s": time.perf_counter() - t_step}
             if recorder is not None:
@@ -192,4 +203,4 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     return Trajectory(torch.stack(states, 1), torch.stack(means, 1), torch.stack(covs, 1), torch.stack(acts, 1),
                       torch.stack(obs, 1), torch.stack(rews, 1), torch.stack(brews, 1),
                       torch.tensor(times, dtype=torch.float64), infos, cfg,
-                      recorder.paths if recorder is not None else [])
+                      recorder.paths if recorder is not None else [], torch.stack(update_ok, 1))

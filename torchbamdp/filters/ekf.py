@@ -53,7 +53,7 @@ class Innovation:
     Attributes:
         residual: Tensor        # (B, Z) o - h(mean, u)
         cov: Tensor             # (B, Z, Z) S = H P H^T + R
-        log_likelihood: Tensor  # (B,) log N(o; h(mean, u), S)
+        log_likelihood: Tensor  # (B,) log N(o; h(mean, u), S); NaN where S is not positive definite
     """
 
     residual: Tensor  # (B, Z)
@@ -174,10 +174,11 @@ class EKF(nn.Module):
         mean = self.apply_bounds(mean, cov)
         if not innovation:
             return mean, cov, None
-        L = torch.linalg.cholesky(S)
+        L, info = torch.linalg.cholesky_ex(S)  # never raises: a row whose S is not PD gets NaN below
         w = torch.linalg.solve_triangular(L, y.unsqueeze(-1), upper=False).squeeze(-1)
         logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
         ll = -0.5 * ((w * w).sum(-1) + logdet + y.shape[1] * math.log(2 * math.pi))
+        ll = torch.where(info == 0, ll, torch.full_like(ll, math.nan))
         return mean, cov, Innovation(y, S, ll)
 
     # ----- public, checked ----------------------------------------------------------------------------

@@ -33,6 +33,7 @@ class RunLog:
         rewards: np.ndarray       # (T,)
         belief_rewards: np.ndarray  # (T,)
         plan_time_s: np.ndarray   # (T,)
+        update_ok: np.ndarray     # (T,) bool, False where the EKF update diverged (the belief was kept)
         planner: list of per-step planner statistics dicts
         config: the run configuration (scenario, model, planner, filter, ...)
         run: seed, trial, versions, git revision
@@ -49,6 +50,7 @@ class RunLog:
     rewards: np.ndarray
     belief_rewards: np.ndarray
     plan_time_s: np.ndarray
+    update_ok: np.ndarray
     planner: list = field(default_factory=list)
     config: dict = field(default_factory=dict)
     run: dict = field(default_factory=dict)
@@ -185,6 +187,7 @@ def read_run(path: str | Path, *, dataframe: bool = False):
         belief_rewards=np.array([math.nan if v is None else v for v in col("/reward", "belief_reward")],
                                 dtype=np.float64),
         plan_time_s=np.array(col("/timing", "plan_s_per_trial"), dtype=np.float64),
+        update_ok=np.array([per_topic["/belief"][s].get("update_ok", True) for s in steps], dtype=bool),
         planner=[per_topic["/planner"][s] for s in steps],
         config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path))
     return log.to_dataframe() if dataframe else log
@@ -318,7 +321,8 @@ def recover(path: str | Path, out: str | Path | None = None) -> Path:
                              "observation": log.observations[t].tolist(), "reward": float(log.rewards[t]),
                              "belief_reward": float(log.belief_rewards[t]), "planner": p,
                              "timing": {"plan_s": float(log.plan_time_s[t]), "plan_s_per_trial":
-                                        float(log.plan_time_s[t]), "step_wall_s": float(log.plan_time_s[t])}})
+                                        float(log.plan_time_s[t]), "step_wall_s": float(log.plan_time_s[t])},
+                             "update_ok": bool(log.update_ok[t])})
     finally:
         w.close(status="recovered" if not log.complete else log.outcome.get("status", "complete"))
     return dst

@@ -25,6 +25,7 @@ SCHEMAS = {
     "torchbamdp.Belief": _obj("torchbamdp.Belief", "EKF belief b_t: mean, covariance (flat, row-major), diagonal", {
         "mean": _num_array, "cov": _num_array, "cov_dim": {"type": "integer"}, "cov_diagonal": _num_array,
         "std": _num_array, "names": {"type": "array", "items": {"type": "string"}},
+        "update_ok": {"type": "boolean", "description": "false: the EKF update diverged, the belief was kept"},
         "named_mean": {"type": "object", "additionalProperties": {"type": ["number", "null"]}}}),
     "torchbamdp.Action": _obj("torchbamdp.Action", "action u_t applied at step t", {
         "values": _num_array, "named": {"type": "object", "additionalProperties": {"type": ["number", "null"]}}}),

@@ -144,7 +144,8 @@ class TrialWriter:
         self._add("/true_state", t_ns, {**head, "values": s, "names": sn, "named": dict(zip(sn, s))})
         self._add("/belief", t_ns, {**head, "mean": mean, "cov": cov, "cov_dim": d, "cov_diagonal": diag,
                                     "std": [math.sqrt(max(v, 0.0)) if math.isfinite(v) else None for v in diag],
-                                    "names": sn, "named_mean": dict(zip(sn, mean))})
+                                    "names": sn, "named_mean": dict(zip(sn, mean)),
+                                    "update_ok": bool(rec.get("update_ok", True))})
         self._add("/action", t_ns, {**head, "values": rec["action"], "named": dict(zip(an, rec["action"]))})
         self._add("/observation", t_ns, {**head, "values": rec["observation"],
                                          "named": dict(zip(on, rec["observation"]))})
@@ -237,13 +238,14 @@ class RunRecorder:
         brew = rec["belief_reward"].tolist()
         info = rec["info"]
         B = len(self.writers)
+        ok = rec["update_ok"].tolist() if "update_ok" in rec else [True] * B
         stats = _planner_stats(info, B, rec.get("planner_name", ""), rec.get("value"))
         timing = {"plan_s": rec["plan_time_s"], "plan_s_per_trial": rec["plan_time_s"] / B,
                   "step_wall_s": rec.get("step_wall_s", rec["plan_time_s"])}
         for i, w in enumerate(self.writers):
             w.write_step(t, {"state": states[i], "mean": means[i], "cov": covs[i], "action": acts[i],
                              "observation": obs[i], "reward": rew[i], "belief_reward": brew[i],
-                             "planner": stats[i], "timing": timing})
+                             "planner": stats[i], "timing": timing, "update_ok": ok[i]})
 
     def close(self, status: str) -> None:
         for w in self.writers:
