@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import torch
@@ -292,8 +293,18 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"torchbamdp: error: {e}\n")
         return 2
     except KeyboardInterrupt:
-        sys.stderr.write("torchbamdp: interrupted\n")
+        sys.stderr.write("torchbamdp: interrupted (every completed step is kept in the logs)\n")
         return 130
+    except ValueError as e:  # bad values that only the library could check (a scenario field, a sweep file)
+        if os.environ.get("TORCHBAMDP_DEBUG"):
+            raise
+        sys.stderr.write(f"torchbamdp: error: {e}\n")
+        return 2
+    except Exception as e:  # anything else: one line, the traceback on request
+        if os.environ.get("TORCHBAMDP_DEBUG"):
+            raise
+        sys.stderr.write(f"torchbamdp: failed: {type(e).__name__}: {e} (set TORCHBAMDP_DEBUG=1 for the traceback)\n")
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover
