@@ -233,3 +233,18 @@ def test_scenario_prior_and_truth(gen):
     unclamped = s[:, 2][s[:, 2] > 1.0]
     assert abs(float(s[:, 2].median()) - 5.0) < 0.25
     assert unclamped.numel() > 3000
+
+
+def test_valid_gaussian_rows_matches_the_checker():
+    from torchbamdp.shapes import check_symmetric_psd, valid_gaussian_rows
+
+    cov = torch.eye(3, dtype=f64).repeat(4, 1, 1)
+    cov[1, 2, 2] = -1.0  # not PSD
+    cov[2, 0, 1] = 0.5  # not symmetric
+    cov[3, 1, 1] = math.nan
+    mean = torch.zeros(4, 3, dtype=f64)
+    assert valid_gaussian_rows(mean, cov).tolist() == [True, False, False, False]
+    check_symmetric_psd("c", cov[:1])
+    for i in (1, 2, 3):
+        with pytest.raises(ValueError):
+            check_symmetric_psd("c", cov[i:i + 1])

@@ -28,7 +28,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["check_tensor", "check_finite", "check_symmetric_psd"]
+__all__ = ["check_tensor", "check_finite", "check_symmetric_psd", "valid_gaussian_rows"]
 
 
 def _fmt(shape: Sequence[int | str | None]) -> str:
@@ -61,18 +61,33 @@ def check_finite(name: str, x: Tensor) -> Tensor:
     return x
 
 
+def _psd_stats(cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Relative asymmetry (B,), smallest eigenvalue (B,) and that eigenvalue relative to the scale (B,)."""
+    scale = cov.abs().amax(dim=(-1, -2)).clamp_min(1.0)
+    asym = (cov - cov.transpose(-1, -2)).abs().amax(dim=(-1, -2)) / scale
+    eig = torch.linalg.eigvalsh(0.5 * (cov + cov.transpose(-1, -2)))[..., 0]
+    return asym, eig, eig / scale
+
+
+def valid_gaussian_rows(mean: Tensor, cov: Tensor, *, atol: float = 1e-9) -> Tensor:
+    """(B,) True where mean (B, S) is finite and cov (B, S, S) is finite, symmetric and PSD (the criterion
+    of :func:`check_symmetric_psd`)."""
+    ok = torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(1).all(-1)
+    safe = torch.where(ok.view(-1, 1, 1), cov, torch.zeros_like(cov))
+    asym, _, low = _psd_stats(safe)
+    return ok & (asym <= atol) & (low >= -atol)
+
+
 def check_symmetric_psd(name: str, cov: Tensor, *, atol: float = 1e-9) -> Tensor:
-    """Check that every matrix of ``cov`` (B, S, S) is symmetric and positive semi-definite."""
+    """Check that every matrix of ``cov`` (B, S, S) is symmetric and positive semi-definite (tolerance
+    ``atol`` relative to the largest entry of each matrix)."""
     check_finite(name, cov)
-    scale = cov.abs().amax(dim=(-1, -2), keepdim=True).clamp_min(1.0)
-    asym = ((cov - cov.transpose(-1, -2)).abs() / scale).amax(dim=(-1, -2))
+    asym, eig, low = _psd_stats(cov)
     if bool((asym > atol).any()):
         row = int(torch.argmax(asym))
         raise ValueError(f"{name}: expected symmetric matrices, row {row} has asymmetry {float(asym[row]):.3g}")
-    eig = torch.linalg.eigvalsh(0.5 * (cov + cov.transpose(-1, -2)))
-    low = eig[..., 0] / scale[..., 0, 0]
     if bool((low < -atol).any()):
         row = int(torch.argmin(low))
         raise ValueError(f"{name}: expected positive semi-definite matrices, row {row} has eigenvalue "
-                         f"{float(eig[row, 0]):.3g}")
+                         f"{float(eig[row]):.3g}")
     return cov

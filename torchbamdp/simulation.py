@@ -16,6 +16,7 @@ from .filters.ekf import EKF
 from .planners.base import Planner
 from .random import RowRNG
 from .scenarios import Scenario
+from .shapes import valid_gaussian_rows
 
 __all__ = ["simulate", "Trajectory", "ORDERS"]
 
@@ -39,8 +40,8 @@ class Trajectory:
         planner_info: per-step planner ``info`` dicts (length T)
         config: the settings of the run (scenario, model, planner, filter, order)
         log_paths: the MCAP files written (one per trial; empty when not recording)
-        update_ok: Tensor     # (B, T) False where the EKF update gave a non-finite belief; the trial then
-            keeps its previous belief for that step instead of crashing the run
+        update_ok: Tensor     # (B, T) False where the EKF update gave a non-finite or non-PSD belief; the
+            trial then keeps its previous belief for that step instead of crashing the run
     """
 
     states: Tensor
@@ -174,8 +175,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
             if bool((rstd > 0).any()):
                 o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
             nb = ekf.step(b, u, o)
-            ok = torch.isfinite(nb.mean).all(1) & torch.isfinite(nb.cov).flatten(1).all(1)
-            if not bool(ok.all()):  # a diverged update: keep that trial's previous belief, and say so
+            ok = valid_gaussian_rows(nb.mean, nb.cov)
+            if not bool(ok.all()):  # a diverged update (non-finite or not PSD): keep that trial's previous
+                # belief, and say so, rather than hand the planner a broken belief
                 nb = Belief(torch.where(ok.unsqueeze(1), nb.mean, b.mean),
                             torch.where(ok.view(-1, 1, 1), nb.cov, b.cov))
             b = nb
