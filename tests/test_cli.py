@@ -62,3 +62,13 @@ def test_foreign_and_empty_inputs_exit_2(tmp_path):
     for argv in (["inspect", str(bad)], ["plot", str(tmp_path / "empty")]):
         p = subprocess.run([sys.executable, "-m", "torchbamdp", *argv], capture_output=True, text=True)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_paper_points_are_numeric_and_match_the_csv():
+    from torchbamdp.plots import paper_points
+
+    pp = paper_points("double-integrator", "process_noise_std")
+    assert pp["x"].dtype.kind == "f" and len(pp) == 10
+    mpc = pp[pp["planner"] == "MPC"].sort_values("x")
+    assert mpc["x"].tolist()[0] == pytest.approx(0.1 ** 1.5) and mpc["mean_total_reward"].iloc[1] == pytest.approx(
+        -19007.11246279398)

@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 from typing import Iterable
 
-__all__ = ["plot_sweep", "plot_profiles", "paper_results", "summarize"]
+__all__ = ["plot_sweep", "plot_profiles", "paper_results", "paper_points", "summarize"]
 
 _SWEPT_TO_PAPER = {"process_noise_std": "process_noise_std", "initial_mass_std": "initial_mass_std",
                    "reward_function": "reward_function"}
@@ -22,6 +22,18 @@ def paper_results():
         if f.is_file():
             return pd.read_csv(f)
     return None
+
+
+def paper_points(model: str, swept: str):
+    """The paper's points for one of our models ("double-integrator", ...) and swept variable, with a numeric
+    ``x`` (the CSV's x column mixes numbers with reward names, so it reads as text); None without the CSV."""
+    import pandas as pd
+
+    paper = paper_results()
+    if paper is None:
+        return None
+    pp = paper[(paper["model"] == _MODEL_TO_PAPER.get(model)) & (paper["swept"] == _SWEPT_TO_PAPER.get(swept))]
+    return pp.assign(x=pd.to_numeric(pp["x"], errors="coerce")).dropna(subset=["x"])
 
 
 def summarize(table):
@@ -44,7 +56,6 @@ def plot_sweep(table, out_dir: str | Path, *, name: str = "sweep") -> list[Path]
     import matplotlib.pyplot as plt
 
     summ = summarize(table)
-    paper = paper_results()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -53,8 +64,8 @@ def plot_sweep(table, out_dir: str | Path, *, name: str = "sweep") -> list[Path]
         for planner, rows in part.groupby("sweep.planner"):
             rows = rows.sort_values("sweep.x")
             ax.errorbar(rows["sweep.x"], rows["mean"], yerr=rows["sem"], marker="o", capsize=3, label=planner)
-        if paper is not None:
-            pp = paper[(paper["model"] == _MODEL_TO_PAPER.get(model)) & (paper["swept"] == _SWEPT_TO_PAPER.get(swept))]
+        pp = paper_points(model, swept)
+        if pp is not None:
             for planner, rows in pp.groupby("planner"):
                 rows = rows.sort_values("x")
                 ax.errorbar(rows["x"], rows["mean_total_reward"], yerr=rows["sem"], ls="--", alpha=0.6,
