@@ -248,3 +248,18 @@ def test_valid_gaussian_rows_matches_the_checker():
     for i in (1, 2, 3):
         with pytest.raises(ValueError):
             check_symmetric_psd("c", cov[i:i + 1])
+
+
+def test_noise_caches_follow_changes_to_the_model(gen):
+    model = DoubleIntegrator1D(measurement_noise_std=0.1)
+    ekf = EKF(model)
+    b = _random_beliefs(model, 3, gen)
+    u = torch.randn(3, 1, generator=gen, dtype=f64)
+    o = torch.randn(3, 2, generator=gen, dtype=f64)
+    first = ekf.step(b, u, o)
+    model.measurement_noise_std.fill_(0.5)  # in place: the cached R must not be reused
+    model.process_noise_std = torch.tensor([0.3, 0.3], dtype=f64)  # a new tensor object
+    changed = ekf.step(b, u, o)
+    fresh = EKF(model).step(b, u, o)
+    torch.testing.assert_close(changed.cov, fresh.cov, rtol=0, atol=0)
+    assert not torch.allclose(changed.cov, first.cov)

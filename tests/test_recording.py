@@ -124,6 +124,9 @@ def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path):
     np.testing.assert_array_equal(back.states, log.states)
     np.testing.assert_array_equal(back.covs, log.covs)
     assert inspect_log(fixed)["complete"]
+    assert back.timing == log.timing  # timings are copied as written
+    again = load_runs(tmp_path / "killed")
+    assert len(again) == 2 and (again["path"] == str(fixed)).sum() == 1 and str(path) not in set(again["path"])
 
 
 def test_sigterm_in_the_cli_marks_the_run_interrupted(tmp_path):

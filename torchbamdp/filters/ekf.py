@@ -88,10 +88,14 @@ class EKF(nn.Module):
         self._H_cache: dict = {}
 
     # ----- helpers ------------------------------------------------------------------------------------
+    def _state_tensors(self) -> tuple[Tensor, ...]:
+        """The model's buffers and parameters: what the cached matrices depend on."""
+        return tuple(self.model.buffers()) + tuple(self.model.parameters())
+
     def _needs_graph(self, *tensors: Tensor) -> bool:
         if not torch.is_grad_enabled():
             return False
-        return any(t.requires_grad for t in tensors) or any(b.requires_grad for b in self.model.buffers())
+        return any(t.requires_grad for t in tensors) or any(b.requires_grad for b in self._state_tensors())
 
     def lower_bounds(self) -> Tensor:
         """(S,) lower bounds of the augmented state: -inf on x, ``model.param_lower`` on p."""
@@ -103,12 +107,14 @@ class EKF(nn.Module):
         return self._noise()[1]
 
     def _noise(self) -> tuple[Tensor, Tensor, Tensor | None]:
-        """(Q, R_floored, diag(R) or None if R is not diagonal), cached while the model's buffers are unchanged."""
-        bufs = tuple(self.model.buffers())
-        key = tuple((id(b), b._version, b.requires_grad) for b in bufs)
+        """(Q, R_floored, diag(R) or None if R is not diagonal), cached while the model's buffers and
+        parameters are unchanged (same objects, same versions, none requiring grad)."""
+        tensors = self._state_tensors()
+        key = tuple((id(b), b._version, b.requires_grad) for b in tensors)
         hit = self.__dict__.get("_noise_cache")
-        if hit is not None and hit[0] == key and not any(b.requires_grad for b in bufs):
+        if hit is not None and hit[0] == key and not any(b.requires_grad for b in tensors):
             return hit[1]
+        self._H_cache.clear()  # the model changed: a cached observation Jacobian may be stale too
         q = self.model.process_noise_cov()
         r = self.model.measurement_noise_cov()
         d = torch.diagonal(r)
@@ -148,6 +154,7 @@ class EKF(nn.Module):
     def _obs_jacobian(self, mean: Tensor, u: Tensor, graph: bool) -> tuple[Tensor, Tensor]:
         m = self.model
         if m.constant_observation_jacobian and not graph:
+            self._noise()  # validates the caches against the model's current tensors
             key = (mean.dtype, mean.device)
             H = self._H_cache.get(key)
             if H is None:

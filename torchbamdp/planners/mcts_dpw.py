@@ -56,6 +56,8 @@ class MCTSDPW:
     transition's reward counts, nothing below it does.
 
     The root action is argmax Q over the visited root actions (``root_action="most_visited"``: argmax N).
+    MCTS.jl's argmax also sees unlocked actions never visited (Q = 0); with W = 1 every unlocked root action
+    is visited at once unless rewards can be positive, so the two agree for the paper's (negative) rewards.
     The discounted returns of a path are formed at once (a reverse discounted sum) and scattered.
 
     Args:
@@ -231,7 +233,8 @@ class MCTSDPW:
                 if bool(dead.any()):
                     # A void simulation: it reached an edge whose children are all still in flight and that has
                     # no room for another. Take back its in-flight visits and back up nothing (backing up 0
-                    # would bias Q upwards, rewards being negative).
+                    # would bias Q upwards, rewards being negative). An action it unlocked on the way stays
+                    # unlocked: a later descent of the same wave may already have used a slot after it.
                     vf = torch.where(dead.unsqueeze(1), path_f, trash_f.unsqueeze(1)).reshape(-1)
                     vs = path_s.reshape(-1)
                     minus = torch.full(vf.shape, -1.0, dtype=dt, device=dev)

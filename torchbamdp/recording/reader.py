@@ -32,9 +32,10 @@ class RunLog:
         observations: np.ndarray  # (T, Z)
         rewards: np.ndarray       # (T,)
         belief_rewards: np.ndarray  # (T,)
-        plan_time_s: np.ndarray   # (T,)
+        plan_time_s: np.ndarray   # (T,) planning time per trial (the batch's time / B)
         update_ok: np.ndarray     # (T,) bool, False where the EKF update diverged (the belief was kept)
         planner: list of per-step planner statistics dicts
+        timing: list of per-step timing dicts as written (``plan_s`` for the batch, ``step_wall_s``)
         config: the run configuration (scenario, model, planner, filter, ...)
         run: seed, trial, versions, git revision
         outcome: status, steps, total_reward; ``{"status": "unfinished"}`` for a file cut short
@@ -52,6 +53,7 @@ class RunLog:
     plan_time_s: np.ndarray
     update_ok: np.ndarray
     planner: list = field(default_factory=list)
+    timing: list = field(default_factory=list)
     config: dict = field(default_factory=dict)
     run: dict = field(default_factory=dict)
     outcome: dict = field(default_factory=dict)
@@ -70,7 +72,7 @@ class RunLog:
         """One row per step: step, time, rewards, actions, state, belief mean and std by name."""
         import pandas as pd
 
-        names = self.run.get("names") or self.config.get("model", {}).get("state_names", []) + \
+        names = self.config.get("model", {}).get("state_names", []) + \
             self.config.get("model", {}).get("param_names", [])
         act_names = self.config.get("model", {}).get("action_names", [])
         dt = self.config.get("model", {}).get("dt", 1.0)
@@ -189,12 +191,17 @@ def read_run(path: str | Path, *, dataframe: bool = False):
         plan_time_s=np.array(col("/timing", "plan_s_per_trial"), dtype=np.float64),
         update_ok=np.array([per_topic["/belief"][s].get("update_ok", True) for s in steps], dtype=bool),
         planner=[per_topic["/planner"][s] for s in steps],
+        timing=[{k: v for k, v in per_topic["/timing"][s].items() if k not in ("step", "time_s")} for s in steps],
         config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path))
     return log.to_dataframe() if dataframe else log
 
 
 def find_logs(paths_or_glob: str | Path | Iterable[str | Path]) -> list[Path]:
-    """Expand files, folders (searched recursively for ``*.mcap``) and glob patterns, sorted."""
+    """Expand files, folders (searched recursively for ``*.mcap``) and glob patterns, sorted.
+
+    A file ``X.mcap`` is left out when ``X.recovered.mcap`` (written by :func:`recover`) is found beside it,
+    so that a recovered trial is counted once.
+    """
     items = [paths_or_glob] if isinstance(paths_or_glob, (str, Path)) else list(paths_or_glob)
     out: list[Path] = []
     for item in items:
@@ -211,7 +218,8 @@ def find_logs(paths_or_glob: str | Path | Iterable[str | Path]) -> list[Path]:
             if not hits:
                 raise LogError(f"{item}: no such file, folder or matching pattern")
             out.extend(h for h in hits if h.is_file())
-    return out
+    found_set = set(out)
+    return [p for p in out if p.with_suffix(".recovered.mcap") not in found_set or p.name.endswith(".recovered.mcap")]
 
 
 def _summary_meta(path: Path) -> tuple[dict, bool, dict]:
@@ -320,8 +328,7 @@ def recover(path: str | Path, out: str | Path | None = None) -> Path:
                              "cov": log.covs[t + 1].flatten().tolist(), "action": log.actions[t].tolist(),
                              "observation": log.observations[t].tolist(), "reward": float(log.rewards[t]),
                              "belief_reward": float(log.belief_rewards[t]), "planner": p,
-                             "timing": {"plan_s": float(log.plan_time_s[t]), "plan_s_per_trial":
-                                        float(log.plan_time_s[t]), "step_wall_s": float(log.plan_time_s[t])},
+                             "timing": log.timing[t],
                              "update_ok": bool(log.update_ok[t])})
     finally:
         w.close(status="recovered" if not log.complete else log.outcome.get("status", "complete"))

@@ -219,8 +219,12 @@ class RunRecorder:
                 info["initial_state"] = initial["state"][row].tolist()
                 info["initial_mean"] = initial["mean"][row].tolist()
                 info["initial_cov"] = initial["cov"][row].flatten().tolist()
-            self.writers.append(TrialWriter(self.folder / f"trial_{i:03d}.mcap", config=config, run_info=info,
-                                            names=names, dt=dt, scene=scene))
+            try:
+                self.writers.append(TrialWriter(self.folder / f"trial_{i:03d}.mcap", config=config,
+                                                run_info=info, names=names, dt=dt, scene=scene))
+            except BaseException:
+                self.close("error: could not open every trial file")
+                raise
 
     @property
     def paths(self) -> list[Path]:
@@ -248,8 +252,16 @@ class RunRecorder:
                              "planner": stats[i], "timing": timing, "update_ok": ok[i]})
 
     def close(self, status: str) -> None:
+        """Close every trial file with ``status``, even if closing one of them fails (that error is raised
+        after the others are closed)."""
+        first: BaseException | None = None
         for w in self.writers:
-            w.close(status=status)
+            try:
+                w.close(status=status)
+            except BaseException as e:  # keep closing the others
+                first = first or e
+        if first is not None:
+            raise first
 
 
 def _row(x, i):
