@@ -62,14 +62,20 @@ def _random_beliefs(model, batch, gen):
     return Belief(mean, cov)
 
 
+def _random_step_inputs(model, batch, gen, *, u_scale=1.0):
+    """A random belief (B, S), action (B, U) and observation (B, Z), drawn in that order from ``gen``."""
+    b = _random_beliefs(model, batch, gen)
+    u = torch.randn(batch, model.u_dim, generator=gen, dtype=f64) * u_scale
+    o = torch.randn(batch, model.z_dim, generator=gen, dtype=f64)
+    return b, u, o
+
+
 @pytest.mark.parametrize("make", [DoubleIntegrator1D, PlanarManipulation, make_spring])
 def test_batch_rows_are_independent_and_b1_equals_b16384(make, gen):
     model = make(measurement_noise_std=0.1) if make is not make_spring else make()
     ekf = EKF(model)
     big = 16384 if make is DoubleIntegrator1D else 2048
-    b = _random_beliefs(model, big, gen)
-    u = torch.randn(big, model.u_dim, generator=gen, dtype=f64) * 5
-    o = torch.randn(big, model.z_dim, generator=gen, dtype=f64)
+    b, u, o = _random_step_inputs(model, big, gen, u_scale=5)
     nb, inn = ekf.step_with_innovation(b, u, o)
     for row in (0, 17, big - 1):
         one, inn1 = ekf.step_with_innovation(b[row], u[row:row + 1], o[row:row + 1])
@@ -85,10 +91,8 @@ def test_batch_rows_are_independent_and_b1_equals_b16384(make, gen):
 def test_filter_is_pure_and_covariances_symmetric(gen):
     model = PlanarManipulation(measurement_noise_std=0.05)
     ekf = EKF(model)
-    b = _random_beliefs(model, 8, gen)
+    b, u, o = _random_step_inputs(model, 8, gen)
     mean0, cov0 = b.mean.clone(), b.cov.clone()
-    u = torch.randn(8, 3, generator=gen, dtype=f64)
-    o = torch.randn(8, 9, generator=gen, dtype=f64)
     nb = ekf.step(b, u, o)
     assert torch.equal(b.mean, mean0) and torch.equal(b.cov, cov0)
     assert torch.equal(nb.cov, nb.cov.transpose(1, 2))
@@ -99,9 +103,7 @@ def test_filter_is_pure_and_covariances_symmetric(gen):
 def test_log_likelihood_equals_gaussian_density(gen):
     model = DoubleIntegrator1D(measurement_noise_std=0.2)
     ekf = EKF(model)
-    b = _random_beliefs(model, 4, gen)
-    u = torch.randn(4, 1, generator=gen, dtype=f64)
-    o = torch.randn(4, 2, generator=gen, dtype=f64)
+    b, u, o = _random_step_inputs(model, 4, gen)
     _, inn = ekf.update_with_innovation(b, u, o)
     H = torch.eye(2, 3, dtype=f64)
     for i in range(4):
@@ -253,9 +255,7 @@ def test_valid_gaussian_rows_matches_the_checker():
 def test_noise_caches_follow_changes_to_the_model(gen):
     model = DoubleIntegrator1D(measurement_noise_std=0.1)
     ekf = EKF(model)
-    b = _random_beliefs(model, 3, gen)
-    u = torch.randn(3, 1, generator=gen, dtype=f64)
-    o = torch.randn(3, 2, generator=gen, dtype=f64)
+    b, u, o = _random_step_inputs(model, 3, gen)
     first = ekf.step(b, u, o)
     model.measurement_noise_std.fill_(0.5)  # in place: the cached R must not be reused
     model.process_noise_std = torch.tensor([0.3, 0.3], dtype=f64)  # a new tensor object
