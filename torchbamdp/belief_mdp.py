@@ -76,14 +76,26 @@ class BeliefMDP:
         """Steps (1)-(3): s' (B, S) and o (B, Z)."""
         m = self.model
         s = m.clamp_params(sample_gaussian(mean, cov, rng, tag + (1,)))
-        lq = _chol_psd(m.process_noise_cov().unsqueeze(0))[0]
+        lq, lr = self._noise_factors()
         s_next = m.clamp_params(m.dynamics(s, u) + rng.normal(tag + (2,), m.s_dim, dtype=mean.dtype) @ lq.T)
         o = m.observe(s_next, u)
-        rcov = m.measurement_noise_cov()
-        if bool((rcov != 0).any()):
-            lr = _chol_psd(rcov.unsqueeze(0))[0]
+        if lr is not None:
             o = o + rng.normal(tag + (3,), m.z_dim, dtype=mean.dtype) @ lr.T
         return s_next, o
+
+    def _noise_factors(self) -> tuple[Tensor, Tensor | None]:
+        """Lower factors of the process noise (S, S) and of the measurement noise (Z, Z), or None for no
+        measurement noise; cached while ``model.cache_key()`` is unchanged."""
+        m = self.model
+        key = m.cache_key()
+        hit = self.__dict__.get("_factors")
+        if key is not None and hit is not None and hit[0] == key:
+            return hit[1]
+        lq = _chol_psd(m.process_noise_cov().unsqueeze(0))[0]
+        rcov = m.measurement_noise_cov()
+        lr = _chol_psd(rcov.unsqueeze(0))[0] if bool((rcov != 0).any()) else None
+        self._factors = (key, (lq, lr))
+        return lq, lr
 
     def _generate(self, mean: Tensor, cov: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
                   ) -> tuple[Tensor, Tensor, Tensor]:

@@ -88,14 +88,10 @@ class EKF(nn.Module):
         self._H_cache: dict = {}
 
     # ----- helpers ------------------------------------------------------------------------------------
-    def _state_tensors(self) -> tuple[Tensor, ...]:
-        """The model's buffers and parameters: what the cached matrices depend on."""
-        return tuple(self.model.buffers()) + tuple(self.model.parameters())
-
     def _needs_graph(self, *tensors: Tensor) -> bool:
         if not torch.is_grad_enabled():
             return False
-        return any(t.requires_grad for t in tensors) or any(b.requires_grad for b in self._state_tensors())
+        return any(t.requires_grad for t in tensors) or any(b.requires_grad for b in self.model.state_tensors())
 
     def lower_bounds(self) -> Tensor:
         """(S,) lower bounds of the augmented state: -inf on x, ``model.param_lower`` on p."""
@@ -106,13 +102,12 @@ class EKF(nn.Module):
         """(Z, Z) the R used in updates: the model's, with its diagonal floored at ``min_measurement_var``."""
         return self._noise()[1]
 
-    def _noise(self) -> tuple[Tensor, Tensor, Tensor | None]:
-        """(Q, R_floored, diag(R) or None if R is not diagonal), cached while the model's buffers and
-        parameters are unchanged (same objects, same versions, none requiring grad)."""
-        tensors = self._state_tensors()
-        key = tuple((id(b), b._version, b.requires_grad) for b in tensors)
+    def _noise(self) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+        """(Q, R_floored, diag(R) or None if R is not diagonal, lower bounds (S,)), cached while
+        ``model.cache_key()`` is unchanged."""
+        key = self.model.cache_key()
         hit = self.__dict__.get("_noise_cache")
-        if hit is not None and hit[0] == key and not any(b.requires_grad for b in tensors):
+        if key is not None and hit is not None and hit[0] == key:
             return hit[1]
         self._H_cache.clear()  # the model changed: a cached observation Jacobian may be stale too
         q = self.model.process_noise_cov()
@@ -121,7 +116,7 @@ class EKF(nn.Module):
         r = r + torch.diag(d.clamp_min(self.config.min_measurement_var) - d)
         rd = torch.diagonal(r)
         diag = rd if bool((r == torch.diag(rd)).all()) else None
-        val = (q, r, diag)
+        val = (q, r, diag, self.lower_bounds())
         self.__dict__["_noise_cache"] = (key, val)
         return val
 
@@ -130,7 +125,7 @@ class EKF(nn.Module):
         mode = self.config.bound_mode
         if mode == "none" or not self._bounded:
             return mean
-        lb = self.lower_bounds()
+        lb = self._noise()[3]
         below = mean[:, self._bounded] < lb[self._bounded]
         if not bool(below.any()):
             return mean
@@ -166,7 +161,7 @@ class EKF(nn.Module):
     def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
         graph = self._needs_graph(mean, cov, u, o)
         hm, H = self._obs_jacobian(mean, u, graph)
-        _, R, rdiag = self._noise()
+        _, R, rdiag, _ = self._noise()
         y = o - hm  # (B, Z)
         PHt = cov @ H.transpose(-1, -2)  # (B, S, Z)
         S = _sym(H @ PHt + R)  # (B, Z, Z)

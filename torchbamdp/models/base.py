@@ -154,6 +154,19 @@ class Model(nn.Module, abc.ABC):
         """(Z, Z): diag(measurement_noise_std**2)."""
         return torch.diag(self.measurement_noise_std ** 2)
 
+    def state_tensors(self) -> tuple[Tensor, ...]:
+        """Every buffer and parameter of the model: what matrices derived from it depend on."""
+        return tuple(self.buffers()) + tuple(self.parameters())
+
+    def cache_key(self) -> tuple | None:
+        """A key that changes whenever a buffer or parameter is replaced or modified in place, for caching
+        matrices derived from the model (noise factors, bounds); ``None`` while any of them requires grad,
+        when nothing may be cached (the derived matrices must stay in the autograd graph)."""
+        tensors = self.state_tensors()
+        if any(t.requires_grad for t in tensors):
+            return None
+        return tuple((id(t), t._version) for t in tensors)
+
     def split(self, s: Tensor) -> tuple[Tensor, Tensor]:
         """(B, S) -> x (B, X), p (B, P)."""
         return s[..., : self.x_dim], s[..., self.x_dim:]
