@@ -62,6 +62,14 @@ class MPCConfig:
         fallback_gain: gain of the ``"rollout"`` fallback (4.0, the 1D roll-out gain of Table I; the planar
             model's roll-out gain in Table I is 8.0). Must be finite and >= 0. Default 4.0.
         verbose: pass ``verbose=True`` to the solver. Default False.
+        swap_initial_state: one of the paper code's quirks, off by default. In the snapshot's 1D MPC file
+            (shared/notes/paper-code.md) the two initial-state constraints appear swapped: the velocity
+            estimate constrains the position and vice versa. True reproduces that: x_0 is the estimate with
+            its first and second halves exchanged ((v, p) -> (p, v) in 1D; planar positions <-> velocities).
+            Needs an even state dimension. Kept as a named ablation (``torchbamdp reproduce --ablations``).
+        terminal_constraint: the paper code's other quirk, off by default: the snapshot's MPC adds
+            x_H = 0 (and uses horizon 100, where Table I says 20). True adds the constraint; an infeasible
+            problem (the goal out of reach within H steps at u_max) then falls back like a failed solve.
     """
 
     horizon: int = 20
@@ -70,6 +78,8 @@ class MPCConfig:
     fallback: str = "rollout"
     fallback_gain: float = 4.0
     verbose: bool = False
+    swap_initial_state: bool = False
+    terminal_constraint: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
@@ -91,8 +101,9 @@ class MPCConfig:
         if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g < 0:
             raise ValueError(f"fallback_gain: expected a finite number >= 0, got {g!r}")
         object.__setattr__(self, "fallback_gain", float(g))
-        if not isinstance(self.verbose, bool):
-            raise ValueError(f"verbose: expected a bool, got {self.verbose!r}")
+        for name in ("verbose", "swap_initial_state", "terminal_constraint"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
 
 
 class MPC:
@@ -136,6 +147,9 @@ class MPC:
         if model.reward_kind == "l1" and config.solver == "OSQP":
             raise ValueError("solver: OSQP does not solve the L1 (linear-programming) MPC problem reliably; "
                              "use HIGHS, CLARABEL or ECOS")
+        if config.swap_initial_state and model.x_dim % 2:
+            raise ValueError(f"swap_initial_state: needs an even state dimension (positions and velocities), "
+                             f"got x_dim = {model.x_dim}")
         self.model = model
         self.config = config
         self._problem = None
@@ -182,6 +196,8 @@ class MPC:
         cons = [x[0] == x0,
                 x[1:] == x[:-1] @ A.T + u @ Bm.T + ones @ cp.reshape(c, (1, X), order="C"),
                 u <= np.broadcast_to(umax, (H, U)), u >= -np.broadcast_to(umax, (H, U))]
+        if self.config.terminal_constraint:  # the paper code's quirk: x_H = 0
+            cons.append(x[H] == 0)
         ax, au = np.abs(wx), np.abs(wu)
         if m.reward_kind == "l1":
             cost = cp.sum(cp.abs(x[1:]) @ ax) + cp.sum(cp.abs(u) @ au)
@@ -256,6 +272,8 @@ class MPC:
         B_np = Bm.cpu().numpy()
         c_np = c.cpu().numpy()
         x0_np = mean[:, :X].cpu().numpy()
+        if self.config.swap_initial_state:  # the paper code's quirk: halves of x_0 exchanged
+            x0_np = np.roll(x0_np, X // 2, axis=1)
         fb_np = self.fallback_action(mean).cpu().numpy()
         wx, wu, umax = self._w
 

@@ -1,0 +1,669 @@
+"""``torchbamdp reproduce``: the paper's five experiments, the discrepancy ablations and the value-of-information
+grid as named experiments; a resumable runner over an executor; CSVs, figures and ``report.md`` with paired
+statistics.
+
+Layout of the output folder ``DIR``::
+
+    DIR/manifest.json                 settings of the run (a resumed run must use the same ones)
+    DIR/logs/<experiment>/<case>/<planner>/trials_AAA-BBB/   one task: trial_NNN.mcap + rows.json
+    DIR/<experiment>_trials.csv       one row per trial (total reward, log file, timing)
+    DIR/<experiment>.csv              one row per (case, planner): mean +- SE, the paper's value, ratio
+    DIR/<experiment>_paired.csv       one row per (case, comparison): paired difference, SE, 95% CI, p
+    DIR/figures/<experiment>.png/.pdf ours solid with standard errors, the paper's values dashed
+    DIR/report.md                     all tables, run times, versions, git revision, command
+
+Every planner of an experiment runs on the same seed and trial ids, so trial i of MCTS and trial i of MPC
+meet the same true mass and the same noise: differences are paired.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from .executors import PARTIAL, Executor, LocalExecutor, PlannerSpec, Task, done_rows
+
+__all__ = ["Experiment", "EXPERIMENTS", "PAPER_EXPERIMENTS", "ABLATIONS", "VOI", "experiment",
+           "build_tasks", "reproduce", "write_outputs", "render_report", "summarize_rows", "paired_rows"]
+
+PAPER_EXPERIMENTS = ("1d-process-noise", "1d-mass-uncertainty", "1d-l1-vs-l2", "pm-process-noise",
+                     "pm-mass-uncertainty")
+ABLATIONS = "ablations"
+VOI = "value-of-information"
+
+
+@dataclass(frozen=True)
+class Case:
+    """One point of an experiment: the scenario and the swept value (``extra``: grid coordinates)."""
+
+    scenario: Any
+    swept: str
+    x: float
+    label: str = ""
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A named experiment: cases x planner variants on paired seeds, and the comparisons to report.
+
+    Attributes:
+        name: e.g. ``"1d-process-noise"``.
+        figure: the paper's figure label (``"process1D"``) or ``""`` for experiments beyond the paper.
+        title: one line for the report.
+        cases: the cases.
+        planners: the planner variants.
+        comparisons: (A label, B label) pairs reported as paired differences A - B.
+        kind: ``"line"`` (reward against a log-scaled x), ``"bar"`` (categorical x) or ``"heatmap"``.
+        xlabel: the swept variable's name on the figure.
+        note: what the reader must know (departures from the paper's text, quirks).
+    """
+
+    name: str
+    figure: str
+    title: str
+    cases: tuple[Case, ...]
+    planners: tuple[PlannerSpec, ...]
+    comparisons: tuple[tuple[str, str], ...]
+    kind: str = "line"
+    xlabel: str = ""
+    note: str = ""
+
+
+# ----- the catalogue ---------------------------------------------------------------------------------------
+
+_S1 = (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 5 ** 0.5)  # Fig. process1D's sigma values (the paper's table)
+_M1 = (0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0, 1000 ** 0.5, 100.0)  # Fig. mass1D's initial mass std values
+_S2 = (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0)  # Fig. process2D
+_M2 = (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0, 1000 ** 0.5)  # Fig. mass2D
+
+
+def _mpc(label="MPC", **kw) -> PlannerSpec:
+    return PlannerSpec(label, "mpc", paper_label="MPC" if label == "MPC" else None, **kw)
+
+
+def _mcts(n: int, label: str | None = None, *, paper: bool = True, **kw) -> PlannerSpec:
+    lab = label or f"MCTS n={n}"
+    return PlannerSpec(lab, "mcts", iterations=n, paper_label=f"MCTS n={n}" if paper and label is None else None,
+                       **kw)
+
+
+def _paper_experiments() -> dict[str, Experiment]:
+    from .scenarios import default_scenario
+
+    d1 = default_scenario("double-integrator")
+    d2 = default_scenario("planar-manipulation")
+    p1 = (_mpc(), _mcts(2000))
+    p2 = (_mpc(), _mcts(10), _mcts(100))
+    c1 = (("MCTS n=2000", "MPC"),)
+    c2 = (("MCTS n=10", "MPC"), ("MCTS n=100", "MPC"))
+    return {
+        "1d-process-noise": Experiment(
+            "1d-process-noise", "process1D", "1D double integrator, process noise sigma swept (Fig. process1D)",
+            tuple(Case(d1.replace(process_noise_std=s), "process_noise_std", s) for s in _S1), p1, c1,
+            xlabel="process noise sigma"),
+        "1d-mass-uncertainty": Experiment(
+            "1d-mass-uncertainty", "mass1D",
+            "1D double integrator, initial mass std swept at process noise variance 3.0 (Fig. mass1D)",
+            tuple(Case(d1.replace(process_noise_std=math.sqrt(3.0)).with_mass_std(s), "initial_mass_std", s)
+                  for s in _M1), p1, c1, xlabel="initial mass std",
+            note="The text says process noise variance 3.0 (used here); the paper's MPC and MCTS values at "
+                 "mass std sqrt(10) equal its Fig. process1D values at sigma sqrt(5) digit for digit, so the "
+                 "figure may have been made at variance 5."),
+        "1d-l1-vs-l2": Experiment(
+            "1d-l1-vs-l2", "rewardcomp", "1D, L1 against L2 reward, process noise variance 1, mass variance 10 "
+                                         "(Fig. rewardcomp)",
+            tuple(Case(d1.replace(process_noise_std=1.0, reward=r), "reward_function", float(i), label=r)
+                  for i, r in enumerate(("l1", "l2"))), p1, c1, kind="bar", xlabel="reward"),
+        "pm-process-noise": Experiment(
+            "pm-process-noise", "process2D", "Planar manipulation, process noise sigma swept (Fig. process2D)",
+            tuple(Case(d2.replace(process_noise_std=s), "process_noise_std", s) for s in _S2), p2, c2,
+            xlabel="process noise sigma",
+            note="The planar initial state and priors are not given in the paper (ours: docs/models.md); the "
+                 "planar EKF with zero measurement noise is overconfident (docs/results.md)."),
+        "pm-mass-uncertainty": Experiment(
+            "pm-mass-uncertainty", "mass2D",
+            "Planar manipulation, initial mass std swept at process noise std 0.1 (Fig. mass2D)",
+            tuple(Case(d2.replace(process_noise_std=0.1).with_mass_std(s), "initial_mass_std", s) for s in _M2),
+            p2, c2, xlabel="initial mass std",
+            note="Only the mass's prior std is swept; the other four parameters keep the default priors."),
+    }
+
+
+def _ablations() -> Experiment:
+    from .scenarios import default_scenario
+
+    d1 = default_scenario("double-integrator")
+    specs = (
+        _mpc(),
+        _mpc("MPC order=paper", order="paper"),
+        _mpc("MPC plans b_form=physical", planner_model_options={"b_form": "physical"}),
+        _mpc("MPC swapped x0", mpc={"swap_initial_state": True}),
+        _mpc("MPC H=100 + x_H=0", mpc={"horizon": 100, "terminal_constraint": True}),
+        _mpc("MPC swapped x0, H=100 + x_H=0",
+             mpc={"swap_initial_state": True, "horizon": 100, "terminal_constraint": True}),
+        _mcts(2000),
+        _mcts(2000, "MCTS n=2000 order=paper", order="paper"),
+        _mcts(200, "MCTS n=200"),
+    )
+    comps = tuple((s.label, "MPC") for s in specs[1:6]) + \
+        (("MCTS n=2000 order=paper", "MCTS n=2000"), ("MCTS n=200", "MCTS n=2000"), ("MCTS n=2000", "MPC"))
+    return Experiment(
+        ABLATIONS, "", "The paper's departures as named ablations, 1D at sigma 0.1 and 1.0",
+        tuple(Case(d1.replace(process_noise_std=s), "process_noise_std", s) for s in (0.1, 1.0)), specs, comps,
+        kind="bar", xlabel="process noise sigma",
+        note="order=paper: Algorithm 1 read literally (the measurement of the state before the action updates "
+             "the predicted belief). b_form=physical: MPC plans with B = [dt/m, dt^2/(2m)] (the snapshot's MPC "
+             "model) while the system uses the printed [dt/m, (dt/m)^2]. swapped x0 and H=100 + x_H=0: the "
+             "snapshot's 1D MPC file (MPCConfig.swap_initial_state, terminal_constraint).")
+
+
+VOI_MASS_STD = (0.3, 3.0, 10.0)
+VOI_U_MAX = (30.0, 100.0, 300.0)
+VOI_MEAS_STD = (0.0, 0.3, 1.0)
+VOI_ITERATIONS = 200
+
+
+def _voi() -> Experiment:
+    from .scenarios import default_scenario
+
+    d1 = default_scenario("double-integrator").replace(process_noise_std=0.1)
+    cases = []
+    for r in VOI_MEAS_STD:
+        for um in VOI_U_MAX:
+            for ms in VOI_MASS_STD:
+                sc = d1.replace(measurement_noise_std=r, model_options={"u_max": um}).with_mass_std(ms)
+                cases.append(Case(sc, "initial_mass_std", ms, label=f"r={r:g} u_max={um:g} mass std={ms:g}",
+                                  extra={"measurement_noise_std": r, "u_max": um, "initial_mass_std": ms}))
+    return Experiment(
+        VOI, "", "Beyond the paper: where does planning for information pay? (1D, sigma 0.1)", tuple(cases),
+        (_mpc(), _mcts(VOI_ITERATIONS, paper=False)), ((f"MCTS n={VOI_ITERATIONS}", "MPC"),), kind="heatmap",
+        xlabel="initial mass std",
+        note=f"Grid: prior mass std {VOI_MASS_STD} x actuator limit u_max {VOI_U_MAX} x measurement noise std "
+             f"{VOI_MEAS_STD}; MCTS n = {VOI_ITERATIONS} (not the paper's 2000, to keep the 27-cell grid "
+             "affordable).")
+
+
+def experiment(name: str) -> Experiment:
+    """A named experiment: one of :data:`PAPER_EXPERIMENTS`, ``"ablations"`` or ``"value-of-information"``."""
+    if name in PAPER_EXPERIMENTS:
+        return _paper_experiments()[name]
+    if name == ABLATIONS:
+        return _ablations()
+    if name == VOI:
+        return _voi()
+    raise ValueError(f"experiment: expected one of {list(EXPERIMENTS)}, got {name!r}")
+
+
+EXPERIMENTS = PAPER_EXPERIMENTS + (ABLATIONS, VOI)
+
+
+# ----- quick mode ------------------------------------------------------------------------------------------
+
+QUICK_TRIALS = 3
+QUICK_STEPS = 20
+
+
+def _quick_n(n: int) -> int:
+    """Small iteration counts for --quick: 2000 -> 20, 200 -> 20, 100 -> 10, 10 -> 4 (run in 2 waves: the
+    cost of a search grows with its number of waves, n / in_flight, more than with n)."""
+    return max(4, min(20, n // 10))
+
+
+def quick(exp: Experiment) -> Experiment:
+    """The experiment for ``--quick``: small MCTS iteration counts (labels say so; the paper's values stay
+    attached) and, for line figures, every other case plus the last (3-4 points per figure)."""
+    specs, rename = [], {}
+    for s in exp.planners:
+        if s.planner == "mcts" and s.iterations:
+            q = _quick_n(s.iterations)
+            lab = s.label.replace(f"n={s.iterations}", f"n={q}")
+            rename[s.label] = lab
+            specs.append(replace(s, label=lab, iterations=q, in_flight=max(1, q // 2)))
+        else:
+            specs.append(s)
+    comps = tuple((rename.get(a, a), rename.get(b, b)) for a, b in exp.comparisons)
+    cases = exp.cases
+    if exp.kind == "line":
+        keep = sorted(set(range(0, len(cases), 2)) | {len(cases) - 1})
+        cases = tuple(cases[i] for i in keep)
+    return replace(exp, planners=tuple(specs), comparisons=comps, cases=cases)
+
+
+# ----- tasks -----------------------------------------------------------------------------------------------
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "=.-" else "_" for c in text)
+
+
+def build_tasks(exp: Experiment, *, trials: int, steps: int, seed: int, chunk: int | None = None) -> list[Task]:
+    """Every (case, planner, chunk of trials) of ``exp``; chunks are contiguous trial ids."""
+    chunk = trials if chunk is None else chunk
+    tasks = []
+    for ci, case in enumerate(exp.cases):
+        cdir = f"{ci:02d}_{_slug(case.label or f'{case.swept}={case.x:.4g}')}"
+        for spec in exp.planners:
+            for lo in range(0, trials, chunk):
+                ids = tuple(range(lo, min(trials, lo + chunk)))
+                key = f"{exp.name}/{cdir}/{_slug(spec.label)}/trials_{ids[0]:03d}-{ids[-1]:03d}"
+                tasks.append(Task(key, exp.name, ci, case.swept, case.x, case.scenario, spec, ids, seed, steps,
+                                  extra=dict(case.extra)))
+    return tasks
+
+
+# ----- statistics tables -----------------------------------------------------------------------------------
+
+def _paper_table():
+    from .plots import paper_results
+
+    return paper_results()
+
+
+def _paper_value(paper, exp: Experiment, case: Case, spec: PlannerSpec) -> tuple[float, float]:
+    if paper is None or not exp.figure or spec.paper_label is None:
+        return math.nan, math.nan
+    part = paper[(paper["figure"] == exp.figure) & (paper["planner"] == spec.paper_label)]
+    for _, r in part.iterrows():
+        if case.swept == "reward_function":
+            if str(r["x"]) == case.label:
+                return float(r["mean_total_reward"]), float(r["sem"])
+        else:
+            try:
+                if math.isclose(float(r["x"]), case.x, rel_tol=1e-6):
+                    return float(r["mean_total_reward"]), float(r["sem"])
+            except ValueError:
+                continue
+    return math.nan, math.nan
+
+
+def _by(rows: Sequence[dict], case: int, planner: str) -> list[dict]:
+    return sorted((r for r in rows if r["case"] == case and r["planner"] == planner), key=lambda r: r["trial"])
+
+
+def summarize_rows(exp: Experiment, rows: Sequence[dict], *, paper=None) -> list[dict]:
+    """One row per (case, planner): mean +- SE over trials, the paper's value and the ratio ours / paper."""
+    from .analysis import mean_sem
+
+    out = []
+    for ci, case in enumerate(exp.cases):
+        for spec in exp.planners:
+            rs = _by(rows, ci, spec.label)
+            if not rs:
+                continue
+            m, se = mean_sem([r["total_reward"] for r in rs])
+            pm, pse = _paper_value(paper, exp, case, spec)
+            out.append({"experiment": exp.name, "case": ci, "swept": case.swept, "x": case.x,
+                        "label": case.label or f"{case.x:.4g}", **dict(case.extra), "planner": spec.label,
+                        "trials": len(rs), "mean_total_reward": m, "sem": se, "paper_mean": pm, "paper_sem": pse,
+                        "ratio_to_paper": m / pm if pm and math.isfinite(pm) else math.nan,
+                        "ms_per_step": float(sorted(r["ms_per_step"] for r in rs)[len(rs) // 2]),
+                        "update_failures": sum(r["update_failures"] for r in rs),
+                        "mpc_fallbacks": sum(r["mpc_fallbacks"] for r in rs)})
+    return out
+
+
+def paired_rows(exp: Experiment, rows: Sequence[dict], *, seed: int = 0, n_boot: int = 10_000) -> list[dict]:
+    """One row per (case, comparison A - B) on the trials both planners ran: paired difference, its SE, a
+    bootstrap 95% interval (a ``torch.Generator`` seeded with ``seed`` + case index) and the paired t-test's
+    p-value."""
+    import torch
+
+    from .analysis import paired_difference
+
+    out = []
+    for ci, case in enumerate(exp.cases):
+        for a, b in exp.comparisons:
+            ra = {r["trial"]: r["total_reward"] for r in _by(rows, ci, a)}
+            rb = {r["trial"]: r["total_reward"] for r in _by(rows, ci, b)}
+            common = sorted(set(ra) & set(rb))
+            if not common:
+                continue
+            st = paired_difference([ra[t] for t in common], [rb[t] for t in common], n_boot=n_boot,
+                                   generator=torch.Generator().manual_seed(seed + ci))
+            out.append({"experiment": exp.name, "case": ci, "swept": case.swept, "x": case.x,
+                        "label": case.label or f"{case.x:.4g}", **dict(case.extra), "a": a, "b": b, "n": st.n,
+                        "mean_a": st.mean_a, "mean_b": st.mean_b, "diff": st.diff, "se": st.se,
+                        "ci_low": st.ci_low, "ci_high": st.ci_high, "t": st.t, "p_value": st.p_value})
+    return out
+
+
+# ----- outputs ---------------------------------------------------------------------------------------------
+
+def _write_csv(path: Path, rows: Sequence[dict]) -> None:
+    if not rows:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols: list[str] = []
+    for r in rows:
+        cols += [k for k in r if k not in cols]
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols)
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
+
+
+def _fmt(v: float, digits: int = 1) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v:.{digits}f}"
+
+
+def _p(v: float) -> str:
+    if v is None or not math.isfinite(v):
+        return "-"
+    return f"{v:.2g}" if v >= 1e-4 else f"{v:.1e}"
+
+
+def render_section(exp: Experiment, summary: Sequence[dict], paired: Sequence[dict], *, seconds: float,
+                   tasks: int, figure: str | None = None) -> str:
+    """The report's section for one experiment (markdown)."""
+    lines = [f"## {exp.name}" + (f" (Fig. {exp.figure})" if exp.figure else ""), "", exp.title + ".", ""]
+    if exp.note:
+        lines += [exp.note, ""]
+    lines += ["| case | planner | trials | ours mean +- SE | paper mean +- SE | ours / paper | ms per step |",
+              "|---|---|---|---|---|---|---|"]
+    for r in summary:
+        lines.append(f"| {r['label']} | {r['planner']} | {r['trials']} | {_fmt(r['mean_total_reward'])} +- "
+                     f"{_fmt(r['sem'])} | {_fmt(r['paper_mean'])} +- {_fmt(r['paper_sem'])} | "
+                     f"{_fmt(r['ratio_to_paper'], 2)} | {_fmt(r['ms_per_step'], 2)} |")
+    lines += ["", "Paired differences (same trials: same true mass and noise; > 0: A collects more reward):", "",
+              "| case | A - B | n | difference +- SE | bootstrap 95% CI | paired t-test p |", "|---|---|---|---|---|---|"]
+    for r in paired:
+        lines.append(f"| {r['label']} | {r['a']} - {r['b']} | {r['n']} | {_fmt(r['diff'])} +- {_fmt(r['se'])} | "
+                     f"[{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}] | {_p(r['p_value'])} |")
+    fails = sum(r["update_failures"] for r in summary)
+    fbs = sum(r["mpc_fallbacks"] for r in summary)
+    lines += ["", f"Run time: {seconds:.1f} s over {tasks} tasks (sum of task wall times). "
+                  f"Diverged EKF updates kept at the previous belief: {fails}; MPC fallback actions: {fbs}."]
+    if figure:
+        lines += ["", f"![{exp.name}]({figure})"]
+    return "\n".join(lines) + "\n"
+
+
+def render_report(sections: Sequence[str], *, settings: Mapping[str, Any], wall_s: float,
+                  times: Mapping[str, float]) -> str:
+    """The whole report: header (command, settings, versions, git revision, run time), then the sections."""
+    from .recording.writer import _git_revision, _versions
+
+    vers = dict(_versions())
+    for mod in ("scipy", "cvxpy", "pandas", "matplotlib"):
+        try:
+            vers[mod] = __import__(mod).__version__
+        except Exception:  # pragma: no cover - versions are informative only
+            pass
+    try:
+        import ray  # noqa: PLC0415
+
+        vers["ray"] = ray.__version__
+    except ImportError:
+        pass
+    lines = ["# torchbamdp reproduction report", "",
+             f"Command: `{settings.get('command', '')}`", "",
+             f"Git revision: `{_git_revision() or 'unknown'}`; platform: {platform.platform()}, "
+             f"{platform.processor() or platform.machine()}.", "",
+             "Versions: " + ", ".join(f"{k} {v}" for k, v in sorted(vers.items())), "",
+             "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items() if k != "command"), "",
+             f"Wall time of this invocation: {wall_s:.1f} s. Time per experiment (sum of task wall times, "
+             "including tasks completed by an earlier, resumed invocation):", "",
+             "| experiment | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in times.items()]
+    lines += ["", "Totals are sums over the steps of R(x_t, u_t) on the true state; mean +- standard error over "
+                  "trials; paired differences A - B over the same trials with their SE, a percentile-bootstrap "
+                  "95% interval (10000 resamples, torch.Generator seeded per case) and the two-sided paired "
+                  "t-test's p-value (scipy.stats.ttest_rel).", ""]
+    return "\n".join(lines) + "\n" + "\n".join(sections)
+
+
+def plot_experiment(exp: Experiment, summary: Sequence[dict], paired: Sequence[dict], out_dir: Path) -> list[Path]:
+    """One figure per experiment: ours solid with SE bars, the paper's values dashed (PNG and PDF)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plots import _save
+
+    if exp.kind == "heatmap":
+        return _plot_heatmap(exp, paired, out_dir)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    planners = [s.label for s in exp.planners]
+    if exp.kind == "line":
+        for k, lab in enumerate(planners):
+            rs = sorted((r for r in summary if r["planner"] == lab), key=lambda r: r["x"])
+            if not rs:
+                continue
+            line = ax.errorbar([r["x"] for r in rs], [r["mean_total_reward"] for r in rs],
+                               yerr=[0 if not math.isfinite(r["sem"]) else r["sem"] for r in rs], marker="o",
+                               capsize=3, label=f"ours {lab}")
+            pr = [r for r in rs if math.isfinite(r["paper_mean"])]
+            if pr:
+                ax.errorbar([r["x"] for r in pr], [r["paper_mean"] for r in pr], yerr=[r["paper_sem"] for r in pr],
+                            ls="--", marker="x", capsize=2, alpha=0.7, color=line[0].get_color(),
+                            label=f"paper {next(s.paper_label for s in exp.planners if s.label == lab)}")
+        ax.set_xscale("log")
+    else:  # bars: one group per case, ours solid, the paper's dashed outline
+        n = len(planners)
+        width = 0.8 / max(1, n)
+        labels = [c.label or f"{c.x:g}" for c in exp.cases]
+        for k, lab in enumerate(planners):
+            for ci in range(len(exp.cases)):
+                rs = [r for r in summary if r["planner"] == lab and r["case"] == ci]
+                if not rs:
+                    continue
+                r = rs[0]
+                xpos = ci + (k - (n - 1) / 2) * width
+                ax.bar(xpos, r["mean_total_reward"], width * 0.9, yerr=0 if not math.isfinite(r["sem"]) else r["sem"],
+                       color=f"C{k}", capsize=2, label=f"ours {lab}" if ci == 0 else None)
+                if math.isfinite(r["paper_mean"]):
+                    ax.bar(xpos, r["paper_mean"], width * 0.9, fill=False, ls="--", edgecolor=f"C{k}",
+                           label=f"paper {lab}" if ci == 0 else None)
+        ax.set_xticks(range(len(exp.cases)))
+        ax.set_xticklabels(labels)
+    ax.set_xlabel(exp.xlabel)
+    ax.set_ylabel("total reward")
+    ax.set_title(exp.name + (f" (Fig. {exp.figure})" if exp.figure else ""))
+    ax.legend(fontsize=6)
+    return _save(fig, out_dir, exp.name)
+
+
+def _plot_heatmap(exp: Experiment, paired: Sequence[dict], out_dir: Path) -> list[Path]:
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.colors import TwoSlopeNorm
+
+    from .plots import _save
+
+    rs = [r for r in paired if "measurement_noise_std" in r]
+    meas = sorted({r["measurement_noise_std"] for r in rs})
+    umax = sorted({r["u_max"] for r in rs})
+    mstd = sorted({r["initial_mass_std"] for r in rs})
+    vmax = max([abs(r["diff"]) for r in rs] + [1.0])
+    fig, axes = plt.subplots(1, max(1, len(meas)), figsize=(4 * max(1, len(meas)), 3.6), squeeze=False)
+    im = None
+    for k, r_std in enumerate(meas):
+        ax = axes[0][k]
+        grid = np.full((len(umax), len(mstd)), np.nan)
+        for r in rs:
+            if r["measurement_noise_std"] != r_std:
+                continue
+            i, j = umax.index(r["u_max"]), mstd.index(r["initial_mass_std"])
+            grid[i, j] = r["diff"]
+            sig = math.isfinite(r["p_value"]) and r["p_value"] < 0.05
+            ax.text(j, i, f"{r['diff']:.0f}{'*' if sig else ''}\np={_p(r['p_value'])}", ha="center", va="center",
+                    fontsize=7, fontweight="bold" if sig else "normal")
+        im = ax.imshow(grid, cmap="RdBu", norm=TwoSlopeNorm(0.0, -vmax, vmax), origin="lower", aspect="auto")
+        ax.set_xticks(range(len(mstd)))
+        ax.set_xticklabels([f"{v:g}" for v in mstd])
+        ax.set_yticks(range(len(umax)))
+        ax.set_yticklabels([f"{v:g}" for v in umax])
+        ax.set_xlabel("prior mass std")
+        ax.set_ylabel("u_max")
+        ax.set_title(f"measurement noise std {r_std:g}", fontsize=9)
+    if im is not None:
+        fig.colorbar(im, ax=axes[0].tolist(), label=f"{exp.comparisons[0][0]} - {exp.comparisons[0][1]}")
+    fig.suptitle("paired difference (blue: MCTS better; * p < 0.05)", fontsize=9)
+    return _save(fig, out_dir, exp.name)
+
+
+def write_outputs(out: Path, exp: Experiment, rows: Sequence[dict], *, seed: int = 0,
+                  figures: bool = True) -> tuple[list[dict], list[dict], list[Path]]:
+    """The experiment's three CSVs and its figure; returns (summary, paired, figure paths)."""
+    paper = _paper_table()
+    rows = sorted(rows, key=lambda r: (r["case"], [s.label for s in exp.planners].index(r["planner"]), r["trial"]))
+    summary = summarize_rows(exp, rows, paper=paper)
+    paired = paired_rows(exp, rows, seed=seed)
+    _write_csv(out / f"{exp.name}_trials.csv", rows)
+    _write_csv(out / f"{exp.name}.csv", summary)
+    _write_csv(out / f"{exp.name}_paired.csv", paired)
+    figs = plot_experiment(exp, summary, paired, out / "figures") if figures and summary else []
+    return summary, paired, figs
+
+
+# ----- the runner ------------------------------------------------------------------------------------------
+
+def _check_manifest(out: Path, settings: dict) -> None:
+    f = out / "manifest.json"
+    keys = ("trials", "steps", "seed", "quick", "chunk")
+    if f.is_file():
+        old = json.loads(f.read_text())
+        for k in keys:
+            if k in old and old[k] != settings[k]:
+                raise ValueError(f"{k}: {out} was started with {k} = {old[k]!r}, this run asks for "
+                                 f"{settings[k]!r}; rerun with the same value to resume, or use another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_name("manifest.json.tmp")
+    tmp.write_text(json.dumps({k: settings[k] for k in keys}, indent=1))
+    tmp.replace(f)
+
+
+def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None = None, quick_mode: bool = False,
+              only: Sequence[str] | None = None, ablations: bool = False, executor: Executor | None = None,
+              seed: int = 0, chunk: int | None = None, figures: bool = True, command: str = "",
+              progress: Callable[[str], None] | None = None) -> dict:
+    """Run the selected experiments into ``out`` (resumable) and write the CSVs, figures and ``report.md``.
+
+    Args:
+        out: the output folder (created; a folder of an earlier, killed run is resumed: tasks whose log
+            folders are complete are not run again).
+        trials: paired trials per case (default 30, ``quick_mode``: 3).
+        steps: steps per trial (default 100, ``quick_mode``: 20).
+        quick_mode: 3 trials, 20 steps, small MCTS iteration counts (2000 -> 20, 100 -> 10, 10 -> 4) in two
+            waves each: a smoke run of the whole pipeline, not a result.
+        only: experiment names (default: the paper's five, plus ``"ablations"`` with ``ablations``).
+        ablations: also run the ablations.
+        executor: where tasks run (default :class:`~torchbamdp.executors.LocalExecutor`).
+        seed: the environment seed shared by every planner.
+        chunk: trials per task (default: all trials of a case in one batched task).
+        figures: draw the figures.
+        command: the command line, written into the report.
+        progress: called with one line per finished task.
+
+    Returns: ``{"report": path, "ran": tasks run now, "skipped": tasks found complete, "seconds": wall time,
+    "experiments": {name: {"summary", "paired", "figures", "seconds"}}}``.
+    """
+    t_start = time.perf_counter()
+    out = Path(out)
+    trials = trials if trials is not None else (QUICK_TRIALS if quick_mode else 30)
+    steps = steps if steps is not None else (QUICK_STEPS if quick_mode else 100)
+    for name, v in (("trials", trials), ("steps", steps)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
+    names = list(only) if only else list(PAPER_EXPERIMENTS)
+    if ablations and ABLATIONS not in names:
+        names.append(ABLATIONS)
+    for n in names:
+        if n not in EXPERIMENTS:
+            raise ValueError(f"only: expected experiment names from {list(EXPERIMENTS)}, got {n!r}")
+    executor = executor or LocalExecutor()
+    settings = {"trials": trials, "steps": steps, "seed": seed, "quick": quick_mode, "chunk": chunk,
+                "executor": executor.name, "experiments": names, "command": command}
+    _check_manifest(out, settings)
+    exps = [experiment(n) for n in names]
+    if quick_mode:
+        exps = [quick(e) for e in exps]
+    all_tasks = {e.name: build_tasks(e, trials=trials, steps=steps, seed=seed, chunk=chunk) for e in exps}
+    # stale partial folders of a killed run (the executor's tasks also remove their own)
+    logs = out / "logs"
+    if logs.is_dir():
+        for p in list(logs.rglob(f"*{PARTIAL}*")):
+            if p.is_dir() and PARTIAL in p.name:
+                import shutil
+
+                shutil.rmtree(p, ignore_errors=True)
+    todo = [t for ts in all_tasks.values() for t in ts if done_rows(out, t) is None]
+    skipped = sum(len(ts) for ts in all_tasks.values()) - len(todo)
+    if progress and skipped:
+        progress(f"resuming: {skipped} tasks already complete, {len(todo)} to run")
+
+    def prog(i: int, n: int, task: Task, sec: float) -> None:
+        if progress:
+            progress(f"[{i}/{n}] {task.key} ({len(task.trial_ids)} trials, {sec:.1f} s)")
+
+    executor.run(todo, out, progress=prog)
+    result: dict[str, Any] = {"ran": len(todo), "skipped": skipped, "experiments": {}}
+    sections, times = [], {}
+    for e in exps:
+        rows = []
+        for t in all_tasks[e.name]:
+            r = done_rows(out, t)
+            if r is None:
+                raise RuntimeError(f"task {t.key} did not complete")  # pragma: no cover - executor contract
+            rows += r
+        summary, paired, figs = write_outputs(out, e, rows, seed=seed, figures=figures)
+        secs = sum({t.key: done_rows(out, t)[0]["task_s"] for t in all_tasks[e.name]}.values())
+        times[e.name] = secs
+        fig = next((str(p.relative_to(out)) for p in figs if p.suffix == ".png"), None)
+        sections.append(render_section(e, summary, paired, seconds=secs, tasks=len(all_tasks[e.name]), figure=fig))
+        result["experiments"][e.name] = {"summary": summary, "paired": paired, "figures": figs, "seconds": secs}
+    wall = time.perf_counter() - t_start
+    report = render_report(sections, settings=settings, wall_s=wall, times=times)
+    (out / "report.md").write_text(report)
+    result["report"] = out / "report.md"
+    result["seconds"] = wall
+    return result
+
+
+# ----- command line (called from torchbamdp.cli) -----------------------------------------------------------
+
+def add_arguments(p) -> None:
+    """The ``reproduce`` subcommand's options on an argparse parser."""
+    p.add_argument("--trials", type=int, default=None, help="paired trials per case (default 30; --quick: 3)")
+    p.add_argument("--steps", type=int, default=None, help="steps per trial (default 100; --quick: 20)")
+    p.add_argument("--out", default="reproduction", help="output folder (default ./reproduction); an existing "
+                                                        "folder of a killed run is resumed")
+    p.add_argument("--quick", action="store_true", help="3 trials, 20 steps, small MCTS n (a smoke run)")
+    p.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT",
+                   help=f"run only these experiments: {', '.join(EXPERIMENTS)}")
+    p.add_argument("--ablations", action="store_true", help="also run the ablations (1D, sigma 0.1 and 1.0)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local (default, in this process) or ray (pip install -e '.[ray]')")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="trials per task (default: all trials of a case; with Ray smaller chunks spread better)")
+    p.add_argument("--seed", type=int, default=0, help="environment seed shared by every planner (default 0)")
+    p.add_argument("--no-figures", action="store_true", help="do not draw figures")
+
+
+def run_cli(args) -> int:
+    """The ``reproduce`` subcommand."""
+    from .executors import make_executor
+
+    ex = make_executor(args.executor, address=args.address, num_cpus=args.num_cpus)
+    res = reproduce(args.out, trials=args.trials, steps=args.steps, quick_mode=args.quick, only=args.only,
+                    ablations=args.ablations, executor=ex, seed=args.seed, chunk=args.chunk,
+                    figures=not args.no_figures, command="torchbamdp " + " ".join(sys.argv[1:]),
+                    progress=lambda m: sys.stderr.write(m + "\n"))
+    print(f"{res['report']}  ({res['ran']} tasks run, {res['skipped']} already complete, {res['seconds']:.1f} s)")
+    return 0
