@@ -546,7 +546,7 @@ def _check_manifest(out: Path, settings: dict) -> None:
 
 
 def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None = None, quick_mode: bool = False,
-              only: Sequence[str] | None = None, ablations: bool = False, executor: Executor | None = None,
+              only: Sequence[str | Experiment] | None = None, ablations: bool = False, executor: Executor | None = None,
               seed: int = 0, chunk: int | None = None, figures: bool = True, command: str = "",
               progress: Callable[[str], None] | None = None) -> dict:
     """Run the selected experiments into ``out`` (resumable) and write the CSVs, figures and ``report.md``.
@@ -558,7 +558,8 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
         steps: steps per trial (default 100, ``quick_mode``: 20).
         quick_mode: 3 trials, 20 steps, small MCTS iteration counts (2000 -> 20, 100 -> 10, 10 -> 4) in two
             waves each: a smoke run of the whole pipeline, not a result.
-        only: experiment names (default: the paper's five, plus ``"ablations"`` with ``ablations``).
+        only: experiment names or :class:`Experiment` values (default: the paper's five, plus
+            ``"ablations"`` with ``ablations``).
         ablations: also run the ablations.
         executor: where tasks run (default :class:`~torchbamdp.executors.LocalExecutor`).
         seed: the environment seed shared by every planner.
@@ -579,17 +580,18 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
-    names = list(only) if only else list(PAPER_EXPERIMENTS)
-    if ablations and ABLATIONS not in names:
-        names.append(ABLATIONS)
-    for n in names:
-        if n not in EXPERIMENTS:
+    chosen = list(only) if only else list(PAPER_EXPERIMENTS)
+    if ablations and ABLATIONS not in chosen:
+        chosen.append(ABLATIONS)
+    for n in chosen:
+        if not isinstance(n, Experiment) and n not in EXPERIMENTS:
             raise ValueError(f"only: expected experiment names from {list(EXPERIMENTS)}, got {n!r}")
+    names = [n.name if isinstance(n, Experiment) else n for n in chosen]
     executor = executor or LocalExecutor()
     settings = {"trials": trials, "steps": steps, "seed": seed, "quick": quick_mode, "chunk": chunk,
                 "executor": executor.name, "experiments": names, "command": command}
     _check_manifest(out, settings)
-    exps = [experiment(n) for n in names]
+    exps = [n if isinstance(n, Experiment) else experiment(n) for n in chosen]
     if quick_mode:
         exps = [quick(e) for e in exps]
     all_tasks = {e.name: build_tasks(e, trials=trials, steps=steps, seed=seed, chunk=chunk) for e in exps}
