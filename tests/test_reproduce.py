@@ -145,14 +145,14 @@ def test_reproduce_resumes_chunks_do_not_change_rows_and_no_partial_logs_remain(
     assert a["ran"] == 6 and a["skipped"] == 0
     rows_a = _read(tmp_path / "a" / "tiny_trials.csv")
     assert len(rows_a) == 2 * 3 * 3
-    # the same trials in chunks of one trial give the same rows (each trial has its own random streams)
-    c = reproduce(tmp_path / "c", only=[exp], trials=3, steps=4, chunk=1, figures=False)
-    assert c["ran"] == 18
+    # the same trials in chunks of 2 + 1 give the same rows (each trial has its own random streams)
+    c = reproduce(tmp_path / "c", only=[exp], trials=3, steps=4, chunk=2, figures=False)
+    assert c["ran"] == 12
     assert _read(tmp_path / "c" / "tiny_trials.csv", drop=TIMING + ("log",)) == \
         [{k: v for k, v in r.items() if k != "log"} for r in rows_a]
     # kill one task: its folder gone, a half-written .partial folder left behind; the rerun runs it alone
     task = build_tasks(exp, trials=3, steps=4, seed=0)[3]
-    final = tmp_path / "a" / "logs" / task.key
+    final = tmp_path / "a" / task.key
     for p in final.iterdir():
         p.unlink()
     final.rmdir()
@@ -200,18 +200,19 @@ def test_run_task_returns_the_completed_rows_without_running_again(tmp_path):
     exp = _tiny_experiment()
     task = build_tasks(exp, trials=2, steps=3, seed=1)[0]
     rows = run_task(task, tmp_path)
-    mtime = (tmp_path / "logs" / task.key / "rows.json").stat().st_mtime_ns
+    mtime = (tmp_path / task.key / "rows.json").stat().st_mtime_ns
     assert run_task(task, tmp_path) == rows
-    assert (tmp_path / "logs" / task.key / "rows.json").stat().st_mtime_ns == mtime
+    assert (tmp_path / task.key / "rows.json").stat().st_mtime_ns == mtime
     assert [r["trial"] for r in rows] == [0, 1] and all(math.isfinite(r["total_reward"]) for r in rows)
 
 
 # ----- Ray (optional extra) ---------------------------------------------------------------------------------
 
 def _flaky_task(task, out):
-    """Dies (like a lost worker) half-way through the first attempt of each task, then runs normally."""
+    """Dies (like a lost worker) half-way through the first attempt of the first case's tasks (one per
+    planner), then runs normally."""
     marker = Path(out) / f".attempted_{task.key.replace('/', '_')}"
-    if not marker.exists():
+    if task.case == 0 and task.trial_ids[0] == 0 and not marker.exists():
         marker.write_text("1")
 
         def die(t, rec):
@@ -229,8 +230,9 @@ def test_ray_gives_the_rows_of_a_local_run_and_retries_lost_tasks_without_duplic
     exp = _tiny_experiment()
     reproduce(tmp_path / "local", only=[exp], trials=3, steps=4, figures=False)
     try:
+        root = Path(tb.__file__).parents[1]  # workers import this torchbamdp, and this module (_flaky_task)
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"PYTHONPATH": str(Path(tb.__file__).parents[1])}})
+                 runtime_env={"env_vars": {"PYTHONPATH": f"{root}{os.pathsep}{Path(__file__).parent}"}})
         r = reproduce(tmp_path / "ray", only=[exp], trials=3, steps=4, chunk=2, figures=False,
                       executor=RayExecutor(num_cpus=2))
         assert r["ran"] == 12
@@ -240,6 +242,7 @@ def test_ray_gives_the_rows_of_a_local_run_and_retries_lost_tasks_without_duplic
     finally:
         ray.shutdown()
     local = [{k: v for k, v in row.items() if k != "log"} for row in _read(tmp_path / "local" / "tiny_trials.csv")]
+    assert len(list((tmp_path / "flaky").glob(".attempted_*"))) == 3  # three workers died mid-task
     for name in ("ray", "flaky"):
         assert _read(tmp_path / name / "tiny_trials.csv", drop=TIMING + ("log",)) == local
         logs = list((tmp_path / name / "logs").rglob("*.mcap"))
@@ -264,3 +267,17 @@ def test_quick_reproduction_writes_the_report_and_five_figures_with_numbers(tmp_
         paired = list(csv.DictReader((tmp_path / f"{name}_paired.csv").open()))
         assert paired and all(math.isfinite(float(r["diff"])) for r in paired)
     assert "Git revision: `" in report and "scipy" in report and "paired t-test p" in report
+
+
+def test_sweep_through_an_executor_gives_the_rows_of_the_plain_loop(tmp_path):
+    from torchbamdp.executors import LocalExecutor
+    from torchbamdp.experiments import load_sweep, run_sweep
+
+    spec = tmp_path / "s.json"
+    spec.write_text('{"name": "s", "swept": "process_noise_std", "values": [0.1, 1.0], "planners": ["mpc", "rollout"]}')
+    sw = load_sweep(str(spec))
+    plain = run_sweep(sw, trials=2, steps=3, out=tmp_path / "plain")
+    viaex = run_sweep(sw, trials=2, steps=3, out=tmp_path / "ex", executor=LocalExecutor())
+    keys = ("swept", "x", "planner", "trials", "mean_total_reward", "sem")
+    assert [{k: r[k] for k in keys} for r in viaex] == [{k: r[k] for k in keys} for r in plain]
+    assert (tmp_path / "ex" / "s.csv").is_file() and len(list((tmp_path / "ex").rglob("*.mcap"))) == 8

@@ -109,14 +109,27 @@ def _sweep(args: argparse.Namespace) -> int:
         sw = load_sweep(args.sweep)
     except ValueError as e:
         raise _UsageError(str(e)) from None
+    executor = None
+    if args.executor != "local":
+        from .executors import make_executor
+
+        executor = make_executor(args.executor, address=args.address)
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed,
                      out=Path(args.out) if args.out else None, in_flight=args.in_flight,
-                     record=not args.no_record, progress=lambda msg: sys.stderr.write(msg + "\n"))
+                     record=not args.no_record, progress=lambda msg: sys.stderr.write(msg + "\n"),
+                     executor=executor)
     print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
     for r in rows:
         print(f"{r['swept']:<18} {r['x']:>10.4g} {r['planner']:<14} {r['mean_total_reward']:>18.1f} "
               f"{r['sem']:>9.1f} {r['ms_per_step']:>9.2f}")
     return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from .reproduce import run_cli
+
+    torch.set_num_threads(1)
+    return run_cli(args)
 
 
 def _inspect(args: argparse.Namespace) -> int:
@@ -256,7 +269,18 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", default=None, help="folder for the result table <sweep>.csv and the sweep's MCAP "
                                                 "folder (default: the table is not written, logs go to ./runs)")
     w.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    w.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local (default, in this process) or ray: each (case, planner) a Ray task "
+                        "(pip install -e '.[ray]'; logs are always written)")
+    w.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
     w.set_defaults(func=_sweep)
+
+    rp = sub.add_parser("reproduce", help="the paper's five experiments (paired seeds): CSVs, logs, figures, "
+                                          "report.md with paired statistics; resumable")
+    from .reproduce import add_arguments as _rp_args
+
+    _rp_args(rp)
+    rp.set_defaults(func=_reproduce)
 
     i = sub.add_parser("inspect", help="topics, counts, duration, configuration and outcome of MCAP logs")
     i.add_argument("paths", nargs="+", help="MCAP files or folders")

@@ -4,8 +4,8 @@ A :class:`Task` is one (experiment, case, planner variant, chunk of trials). :fu
 :func:`~torchbamdp.simulate` on the trials' own random streams (``trial_ids``), so its rows do not depend on
 how the trials are chunked or where the chunk runs: a Ray run gives the rows of a local run with the same seed.
 
-Logs are written atomically per task: into ``<out>/logs/<key>.partial-<id>/`` first, then the folder is
-renamed to ``<out>/logs/<key>/`` together with its ``rows.json``. A folder without the ``.partial`` suffix is
+Logs are written atomically per task: into ``<out>/<key>.partial-<id>/`` first, then the folder is
+renamed to ``<out>/<key>/`` together with its ``rows.json``. A folder without the ``.partial`` suffix is
 therefore always complete (resume skips it); a task lost with its worker leaves only a ``.partial`` folder,
 which the retry deletes before it starts. No trial is ever logged twice, and no half-written log is kept.
 """
@@ -75,7 +75,7 @@ class Task:
     """One unit of work: a planner variant on one case, for a chunk of trials.
 
     Attributes:
-        key: the task's log folder under ``<out>/logs`` (unique within a reproduction).
+        key: the task's log folder relative to the output folder (unique within a run).
         experiment: the experiment's name. case: the case's index. swept, x: the swept variable and value.
         scenario: the :class:`~torchbamdp.Scenario`.
         spec: the :class:`PlannerSpec`.
@@ -99,7 +99,7 @@ class Task:
 
 
 def _final_dir(out: Path, task: Task) -> Path:
-    return Path(out) / "logs" / task.key
+    return Path(out) / task.key
 
 
 def done_rows(out: str | Path, task: Task) -> list[dict] | None:
@@ -170,7 +170,7 @@ def run_task(task: Task, out: str | Path, *, on_step: Callable[[int, dict], None
                      "trial": int(tid), "seed": task.seed, "steps": task.steps, "total_reward": float(totals[i]),
                      "belief_total_reward": float(btotals[i]), "update_failures": int(fails[i]),
                      "mpc_fallbacks": int(fallbacks[i]), "ms_per_step": ms, "task_s": wall,
-                     "log": f"logs/{task.key}/trial_{int(tid):03d}.mcap"})
+                     "log": f"{task.key}/trial_{int(tid):03d}.mcap"})
     (tmp / ROWS).write_text(json.dumps(rows, allow_nan=True))
     try:
         os.rename(tmp, final)
@@ -187,7 +187,7 @@ class Executor(Protocol):
     """Runs tasks and returns their rows.
 
     Contract: ``run(tasks, out, progress=...)`` returns one list of rows per task, in the order of ``tasks``,
-    each equal to ``run_task(task, out)`` in this process; logs end up under ``out/logs/<task.key>/`` as
+    each equal to ``run_task(task, out)`` in this process; logs end up under ``out/<task.key>/`` as
     :func:`run_task` writes them. ``progress(done, total, task, seconds)`` is called after each task.
     """
 

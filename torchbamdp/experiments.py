@@ -125,12 +125,17 @@ def load_sweep(name_or_file: str) -> Sweep:
 
 def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = None, seed: int = 0,
               out: Path | None = None, in_flight: int | None = None, record: bool | Path = True,
-              progress: Callable[[str], None] | None = None) -> list[dict]:
+              progress: Callable[[str], None] | None = None, executor: Any = None) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
 
     With ``record`` (default) every run is logged to MCAP under one folder per sweep (``out`` or
     ``default_runs_dir()``): ``<sweep folder>/<case index>_<swept>=<x>_<planner>/trial_NNN.mcap``.
+    ``executor`` (a :class:`~torchbamdp.executors.Executor`, e.g. ``make_executor("ray")``) runs each
+    (case, planner) as a task there instead of in this loop; the rows are the same (logs are always written).
     """
+    if executor is not None:
+        return _run_sweep_on(executor, sweep, trials=trials, steps=steps, seed=seed, out=out, in_flight=in_flight,
+                             record=record, progress=progress)
     rows = []
     folder = None
     if record is not False:
@@ -160,6 +165,46 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
                              "ms_per_step": tr.ms_per_step, "logs": str(rec) if rec else ""})
                 if out is not None:
                     _write_csv(out / f"{sweep.name}.csv", rows)
+    return rows
+
+
+def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight, record, progress) -> list[dict]:
+    """run_sweep through an executor: one task per (case, planner), rows aggregated from its trials."""
+    from .executors import PlannerSpec, Task
+    from .recording.writer import default_runs_dir, run_folder_name
+
+    root = Path(record) if not isinstance(record, bool) else (Path(out) if out is not None else default_runs_dir())
+    folder = root / run_folder_name(f"sweep-{sweep.name}", "all", seed=seed)
+    tasks, meta = [], []
+    for ci, case in enumerate(sweep.cases):
+        sc = case.scenario
+        planar = sc.model == "planar-manipulation"
+        for pname in sweep.planners:
+            for n in (sweep.iterations if pname == "mcts" else (None,)):
+                if pname == "mcts":
+                    n_eff = n or (DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()).n_iterations
+                    label = f"mcts n={n_eff}"
+                else:
+                    n_eff, label = None, pname
+                spec = PlannerSpec(label, pname, iterations=n_eff, in_flight=in_flight)
+                tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
+                B = trials or sc.trials
+                tasks.append(Task(tag, sweep.name, ci, case.swept, case.x, sc, spec, tuple(range(B)), seed,
+                                  steps or sc.steps))
+                meta.append((sc, label, tag))
+    results = executor.run(tasks, folder, progress=(lambda i, k, t, sec: progress(
+        f"{sweep.name}: {t.swept}={t.x:g} {t.spec.label} ({i}/{k}, {sec:.1f} s)")) if progress else None)
+    rows = []
+    for (sc, label, tag), trial_rows in zip(meta, results):
+        tot = torch.tensor([r["total_reward"] for r in trial_rows], dtype=torch.float64)
+        n = tot.numel()
+        rows.append({"sweep": sweep.name, "model": sc.model, "swept": trial_rows[0]["swept"],
+                     "x": trial_rows[0]["x"], "planner": label, "reward_function": sc.reward, "trials": n,
+                     "mean_total_reward": float(tot.mean()),
+                     "sem": float(tot.std() / math.sqrt(n)) if n > 1 else math.nan,
+                     "ms_per_step": trial_rows[0]["ms_per_step"], "logs": str(folder / tag)})
+    if out is not None and rows:
+        _write_csv(Path(out) / f"{sweep.name}.csv", rows)
     return rows
 
 

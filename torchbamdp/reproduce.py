@@ -252,7 +252,7 @@ def build_tasks(exp: Experiment, *, trials: int, steps: int, seed: int, chunk: i
         for spec in exp.planners:
             for lo in range(0, trials, chunk):
                 ids = tuple(range(lo, min(trials, lo + chunk)))
-                key = f"{exp.name}/{cdir}/{_slug(spec.label)}/trials_{ids[0]:03d}-{ids[-1]:03d}"
+                key = f"logs/{exp.name}/{cdir}/{_slug(spec.label)}/trials_{ids[0]:03d}-{ids[-1]:03d}"
                 tasks.append(Task(key, exp.name, ci, case.swept, case.x, case.scenario, spec, ids, seed, steps,
                                   extra=dict(case.extra)))
     return tasks
