@@ -46,9 +46,12 @@ def test_sweep_file_writes_csv(tmp_path, capsys):
     spec = tmp_path / "s.json"
     spec.write_text(json.dumps({"name": "tiny", "base": {"model": "double-integrator"}, "swept": "process_noise_std",
                                 "values": [0.1, 1.0], "planners": ["mpc", "rollout"]}))
-    assert main(["sweep", str(spec), "--trials", "2", "--steps", "3", "--out", str(tmp_path)]) == 0
-    rows = (tmp_path / "tiny.csv").read_text().strip().splitlines()
+    assert main(["sweep", str(spec), "--trials", "2", "--steps", "3", "--out", str(tmp_path), "--seed", "7"]) == 0
+    (csv,) = tmp_path.glob("*sweep-tiny*seed7*.csv")
+    rows = csv.read_text().strip().splitlines()
     assert len(rows) == 5 and rows[0].startswith("sweep,model,swept,x,planner")
+    assert rows[0].split(",").index("seed") and all(r.split(",")[rows[0].split(",").index("seed")] == "7"
+                                                    for r in rows[1:])
     capsys.readouterr()
     assert main(["plot", str(tmp_path), "--out", str(tmp_path / "fig")]) == 0
     made = capsys.readouterr().out.split()

@@ -129,18 +129,32 @@ def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path):
     assert len(again) == 2 and (again["path"] == str(fixed)).sum() == 1 and str(path) not in set(again["path"])
 
 
+def _wait_for_a_step_on_disk(folder: Path, proc, deadline_s: float = 300.0) -> None:
+    """Poll until some trial file in ``folder`` holds at least one complete step (a condition, not a sleep;
+    the deadline only guards against a hung child)."""
+    deadline = time.monotonic() + deadline_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "the run ended before it was signalled"
+        for f in folder.rglob("*.mcap"):
+            try:
+                if read_run(f).steps >= 1:
+                    return
+            except LogError:  # the file's header is still being written
+                pass
+        time.sleep(0.05)
+    raise AssertionError("no step reached the disk")
+
+
 def test_sigterm_in_the_cli_marks_the_run_interrupted(tmp_path):
     code = ("import sys; from torchbamdp.cli import main; "
-            "sys.exit(main(['run', '--planner', 'mcts', '--iterations', '200', '--trials', '2', '--steps', '500', "
-            f"'--out', {str(tmp_path)!r}]))")
+            "sys.exit(main(['run', '--planner', 'mcts', '--iterations', '20', '--trials', '2', '--steps', '100000', "
+            f"'--no-progress', '--out', {str(tmp_path)!r}]))")
     p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and not list(tmp_path.rglob("*.mcap")):
-        time.sleep(0.2)
-    time.sleep(3.0)
+    _wait_for_a_step_on_disk(tmp_path, p)
     p.send_signal(signal.SIGTERM)
     err = p.communicate(timeout=120)[1]
     assert p.returncode == 130, err
+    assert err.strip().splitlines()[-1].startswith("torchbamdp: interrupted")
     files = sorted(tmp_path.rglob("*.mcap"))
     assert len(files) == 2
     for f in files:
@@ -171,7 +185,7 @@ def test_recording_is_on_by_default(tmp_path, monkeypatch):
     sc = tb.default_scenario()
     tr = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=2)
     assert tr.log_paths and tr.log_paths[0].is_relative_to(tmp_path / "default")
-    assert tr.log_paths[0].parent.name.endswith("_double-integrator_PositionController")
+    assert "_double-integrator_PositionController_seed0_" in tr.log_paths[0].parent.name
     off = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=2, record=False)
     assert off.log_paths == []
 

@@ -1,22 +1,164 @@
-"""The ``torchbamdp`` command line."""
+"""The ``torchbamdp`` command line.
+
+Structure (to add a subcommand, touch only your own rows):
+
+* one ``_<name>_args(parser)`` function that declares the subcommand's options,
+* one handler ``_<name>(args) -> int`` here, or a ``"package.module:function"`` string naming a handler
+  elsewhere (imported only when that subcommand runs),
+* one row in :data:`COMMANDS`: ``"name": (help, args_function, handler)``.
+
+Nothing heavy is imported at module level (no torch, numpy, pandas, mcap, matplotlib, cvxpy): handlers
+import what they use, so ``torchbamdp --help`` and ``--version`` stay fast. Errors: raise :class:`UsageError`
+(or a ``ValueError`` from the library) for bad input (exit 2, one line); anything else exits 1 with one line
+(``TORCHBAMDP_DEBUG=1`` shows the traceback); Ctrl-C / SIGTERM exit 130 after the logs are closed.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
+from typing import Callable
 
-import torch
-
-__all__ = ["main"]
+__all__ = ["main", "build_parser", "COMMANDS", "UsageError"]
 
 
-class _UsageError(Exception):
-    pass
+class UsageError(Exception):
+    """Bad input the user can fix: printed as one line ``torchbamdp: error: ...``, exit status 2."""
+
+
+_UsageError = UsageError  # the older private name
+
+# ----- shared option helpers --------------------------------------------------------------------------------
+
+
+def _number(name: str, cast, minimum: float, what: str, maximum: float = float("inf")):
+    """An argparse type: ``cast(text)``, finite and in [minimum, maximum], else a one-line error naming the
+    option."""
+    def conv(text: str):
+        try:
+            v = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} expects {what}, got {text!r}") from None
+        if not (minimum <= v <= maximum) or v == float("inf"):
+            raise argparse.ArgumentTypeError(f"{name} expects {what}, got {text}")
+        return v
+    return conv
+
+
+def _positive_int(name: str, maximum: int = 2**31 - 1):
+    return _number(name, int, 1, f"an integer in [1, {maximum}]" if maximum < 2**31 - 1 else "an integer >= 1",
+                   maximum)
+
+
+def _nonneg_float(name: str, maximum: float = 1e8):
+    return _number(name, float, 0.0, f"a number in [0, {maximum:g}]", maximum)
+
+
+_SEED_MAX = 2**63 - 1
+
+
+def _seed(name: str = "--seed"):
+    return _number(name, int, 0, f"an integer in [0, 2**63 - 1]", _SEED_MAX)
+
+
+_PROGRESS: list = []  # open progress bars, closed before any message so that it starts on its own line
+
+
+def _bar(total: int, desc: str, *, position: int = 0, leave: bool = True, unit: str = "step"):
+    """A tqdm progress bar on stderr (elapsed, ETA, rate); registered so messages never share its line."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, position=position, leave=leave,
+               dynamic_ncols=True, mininterval=0.2)
+    _PROGRESS.append(bar)
+    return bar
+
+
+def _close_bars() -> None:
+    while _PROGRESS:
+        try:
+            _PROGRESS.pop().close()
+        except Exception:  # pragma: no cover - a bar that cannot draw any more
+            pass
+
+
+def _message(text: str) -> None:
+    """One line on stderr, below any progress bar."""
+    if _PROGRESS:
+        from tqdm import tqdm
+
+        tqdm.write(text, file=sys.stderr)
+    else:
+        sys.stderr.write(text + "\n")
+
+
+def _add_scenario_options(p: argparse.ArgumentParser) -> None:
+    """--model, --process-noise, --param-std, --reward: the scenario of ``run`` (and friends)."""
+    p.add_argument("--model", default="double-integrator", metavar="NAME|package.module:Class",
+                   help="the system: double-integrator, planar-manipulation, or your own Model subclass or "
+                        "factory as package.module:Class (default double-integrator; see docs/scenarios.md)")
+    p.add_argument("--process-noise", type=_nonneg_float("--process-noise"), default=None,
+                   help="process noise sigma (default: the scenario's, 0.1)")
+    p.add_argument("--param-std", type=_nonneg_float("--param-std"), default=None,
+                   help="initial standard deviation of the first parameter (the mass; default sqrt(10))")
+    p.add_argument("--reward", choices=("l1", "l2"), default=None, help="reward function (default l1)")
+
+
+def _scenario_from_args(args: argparse.Namespace):
+    """The Scenario for --model/--process-noise/--param-std/--reward; errors name the option."""
+    from .scenarios import default_scenario
+
+    try:
+        sc = default_scenario(args.model)
+    except ValueError as e:
+        raise UsageError(f"--model: {e}") from None
+    for opt, value, change in (("--reward", args.reward, lambda s, v: s.replace(reward=v)),
+                               ("--process-noise", args.process_noise,
+                                lambda s, v: s.replace(process_noise_std=v)),
+                               ("--param-std", args.param_std, lambda s, v: s.with_mass_std(v))):
+        if value is not None:
+            try:
+                sc = change(sc, value)
+            except ValueError as e:
+                raise UsageError(f"{opt} {value}: {e}") from None
+    return sc
+
+
+def _out_root(out: str | None):
+    """--out as a folder that exists and is writable (created), or a UsageError naming --out."""
+    from pathlib import Path
+
+    from .recording.writer import default_runs_dir
+
+    root = Path(out) if out else default_runs_dir()
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        if not os.access(root, os.W_OK):
+            raise PermissionError(13, "not writable")
+    except OSError as e:
+        raise UsageError(f"--out {root}: cannot create or write the folder ({e.strerror or e})") from None
+    return root
+
+
+# ----- demo -------------------------------------------------------------------------------------------------
+
+
+def _demo_args(d: argparse.ArgumentParser) -> None:
+    d.add_argument("--trials", type=_positive_int("--trials", 10000), default=4,
+                   help="trials side by side (default 4)")
+    d.add_argument("--steps", type=_positive_int("--steps", 100000), default=50,
+                   help="closed-loop steps (default 50)")
+    d.add_argument("--process-noise", type=_nonneg_float("--process-noise"), default=0.1,
+                   help="process noise sigma on (v, p) (default 0.1)")
+    d.add_argument("--seed", type=_seed(), default=0, help="random seed (default 0)")
 
 
 def _demo(args: argparse.Namespace) -> int:
     """The EKF tracking the unknown mass of the 1D system under a proportional controller."""
+    import torch
+
     from .filters import EKF
     from .scenarios import default_scenario
 
@@ -48,42 +190,60 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----- run --------------------------------------------------------------------------------------------------
+
+
+def _run_args(r: argparse.ArgumentParser) -> None:
+    _add_scenario_options(r)
+    r.add_argument("--planner", choices=("mcts", "mpc", "rollout"), default="mcts",
+                   help="mcts: MCTS-DPW with the paper's preset; mpc: certainty-equivalent MPC; rollout: the "
+                        "roll-out position controller alone (default mcts)")
+    r.add_argument("--trials", type=_positive_int("--trials"), default=10, help="paired trials (default 10)")
+    r.add_argument("--steps", type=_positive_int("--steps"), default=100, help="steps per trial (default 100)")
+    r.add_argument("--iterations", type=_positive_int("--iterations"), default=None,
+                   help="MCTS iterations per step (default: Table I, 2000 in 1D, 100 planar)")
+    r.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
+                   help="MCTS simulations per tree batched together (default n // 20; 1 = MCTS.jl's exact "
+                        "one-at-a-time semantics, slower)")
+    r.add_argument("--seed", type=_seed(), default=0,
+                   help="seed of the paired environment noise and of the planner (default 0)")
+    r.add_argument("--out", default=None, help="folder under which the run's MCAP folder is written "
+                                                "(default $TORCHBAMDP_RUNS_DIR or ./runs)")
+    r.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    r.add_argument("--json", action="store_true", help="print one JSON object instead of the table "
+                                                       "(progress stays on stderr)")
+
+
 def _run(args: argparse.Namespace) -> int:
     """One closed-loop experiment: a table (or JSON) of mean total reward and planning time."""
     import json
     import math
-    from pathlib import Path
+
+    import torch
 
     from .experiments import make_planner
-    from .scenarios import default_scenario
     from .simulation import simulate
 
     torch.set_num_threads(1)
-    sc = default_scenario(args.model).replace(reward=args.reward)
-    if args.process_noise is not None:
-        sc = sc.replace(process_noise_std=args.process_noise)
-    if args.param_std is not None:
-        sc = sc.with_mass_std(args.param_std)
+    sc = _scenario_from_args(args)
     model = sc.make_model()
-    planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight)
+    try:
+        planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight)
+    except ValueError as e:
+        raise UsageError(f"--planner {args.planner}: {e}") from None
+    label = args.planner
+    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
 
     def progress(t: int, rec: dict) -> None:
-        if not args.json:
-            done = int(30 * (t + 1) / args.steps)
-            sys.stderr.write(f"\r[{'#' * done}{'.' * (30 - done)}] step {t + 1}/{args.steps} "
-                             f"({rec['plan_time_s'] * 1e3:.0f} ms/plan)")
-            sys.stderr.flush()
+        if bar is not None:
+            bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/step", refresh=False)
+            bar.update(1)
 
-    record: bool | Path = False
-    if not args.no_record:
-        from .recording.writer import default_runs_dir, run_folder_name
-
-        root = Path(args.out) if args.out else default_runs_dir()
-        record = root / run_folder_name(args.model, args.planner, seed=args.seed)
-    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=args.planner,
-                  generator=torch.Generator().manual_seed(args.seed), on_step=progress, record=record)
-    if not args.json:
-        sys.stderr.write("\n")
+    root = None if args.no_record else _out_root(args.out)
+    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label,
+                  on_step=progress, record=not args.no_record, runs_dir=root)
+    _close_bars()
     files = [str(p) for p in tr.log_paths]
     summary = {"mean_total_reward": tr.mean_total_reward,
                "sem": None if math.isnan(tr.sem_total_reward) else tr.sem_total_reward,
@@ -93,30 +253,97 @@ def _run(args: argparse.Namespace) -> int:
                           "files": files}))
     else:
         sem = "nan" if summary["sem"] is None else f"{summary['sem']:.1f}"
+        name = sc.model_label
         print(f"{'model':<20} {'planner':<8} {'trials':>6} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
-        print(f"{args.model:<20} {args.planner:<8} {args.trials:>6} {tr.mean_total_reward:>18.1f} {sem:>9} "
+        print(f"{name:<20} {label:<8} {args.trials:>6} {tr.mean_total_reward:>18.1f} {sem:>9} "
               f"{tr.ms_per_step:>9.2f}")
+        if files:
+            print(f"logs: {os.path.dirname(files[0])}")
     return 0
 
 
+# ----- sweep ------------------------------------------------------------------------------------------------
+
+
+def _sweep_args(w: argparse.ArgumentParser) -> None:
+    w.add_argument("sweep", help="1d-process-noise, 1d-mass-uncertainty, 1d-l1-vs-l2, pm-process-noise, "
+                                 "pm-mass-uncertainty, or a JSON file (see torchbamdp.experiments.load_sweep)")
+    w.add_argument("--trials", type=_positive_int("--trials"), default=None, help="trials per case (default 30)")
+    w.add_argument("--steps", type=_positive_int("--steps"), default=None, help="steps per trial (default 100)")
+    w.add_argument("--iterations", type=_positive_int("--iterations"), nargs="+", default=None,
+                   help="MCTS iterations per step, one or more values (default: the sweep's, Table I)")
+    w.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
+                   help="MCTS simulations in flight (default n // 20)")
+    w.add_argument("--seed", type=_seed(), default=0, help="seed (default 0)")
+    w.add_argument("--out", default=None, help="folder for the result table (one CSV per sweep run, named like "
+                                                "its log folder) and the sweep's MCAP folder (default: no table, "
+                                                "logs under $TORCHBAMDP_RUNS_DIR or ./runs)")
+    w.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    w.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
+
+
 def _sweep(args: argparse.Namespace) -> int:
-    from pathlib import Path
+    import torch
 
     from .experiments import load_sweep, run_sweep
 
     torch.set_num_threads(1)
     try:
         sw = load_sweep(args.sweep)
+        if args.iterations is not None:
+            sw = sw.replace(iterations=tuple(args.iterations))
     except ValueError as e:
-        raise _UsageError(str(e)) from None
-    rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed,
-                     out=Path(args.out) if args.out else None, in_flight=args.in_flight,
-                     record=not args.no_record, progress=lambda msg: sys.stderr.write(msg + "\n"))
+        raise UsageError(str(e)) from None
+    from .recording.writer import run_folder_name
+
+    out = _out_root(args.out) if args.out else None
+    if not args.no_record and out is None:
+        _out_root(None)
+    run_name = run_folder_name(f"sweep-{sw.name}", "all", seed=args.seed)
+    n_runs = sw.n_runs
+    cases = None if args.no_progress else _bar(n_runs, sw.name, unit="run")
+    steps_bar: list = []
+
+    def on_run(label: str, steps: int) -> None:
+        if cases is None:
+            return
+        cases.set_postfix_str(label, refresh=True)
+        while steps_bar:
+            b = steps_bar.pop()
+            _PROGRESS.remove(b)
+            b.close()
+            cases.update(1)
+        steps_bar.append(_bar(steps, "  steps", position=1, leave=False))
+
+    def on_step(t: int, rec: dict) -> None:
+        if steps_bar:
+            steps_bar[0].update(1)
+
+    rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed, out=out, in_flight=args.in_flight,
+                     record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name)
+    csv_path = None if out is None else out / f"{run_name}.csv"
+    if cases is not None:
+        while steps_bar:
+            steps_bar.pop().close()
+        cases.update(n_runs - cases.n)
+    _close_bars()
     print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
     for r in rows:
         print(f"{r['swept']:<18} {r['x']:>10.4g} {r['planner']:<14} {r['mean_total_reward']:>18.1f} "
               f"{r['sem']:>9.1f} {r['ms_per_step']:>9.2f}")
+    if csv_path is not None:
+        print(f"table: {csv_path}")
     return 0
+
+
+# ----- inspect, plot, recover -------------------------------------------------------------------------------
+
+
+def _inspect_args(i: argparse.ArgumentParser) -> None:
+    i.add_argument("paths", nargs="+", help="MCAP files or folders")
+    i.add_argument("--json", action="store_true", help="print JSON (one object per file, with topics and "
+                                                       "configuration) instead of the table")
+    i.add_argument("--topics", action="store_true", help="add one column per topic (message counts)")
 
 
 def _inspect(args: argparse.Namespace) -> int:
@@ -127,25 +354,42 @@ def _inspect(args: argparse.Namespace) -> int:
     try:
         infos = [inspect_log(p) for p in find_logs(args.paths)]
     except LogError as e:
-        raise _UsageError(str(e)) from None
+        raise UsageError(str(e)) from None
     if args.json:
         print(json.dumps(infos, allow_nan=False, default=str))
         return 0
+    import pandas as pd
+
+    rows = []
     for info in infos:
-        out = info["outcome"]
-        sc = info["config"].get("scenario", {})
-        print(f"{info['path']}")
-        print(f"  status {out.get('status')}, steps {out.get('steps')}, total reward {out.get('total_reward')}, "
-              f"duration {info['duration_s']} s, {info['messages']} messages")
-        print(f"  model {sc.get('model')}, planner {info['config'].get('planner', {}).get('class')}, "
-              f"process noise {sc.get('process_noise_std')}, reward {sc.get('reward')}, "
-              f"seed {info['run'].get('seed')}, trial {info['run'].get('trial')}")
-        for topic, n in sorted(info["topics"].items()):
-            print(f"    {topic:<14} {n:>6}")
+        out, sc, run = info["outcome"], info["config"].get("scenario", {}), info["run"]
+        tr = out.get("total_reward")
+        row = {"file": info["path"], "status": out.get("status", "unfinished"),
+               "steps": out.get("steps", info.get("steps_on_disk")),
+               "total reward": "-" if tr is None else f"{float(tr):.1f}",
+               "model": info["config"].get("model", {}).get("class", sc.get("model")),
+               "planner": info["config"].get("planner", {}).get("class"),
+               "noise": sc.get("process_noise_std"), "seed": run.get("seed"), "trial": run.get("trial"),
+               "sim time [s]": "-" if info["duration_s"] is None else f"{info['duration_s']:.1f}",
+               "messages": info["messages"]}
+        if args.topics:
+            row.update({k: v for k, v in sorted(info["topics"].items())})
+        rows.append(row)
+    table = pd.DataFrame(rows).fillna("-")
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     return 0
 
 
+def _plot_args(pl: argparse.ArgumentParser) -> None:
+    pl.add_argument("paths", nargs="+", help="MCAP files or folders (sweeps: reward vs swept variable with the "
+                                              "paper's values; single runs: profiles)")
+    pl.add_argument("--out", default="plots", help="output folder (default ./plots)")
+    pl.add_argument("--max-profiles", type=_positive_int("--max-profiles"), default=5,
+                    help="at most this many runs in the profile figure (default 5)")
+
+
 def _plot(args: argparse.Namespace) -> int:
+    import warnings
     from pathlib import Path
 
     from .plots import plot_profiles, plot_sweep
@@ -155,17 +399,28 @@ def _plot(args: argparse.Namespace) -> int:
         paths = find_logs(args.paths)
         table = load_runs(paths)
     except LogError as e:
-        raise _UsageError(str(e)) from None
+        raise UsageError(str(e)) from None
     out = Path(args.out)
     written = []
-    if "sweep.swept" in table.columns and table["sweep.swept"].notna().any():
-        written += plot_sweep(table[table["sweep.swept"].notna()], out)
-    single = [p for p, s in zip(paths, table.get("sweep.swept", [None] * len(paths))) if not isinstance(s, str)]
-    if single:
-        written += plot_profiles([read_run(p) for p in single[: args.max_profiles]], out)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if "sweep.swept" in table.columns and table["sweep.swept"].notna().any():
+            written += plot_sweep(table[table["sweep.swept"].notna()], out)
+        single = [p for p, s in zip(paths, table.get("sweep.swept", [None] * len(paths))) if not isinstance(s, str)]
+        if single:
+            written += plot_profiles([read_run(p) for p in single[: args.max_profiles]], out)
+    for w in caught:
+        if issubclass(w.category, UserWarning):
+            _message(f"torchbamdp: warning: {w.message}")
     for p in written:
         print(p)
     return 0
+
+
+def _recover_args(rc: argparse.ArgumentParser) -> None:
+    rc.add_argument("file", help="the MCAP file")
+    rc.add_argument("--out", default=None, help="output file (default <name>.recovered.mcap)")
+    rc.add_argument("--force", action="store_true", help="replace an existing output file")
 
 
 def _recover(args: argparse.Namespace) -> int:
@@ -173,33 +428,34 @@ def _recover(args: argparse.Namespace) -> int:
 
     try:
         before = read_run(args.file)
-        dst = recover(args.file, args.out)
+        dst = recover(args.file, args.out, force=args.force)
     except LogError as e:
-        raise _UsageError(str(e)) from None
+        raise UsageError(str(e)) from None
     print(f"{dst}: {before.steps} complete steps kept "
           f"({'was complete' if before.complete else 'source was unfinished'})")
     return 0
 
 
-def _number(name: str, cast, minimum: float, what: str):
-    """An argparse type: ``cast(text)``, finite and >= ``minimum``, else a one-line error naming the option."""
-    def conv(text: str):
-        try:
-            v = cast(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} expects {what}, got {text!r}") from None
-        if not (v >= minimum) or v == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} expects {what}, got {text}")
-        return v
-    return conv
+# ----- the table of subcommands -----------------------------------------------------------------------------
+
+Handler = Callable[[argparse.Namespace], int]
+
+#: name -> (one-line help, function adding the options, handler or "package.module:function")
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handler | str]] = {
+    "demo": ("the EKF tracking the unknown mass of the 1D system under a P controller", _demo_args, _demo),
+    "run": ("one closed-loop experiment (Algorithm 1) with a planner", _run_args, _run),
+    "sweep": ("a named or user-defined sweep, all planners on the same seeds", _sweep_args, _sweep),
+    "inspect": ("one row per trial log: status, steps, reward, model, planner, seed", _inspect_args, _inspect),
+    "plot": ("the paper's figures from logs alone (PNG and PDF)", _plot_args, _plot),
+    "recover": ("rewrite every complete step of an unfinished log into a valid file", _recover_args, _recover),
+}
 
 
-def _positive_int(name: str):
-    return _number(name, int, 1, "an integer >= 1")
-
-
-def _nonneg_float(name: str):
-    return _number(name, float, 0.0, "a finite number >= 0")
+def _resolve(handler: Handler | str) -> Handler:
+    if callable(handler):
+        return handler
+    module, _, fn = handler.partition(":")
+    return getattr(importlib.import_module(module), fn)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -209,72 +465,16 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = _Parser(prog="torchbamdp", description="Simultaneous active parameter estimation and control "
                                                "(Bayes-adaptive MDP, EKF + MCTS-DPW / MPC).")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    d = sub.add_parser("demo", help="the EKF tracking the unknown mass of the 1D system under a P controller")
-    d.add_argument("--trials", type=_positive_int("--trials"), default=4, help="trials side by side (default 4)")
-    d.add_argument("--steps", type=_positive_int("--steps"), default=50, help="closed-loop steps (default 50)")
-    d.add_argument("--process-noise", type=_nonneg_float("--process-noise"), default=0.1,
-                   help="process noise sigma on (v, p) (default 0.1)")
-    d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    d.set_defaults(func=_demo)
-
-    r = sub.add_parser("run", help="one closed-loop experiment (Algorithm 1) with a planner")
-    r.add_argument("--model", choices=("double-integrator", "planar-manipulation"), default="double-integrator",
-                   help="the system (default double-integrator)")
-    r.add_argument("--planner", choices=("mcts", "mpc", "rollout"), default="mcts",
-                   help="mcts: MCTS-DPW with the paper's preset; mpc: certainty-equivalent MPC; rollout: the "
-                        "roll-out position controller alone (default mcts)")
-    r.add_argument("--trials", type=_positive_int("--trials"), default=10, help="paired trials (default 10)")
-    r.add_argument("--steps", type=_positive_int("--steps"), default=100, help="steps per trial (default 100)")
-    r.add_argument("--process-noise", type=_nonneg_float("--process-noise"), default=None,
-                   help="process noise sigma (default: the scenario's, 0.1)")
-    r.add_argument("--param-std", type=_nonneg_float("--param-std"), default=None,
-                   help="initial mass standard deviation sigma_m (default sqrt(10))")
-    r.add_argument("--reward", choices=("l1", "l2"), default="l1", help="reward function (default l1)")
-    r.add_argument("--iterations", type=_positive_int("--iterations"), default=None,
-                   help="MCTS iterations per step (default: Table I, 2000 in 1D, 100 planar)")
-    r.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
-                   help="MCTS simulations per tree batched together (default n // 20; 1 = MCTS.jl's exact "
-                        "one-at-a-time semantics, slower)")
-    r.add_argument("--seed", type=int, default=0, help="seed of the paired environment noise (default 0)")
-    r.add_argument("--out", default=None, help="folder under which the run's MCAP folder is written "
-                                                "(default $TORCHBAMDP_RUNS_DIR or ./runs)")
-    r.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
-    r.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    r.set_defaults(func=_run)
-
-    w = sub.add_parser("sweep", help="a named or user-defined sweep, all planners on the same seeds")
-    w.add_argument("sweep", help="1d-process-noise, 1d-mass-uncertainty, 1d-l1-vs-l2, pm-process-noise, "
-                                 "pm-mass-uncertainty, or a JSON file (see torchbamdp.experiments.load_sweep)")
-    w.add_argument("--trials", type=_positive_int("--trials"), default=None, help="trials per case (default 30)")
-    w.add_argument("--steps", type=_positive_int("--steps"), default=None, help="steps per trial (default 100)")
-    w.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
-                   help="MCTS simulations in flight (default n // 20)")
-    w.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    w.add_argument("--out", default=None, help="folder for the result table <sweep>.csv and the sweep's MCAP "
-                                                "folder (default: the table is not written, logs go to ./runs)")
-    w.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
-    w.set_defaults(func=_sweep)
-
-    i = sub.add_parser("inspect", help="topics, counts, duration, configuration and outcome of MCAP logs")
-    i.add_argument("paths", nargs="+", help="MCAP files or folders")
-    i.add_argument("--json", action="store_true", help="print JSON instead of the table")
-    i.set_defaults(func=_inspect)
-
-    pl = sub.add_parser("plot", help="the paper's figures from logs alone (PNG and PDF)")
-    pl.add_argument("paths", nargs="+", help="MCAP files or folders (sweeps: reward vs swept variable with the "
-                                              "paper's values; single runs: profiles)")
-    pl.add_argument("--out", default="plots", help="output folder (default ./plots)")
-    pl.add_argument("--max-profiles", type=_positive_int("--max-profiles"), default=5,
-                    help="at most this many runs in the profile figure (default 5)")
-    pl.set_defaults(func=_plot)
-
-    rc = sub.add_parser("recover", help="rewrite every complete step of an unfinished log into a valid file")
-    rc.add_argument("file", help="the MCAP file")
-    rc.add_argument("--out", default=None, help="output file (default <name>.recovered.mcap)")
-    rc.set_defaults(func=_recover)
+    p.add_argument("--version", action="version", version=f"torchbamdp {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
+    for name, (help_text, add_args, handler) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_text, description=help_text)
+        add_args(sp)
+        sp.set_defaults(func=handler)
     return p
 
 
@@ -287,24 +487,38 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     signal.signal(signal.SIGTERM, _sigterm)
+    debug = bool(os.environ.get("TORCHBAMDP_DEBUG"))
     try:
-        return args.func(args)
-    except _UsageError as e:
+        return _resolve(args.func)(args)
+    except UsageError as e:
+        _close_bars()
         sys.stderr.write(f"torchbamdp: error: {e}\n")
         return 2
     except KeyboardInterrupt:
+        _close_bars()
         sys.stderr.write("torchbamdp: interrupted (every completed step is kept in the logs)\n")
         return 130
+    except BrokenPipeError:  # `torchbamdp inspect ... | head`: the reader left; stop quietly
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except OSError:  # pragma: no cover
+            pass
+        return 141
     except ValueError as e:  # bad values that only the library could check (a scenario field, a sweep file)
-        if os.environ.get("TORCHBAMDP_DEBUG"):
+        _close_bars()
+        if debug:
             raise
         sys.stderr.write(f"torchbamdp: error: {e}\n")
         return 2
     except Exception as e:  # anything else: one line, the traceback on request
-        if os.environ.get("TORCHBAMDP_DEBUG"):
+        _close_bars()
+        if debug:
             raise
         sys.stderr.write(f"torchbamdp: failed: {type(e).__name__}: {e} (set TORCHBAMDP_DEBUG=1 for the traceback)\n")
         return 1
+    finally:
+        _close_bars()
 
 
 if __name__ == "__main__":  # pragma: no cover

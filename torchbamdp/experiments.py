@@ -5,7 +5,9 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass, field
+import os
+import re
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -22,6 +24,7 @@ from .simulation import Trajectory, simulate
 __all__ = ["PLANNERS", "make_planner", "Case", "Sweep", "SWEEPS", "run_sweep", "load_sweep"]
 
 PLANNERS = ("mcts", "mpc", "rollout")
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 
 
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
@@ -33,9 +36,12 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
     """
     planar = model.u_dim > 1
+    for opt, v in (("iterations", iterations), ("in_flight", in_flight)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ValueError(f"{opt}: expected an integer >= 1 or None (the preset), got {v!r}")
     if name == "mcts":
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
-        n = iterations or cfg.n_iterations
+        n = cfg.n_iterations if iterations is None else iterations
         w = in_flight if in_flight is not None else max(1, n // 20)
         return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes))
     if name == "mpc":
@@ -63,6 +69,31 @@ class Sweep:
     planners: tuple[str, ...] = ("mpc", "mcts")
     iterations: tuple[int | None, ...] = (None,)
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _SAFE_NAME.fullmatch(self.name):
+            raise ValueError(f"sweep name: expected letters, digits and . _ = + - (not starting with . or -, "
+                             f"at most 100 characters), got {self.name!r}")
+        if not self.cases:
+            raise ValueError(f"sweep {self.name!r}: no cases (an empty \"values\" list?)")
+        for p in self.planners:
+            if p not in PLANNERS:
+                raise ValueError(f"sweep {self.name!r}: planner {p!r} not in {PLANNERS}")
+        if not self.planners:
+            raise ValueError(f"sweep {self.name!r}: no planners")
+        for n in self.iterations:
+            if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+                raise ValueError(f"sweep {self.name!r}: iterations: expected integers >= 1 (or null for the "
+                                 f"preset), got {n!r}")
+
+    def replace(self, **changes) -> "Sweep":
+        return replace(self, **changes)
+
+    @property
+    def n_runs(self) -> int:
+        """Number of simulate calls: cases x planners (MCTS once per iteration count)."""
+        per_case = sum(len(self.iterations) if p == "mcts" else 1 for p in self.planners)
+        return len(self.cases) * per_case
 
 
 def _noise_sweep(name: str, model: str, sigmas: Sequence[float], planners=("mpc", "mcts"), iterations=(None,)):
@@ -99,45 +130,90 @@ SWEEPS: dict[str, Callable[[], Sweep]] = {
 
 def load_sweep(name_or_file: str) -> Sweep:
     """A named sweep, or a JSON file ``{"name", "base": {Scenario fields}, "swept": field, "values": [...],
-    "planners": [...], "iterations": [...]}``. ``swept`` may be any Scenario field or ``initial_mass_std``."""
+    "planners": [...], "iterations": [...]}``. ``swept`` may be any Scenario field or ``initial_mass_std``.
+    Every problem raises a ValueError naming the file and the field."""
     if name_or_file in SWEEPS:
         return SWEEPS[name_or_file]()
     path = Path(name_or_file)
     if not path.is_file():
         raise ValueError(f"sweep: expected one of {sorted(SWEEPS)} or a readable JSON file, got {name_or_file!r}")
+    where = f"sweep file {str(path)!r}"
     try:
         spec = json.loads(path.read_text())
-        base = Scenario(**spec.get("base", {}))
-        swept = spec["swept"]
-        values = spec["values"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"sweep file {str(path)!r}: {e}") from None
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{where}: not readable JSON ({e})") from None
+    if not isinstance(spec, dict):
+        raise ValueError(f"{where}: expected a JSON object with name, base, swept, values, got a "
+                         f"{type(spec).__name__}")
+    known = {"name", "base", "swept", "values", "planners", "iterations"}
+    if set(spec) - known:
+        raise ValueError(f"{where}: unknown keys {sorted(set(spec) - known)} (expected {sorted(known)})")
+    for key in ("swept", "values"):
+        if key not in spec:
+            raise ValueError(f"{where}: missing {key!r}")
+    base_spec = spec.get("base", {})
+    if not isinstance(base_spec, dict):
+        raise ValueError(f"{where}: \"base\": expected an object of Scenario fields, got {base_spec!r}")
+    scenario_fields = {f.name for f in fields(Scenario)}
+    if set(base_spec) - scenario_fields:
+        raise ValueError(f"{where}: \"base\": unknown Scenario fields {sorted(set(base_spec) - scenario_fields)}")
+    try:
+        base = default_scenario(base_spec.get("model", "double-integrator")).replace(**base_spec)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{where}: \"base\": {e}") from None
+    swept, values = spec["swept"], spec["values"]
+    if swept != "initial_mass_std" and swept not in scenario_fields - {"model"}:
+        raise ValueError(f"{where}: \"swept\": expected initial_mass_std or a Scenario field "
+                         f"({sorted(scenario_fields - {'model'})}), got {swept!r}")
+    if not isinstance(values, list) or not values:
+        raise ValueError(f"{where}: \"values\": expected a non-empty list, got {values!r}")
     cases = []
     for v in values:
-        sc = base.with_mass_std(float(v)) if swept == "initial_mass_std" else base.replace(**{swept: v})
-        cases.append(Case(sc, swept, float(v) if isinstance(v, (int, float)) else len(cases)))
-    planners = tuple(spec.get("planners", ("mpc", "mcts")))
-    for p in planners:
-        if p not in PLANNERS:
-            raise ValueError(f"sweep file {str(path)!r}: planner {p!r} not in {PLANNERS}")
-    return Sweep(spec.get("name", path.stem), tuple(cases), planners, tuple(spec.get("iterations", [None])))
+        try:
+            sc = base.with_mass_std(float(v)) if swept == "initial_mass_std" else base.replace(**{swept: v})
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{where}: \"values\": {v!r} for {swept}: {e}") from None
+        x = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else float(len(cases))
+        cases.append(Case(sc, swept, x))
+    planners = spec.get("planners", ["mpc", "mcts"])
+    if not isinstance(planners, list) or not all(isinstance(p, str) for p in planners):
+        raise ValueError(f"{where}: \"planners\": expected a list of names from {PLANNERS}, got {planners!r}")
+    iterations = spec.get("iterations", [None])
+    if not isinstance(iterations, list) or not iterations:
+        raise ValueError(f"{where}: \"iterations\": expected a non-empty list of integers >= 1, got "
+                         f"{iterations!r}")
+    try:
+        return Sweep(spec.get("name", path.stem), tuple(cases), tuple(planners), tuple(iterations))
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
 
 
 def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = None, seed: int = 0,
               out: Path | None = None, in_flight: int | None = None, record: bool | Path = True,
-              progress: Callable[[str], None] | None = None) -> list[dict]:
+              progress: Callable[[str], None] | None = None, run_name: str | None = None,
+              on_run: Callable[[str, int], None] | None = None,
+              on_step: Callable[[int, dict], None] | None = None) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
 
-    With ``record`` (default) every run is logged to MCAP under one folder per sweep (``out`` or
-    ``default_runs_dir()``): ``<sweep folder>/<case index>_<swept>=<x>_<planner>/trial_NNN.mcap``.
+    The sweep run gets one unique name ``run_name`` (default :func:`~torchbamdp.recording.run_folder_name`:
+    time, sweep name, seed and a random tag). With ``out`` the rows are written to ``<out>/<run_name>.csv``
+    (rewritten atomically after every case, so concurrent sweeps never share a table; every row has the
+    ``seed``). With ``record`` (default) every run is logged to MCAP under ``<out or default_runs_dir()>/
+    <run_name>/<case index>_<swept>=<x>_<planner>/trial_NNN.mcap``.
+
+    Args:
+        progress: called with a one-line description before each run (older interface).
+        on_run: called as ``on_run(label, steps)`` before each run (progress bars).
+        on_step: passed to :func:`~torchbamdp.simulate` for every run.
     """
+    from .recording.writer import default_runs_dir, run_folder_name
+
     rows = []
+    name = run_name or run_folder_name(f"sweep-{sweep.name}", "all", seed=seed)
     folder = None
     if record is not False:
-        from .recording.writer import default_runs_dir, run_folder_name
-
         root = Path(record) if not isinstance(record, bool) else (Path(out) if out is not None else default_runs_dir())
-        folder = root / run_folder_name(f"sweep-{sweep.name}", "all", seed=seed)
+        folder = root / name
     for ci, case in enumerate(sweep.cases):
         sc = case.scenario
         model = sc.make_model()
@@ -145,27 +221,31 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
             for n in (sweep.iterations if pname == "mcts" else (None,)):
                 planner = make_planner(pname, model, iterations=n, in_flight=in_flight)
                 label = pname if pname != "mcts" else f"mcts n={planner.config.n_iterations}"
+                T = steps or sc.steps
                 if progress:
                     progress(f"{sweep.name}: {case.swept}={case.x:g} {label}")
+                if on_run:
+                    on_run(f"{case.swept}={case.x:g} {label}", T)
                 tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
                 rec = False if folder is None else folder / tag
-                tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=steps or sc.steps,
-                                          generator=torch.Generator().manual_seed(seed), record=rec, seed=seed,
-                                          planner_name=label,
+                tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=T, seed=seed, record=rec,
+                                          planner_name=label, on_step=on_step,
                                           extra_config={"sweep": {"name": sweep.name, "swept": case.swept,
-                                                                  "x": case.x, "planner": label}})
-                rows.append({"sweep": sweep.name, "model": sc.model, "swept": case.swept, "x": case.x,
+                                                                  "x": case.x, "planner": label,
+                                                                  "run": name}})
+                rows.append({"sweep": sweep.name, "model": sc.model_label, "swept": case.swept, "x": case.x,
                              "planner": label, "reward_function": sc.reward, "trials": tr.rewards.shape[0],
-                             "mean_total_reward": tr.mean_total_reward, "sem": tr.sem_total_reward,
-                             "ms_per_step": tr.ms_per_step, "logs": str(rec) if rec else ""})
+                             "steps": T, "seed": seed, "mean_total_reward": tr.mean_total_reward,
+                             "sem": tr.sem_total_reward, "ms_per_step": tr.ms_per_step,
+                             "logs": str(rec) if rec else ""})
                 if out is not None:
-                    _write_csv(out / f"{sweep.name}.csv", rows)
+                    _write_csv(Path(out) / f"{name}.csv", rows)
     return rows
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".csv.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with tmp.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()

@@ -3,20 +3,80 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Mapping
+from dataclasses import dataclass, field, fields, replace
+import copy
+import inspect
+from typing import Any, Callable, Mapping
 
 import torch
 
 from .belief import Belief
-from .models.base import Model
+from .models.base import REWARDS, Model
 from .models.double_integrator import DoubleIntegrator1D
 from .models.planar import PlanarManipulation
 from .random import RowRNG
 
-__all__ = ["Scenario", "MODELS", "default_scenario"]
+__all__ = ["Scenario", "MODELS", "default_scenario", "resolve_model"]
 
 MODELS = {"double-integrator": DoubleIntegrator1D, "planar-manipulation": PlanarManipulation}
+
+# Scenario fields that a model *instance* carries itself (they are read from it, and cannot be replaced)
+_MODEL_OWNED = ("process_noise_std", "measurement_noise_std", "param_drift_std", "reward", "model_options")
+_NOISE_MAX = 1e8  # largest accepted noise / prior std (its square, times horizons, must stay finite)
+
+
+def resolve_model(spec: str) -> Any:
+    """A model name (``MODELS``) or ``"package.module:Attribute"`` -> the class or factory it names."""
+    if spec in MODELS:
+        return MODELS[spec]
+    if isinstance(spec, str) and ":" in spec:
+        import importlib
+
+        module, _, attr = spec.partition(":")
+        try:
+            obj = importlib.import_module(module)
+            for part in attr.split("."):
+                obj = getattr(obj, part)
+        except (ImportError, AttributeError, ValueError) as e:
+            raise ValueError(f"model: cannot import {spec!r} ({type(e).__name__}: {e})") from None
+        if not callable(obj):
+            raise ValueError(f"model: {spec!r} is not a Model class or factory")
+        return obj
+    raise ValueError(f"model: expected one of {sorted(MODELS)}, a Model instance, a factory, or "
+                     f"'package.module:Class', got {spec!r}")
+
+
+def _call_factory(factory: Callable[..., Model], kwargs: dict) -> Model:
+    """Call ``factory`` with the keywords it accepts (all of them if it takes ``**kwargs``)."""
+    try:
+        sig = inspect.signature(factory)
+        params = sig.parameters.values()
+        if not any(p.kind is p.VAR_KEYWORD for p in params):
+            names = {p.name for p in params}
+            kwargs = {k: v for k, v in kwargs.items() if k in names}
+    except (TypeError, ValueError):  # builtins without a signature: pass everything
+        pass
+    model = factory(**kwargs)
+    if not isinstance(model, Model):
+        raise ValueError(f"model: the factory {getattr(factory, '__name__', factory)!r} returned "
+                         f"{type(model).__name__}, expected a torchbamdp.models.Model")
+    return model
+
+
+def _finite_std(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v <= _NOISE_MAX):
+        raise ValueError(f"scenario.{name}: expected a number in [0, {_NOISE_MAX:g}], got {v!r}")
+    return float(v)
+
+
+def _floats(name: str, v: Any) -> tuple[float, ...]:
+    try:
+        out = tuple(float(x) for x in (v if isinstance(v, (list, tuple)) else list(v)))
+    except (TypeError, ValueError):
+        raise ValueError(f"scenario.{name}: expected a sequence of numbers, got {v!r}") from None
+    if not all(math.isfinite(x) for x in out):
+        raise ValueError(f"scenario.{name}: expected finite numbers, got {out}")
+    return out
 
 
 @dataclass(frozen=True)
@@ -24,7 +84,13 @@ class Scenario:
     """One closed-loop experiment setting (the paper is silent on most of these; see docs/scenarios.md).
 
     Attributes:
-        model: ``"double-integrator"`` or ``"planar-manipulation"``.
+        model: the system: a name (``"double-integrator"``, ``"planar-manipulation"``), a
+            ``"package.module:Class"`` string, a :class:`~torchbamdp.models.Model` subclass or factory
+            (called with the keywords it accepts among ``process_noise_std``, ``measurement_noise_std``,
+            ``param_drift_std``, ``reward``, ``dtype`` and ``model_options``), or a Model *instance*, used
+            as given: its own noise levels, drift and reward are copied into this scenario's fields (which
+            then cannot be replaced; pass a factory to sweep them), and the true system is a copy of it
+            without parameter drift.
         process_noise_std: sigma of Q = sigma^2 I on the physical state, in the true system and the filter.
         param_mean: prior mean of the unknown parameters (P,), the filter's initial estimate.
         param_std: prior standard deviation of each parameter (P,). The true parameters of each trial are
@@ -40,7 +106,7 @@ class Scenario:
         model_options: extra model keywords (``b_form`` for the 1D model, ``torque_form`` for the planar one).
     """
 
-    model: str = "double-integrator"
+    model: Any = "double-integrator"
     process_noise_std: float = 0.1
     param_mean: tuple[float, ...] = (5.0,)
     param_std: tuple[float, ...] = (math.sqrt(10.0),)
@@ -53,30 +119,75 @@ class Scenario:
     model_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.model not in MODELS:
-            raise ValueError(f"scenario.model: expected one of {sorted(MODELS)}, got {self.model!r}")
+        m = self.model
+        if isinstance(m, str):
+            resolve_model(m)  # raises ValueError naming the model
+        elif isinstance(m, type) and issubclass(m, Model) or isinstance(m, Model) or callable(m):
+            pass
+        else:
+            raise ValueError(f"scenario.model: expected a name, 'package.module:Class', a Model instance or a "
+                             f"factory, got {type(m).__name__}")
+        if isinstance(m, Model):
+            object.__setattr__(self, "process_noise_std", float(m.process_noise_std.max()))
+            object.__setattr__(self, "measurement_noise_std", float(m.measurement_noise_std.max()))
+            object.__setattr__(self, "param_drift_std", float(m.param_drift_std.max()))
+            object.__setattr__(self, "reward", m.reward_kind)
         for name in ("process_noise_std", "param_drift_std", "measurement_noise_std"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
-                raise ValueError(f"scenario.{name}: expected a finite number >= 0, got {v!r}")
-        object.__setattr__(self, "param_mean", tuple(float(v) for v in self.param_mean))
-        object.__setattr__(self, "param_std", tuple(float(v) for v in self.param_std))
-        object.__setattr__(self, "x0", tuple(float(v) for v in self.x0))
-        cls = MODELS[self.model]
-        p, x = len(cls.param_names), len(cls.state_names)
-        if len(self.param_mean) != p or len(self.param_std) != p:
-            raise ValueError(f"scenario.param_mean/param_std: expected {p} values for {cls.param_names}, got "
+            object.__setattr__(self, name, _finite_std(name, getattr(self, name)))
+        if self.reward not in REWARDS:
+            raise ValueError(f"scenario.reward: expected one of {REWARDS}, got {self.reward!r}")
+        if not isinstance(self.model_options, Mapping):
+            raise ValueError(f"scenario.model_options: expected a mapping of model keywords, got "
+                             f"{type(self.model_options).__name__}")
+        object.__setattr__(self, "param_mean", _floats("param_mean", self.param_mean))
+        object.__setattr__(self, "param_std", _floats("param_std", self.param_std))
+        object.__setattr__(self, "x0", _floats("x0", self.x0))
+        ref = self.reference_model()
+        p, x = ref.param_names, ref.state_names
+        if len(self.param_mean) != len(p) or len(self.param_std) != len(p):
+            raise ValueError(f"scenario.param_mean/param_std: expected {len(p)} values for {p}, got "
                              f"{len(self.param_mean)} and {len(self.param_std)}")
-        if any(s < 0 or not math.isfinite(s) for s in self.param_std):
-            raise ValueError(f"scenario.param_std: expected finite numbers >= 0, got {self.param_std}")
-        if len(self.x0) != x:
-            raise ValueError(f"scenario.x0: expected {x} values for {cls.state_names}, got {len(self.x0)}")
+        if any(not (0 <= s <= _NOISE_MAX) for s in self.param_std):
+            raise ValueError(f"scenario.param_std: expected numbers in [0, {_NOISE_MAX:g}], got {self.param_std}")
+        if len(self.x0) != len(x):
+            raise ValueError(f"scenario.x0: expected {len(x)} values for {x}, got {len(self.x0)}")
         for name in ("steps", "trials"):
             v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
+            if isinstance(v, bool) or not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"scenario.{name}: expected an integer >= 1, got {v!r}")
 
+    # ----- the model ------------------------------------------------------------------------------------
+    @property
+    def model_label(self) -> str:
+        """A short name of the model for folder names, tables and logs."""
+        m = self.model
+        if isinstance(m, str):
+            return m
+        if isinstance(m, Model):
+            return type(m).__name__
+        return getattr(m, "__name__", type(m).__name__)
+
+    def _model_kwargs(self, dtype: torch.dtype, for_filter: bool) -> dict:
+        return {"process_noise_std": self.process_noise_std, "measurement_noise_std": self.measurement_noise_std,
+                "param_drift_std": self.param_drift_std if for_filter else 0.0, "reward": self.reward,
+                "dtype": dtype, **dict(self.model_options)}
+
+    def reference_model(self) -> Model:
+        """A model built from this scenario (cached), for its names and dimensions."""
+        cached = self.__dict__.get("_reference")
+        if cached is None:
+            cached = self.make_model()
+            object.__setattr__(self, "_reference", cached)
+        return cached
+
     def replace(self, **changes) -> "Scenario":
+        """The scenario with ``changes`` (ValueError for fields a model instance owns)."""
+        if isinstance(self.model, Model) and "model" not in changes:
+            for k in _MODEL_OWNED:
+                if k in changes and changes[k] != getattr(self, k) and not (k == "model_options" and
+                                                                             not changes[k]):
+                    raise ValueError(f"scenario.{k}: the model is an instance and keeps its own {k}; pass its "
+                                     f"class or a factory as scenario.model to change it")
         return replace(self, **changes)
 
     def with_mass_std(self, std: float) -> "Scenario":
@@ -85,10 +196,17 @@ class Scenario:
 
     def make_model(self, *, dtype: torch.dtype = torch.float64, for_filter: bool = True) -> Model:
         """The model the filter and planners use (``for_filter``) or the true system (no drift, exact R)."""
-        cls = MODELS[self.model]
-        return cls(process_noise_std=self.process_noise_std, measurement_noise_std=self.measurement_noise_std,
-                   param_drift_std=self.param_drift_std if for_filter else 0.0, reward=self.reward, dtype=dtype,
-                   **dict(self.model_options))
+        m = self.model
+        if isinstance(m, Model):
+            if for_filter and m.dtype == dtype:
+                return m
+            out = copy.deepcopy(m).to(dtype)
+            if not for_filter:
+                with torch.no_grad():
+                    out.param_drift_std.zero_()
+            return out
+        factory = resolve_model(m) if isinstance(m, str) else m
+        return _call_factory(factory, self._model_kwargs(dtype, for_filter))
 
     def initial_belief(self, batch: int, *, dtype: torch.dtype = torch.float64,
                        device: torch.device | str | None = None) -> Belief:
@@ -108,17 +226,31 @@ class Scenario:
         return model.clamp_params(torch.cat([x, p], -1))
 
     def to_dict(self) -> dict:
-        d = asdict(self)
+        """Plain data (logs, tables): the model as its name or ``module:qualname`` (instances: the class's,
+        with ``"model_is_instance": True``)."""
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        m = self.model
+        if not isinstance(m, str):
+            obj = type(m) if isinstance(m, Model) else m
+            d["model"] = f"{getattr(obj, '__module__', '?')}:{getattr(obj, '__qualname__', self.model_label)}"
+            if isinstance(m, Model):
+                d["model_is_instance"] = True
+        d["param_mean"], d["param_std"], d["x0"] = list(self.param_mean), list(self.param_std), list(self.x0)
         d["model_options"] = dict(self.model_options)
         return d
 
 
-def default_scenario(model: str = "double-integrator") -> Scenario:
-    """The default 1D scenario of the core issue, or the planar one (docs/scenarios.md)."""
+def default_scenario(model: Any = "double-integrator") -> Scenario:
+    """The default scenario of a model (docs/scenarios.md): the 1D one of the core issue, the planar one, or,
+    for your own model (class, factory, instance or ``"package.module:Class"``), the prior and initial state
+    its class declares in an optional ``scenario_defaults`` dict (``x0``, ``param_mean``, ``param_std`` and
+    any other Scenario field)."""
     if model == "double-integrator":
         return Scenario()
     if model == "planar-manipulation":
         return Scenario(model="planar-manipulation", param_mean=(5.0, 2.0, 2.0, 0.5, 0.5),
                         param_std=(math.sqrt(10.0), math.sqrt(10.0), math.sqrt(10.0), 0.5, 0.5),
                         x0=(10.0, 10.0, 1.0, 0.0, 0.0, 0.0))
-    raise ValueError(f"model: expected one of {sorted(MODELS)}, got {model!r}")
+    obj = resolve_model(model) if isinstance(model, str) else model
+    defaults = dict(getattr(obj, "scenario_defaults", None) or {})
+    return Scenario(model=model, **defaults)

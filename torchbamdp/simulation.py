@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,12 +79,30 @@ class Trajectory:
         return float(self.plan_time_s.median()) * 1e3 / self.rewards.shape[0]
 
 
+def _is_planar(model) -> bool:
+    from .models.planar import PlanarManipulation
+
+    return isinstance(model, PlanarManipulation)
+
+
+def _check_memory(B: int, T: int, S: int) -> None:
+    """A clear error, before anything is allocated or written, when the trajectory cannot fit in memory."""
+    need = 8 * B * (T + 1) * (S * S + 3 * S)
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not on this platform
+        return
+    if need > have:
+        raise ValueError(f"trials x steps: {B} trials of {T} steps need about {need / 2**30:.1f} GiB for the "
+                         f"trajectory, more than this machine's {have / 2**30:.1f} GiB; run fewer trials per call")
+
+
 def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None, steps: int | None = None,
              generator: torch.Generator | None = None, planner_generator: torch.Generator | None = None,
              trial_ids: Tensor | None = None, order: str = "propagate-first", filter: EKF | None = None,
              on_step: Callable[[int, dict[str, Any]], None] | None = None, record: bool | str | Path = True,
-             seed: int | None = None, planner_name: str | None = None, extra_config: dict | None = None
-             ) -> Trajectory:
+             seed: int | None = None, planner_name: str | None = None, extra_config: dict | None = None,
+             runs_dir: str | Path | None = None) -> Trajectory:
     """Run Algorithm 1 for ``trials`` trials at once.
 
     Each step: u_t = planner(b_t); s_{t+1} = f(s_t, u_t) + v_t; o = h(s_{t+1}, u_t) (+ w_t);
@@ -95,6 +114,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     environment (true parameters, process and measurement noise) draws from ``generator`` and the planner
     from ``planner_generator`` (default: a generator seeded from ``generator``), on per-trial streams: for
     one seed every planner meets the same true parameters and noise sequence (paired comparisons).
+    ``seed`` seeds every generator not given (``generator = Generator().manual_seed(seed)``; default seed 0),
+    and the logs record the seeds used: ``seed`` (None when a ``generator`` was passed without one) and
+    ``planner_seed``.
 
     Args:
         scenario: the experiment (:class:`~torchbamdp.Scenario`).
@@ -111,28 +133,43 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
             under :func:`~torchbamdp.recording.default_runs_dir` (``$TORCHBAMDP_RUNS_DIR`` or ``./runs``),
             a path writes into that folder, ``False`` records nothing. One file per trial, flushed every
             step; an exception or Ctrl-C marks the files ``interrupted`` and is re-raised.
-        seed: the environment seed, written into the logs when known.
+        seed: seeds ``generator`` when it is not given (default 0); written into the logs.
         planner_name: a label for the planner in logs and folder names (default: its class name).
         extra_config: more entries for the run's configuration (a sweep's name, swept variable and value).
+        runs_dir: where ``record=True`` creates the run's new folder (default
+            :func:`~torchbamdp.recording.default_runs_dir`).
     """
+    from .models.base import Model
+
+    if isinstance(scenario, Model):
+        raise ValueError("scenario: expected a torchbamdp.Scenario, got a Model; wrap it with its prior and "
+                         "initial state: Scenario(model=your_model, x0=(...), param_mean=(...), param_std=(...))")
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario: expected a torchbamdp.Scenario, got {type(scenario).__name__}")
     if order not in ORDERS:
         raise ValueError(f"order: expected one of {ORDERS}, got {order!r}")
     B = scenario.trials if trials is None else trials
     T = scenario.steps if steps is None else steps
     for name, v in (("trials", B), ("steps", T)):
-        if not isinstance(v, int) or v < 1:
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63):
+        raise ValueError(f"seed: expected an integer in [0, 2**63 - 1], got {seed!r}")
     trial_ids = torch.arange(B) if trial_ids is None else torch.as_tensor(trial_ids, dtype=torch.int64)
     if trial_ids.shape != (B,):
         raise ValueError(f"trial_ids: expected shape ({B},), got {tuple(trial_ids.shape)}")
-    if generator is None:
-        generator = torch.Generator().manual_seed(0)
     model = scenario.make_model()
+    _check_memory(B, T, model.s_dim)
+    if generator is None:
+        seed = 0 if seed is None else seed
+        generator = torch.Generator().manual_seed(seed)
     truth = scenario.make_model(for_filter=False)
     ekf = filter if filter is not None else EKF(model)
     env = RowRNG.from_generator(generator, B, row_ids=trial_ids)
+    planner_seed = None
     if planner_generator is None:
-        planner_generator = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=generator)))
+        planner_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+        planner_generator = torch.Generator().manual_seed(planner_seed)
     s = scenario.sample_true_state(B, generator=env, model=model)
     b = scenario.initial_belief(B)
     X = model.x_dim
@@ -140,19 +177,25 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     rstd = truth.measurement_noise_std
     states, means, covs = [s], [b.mean], [b.cov]
     acts, obs, rews, brews, times, infos, update_ok = [], [], [], [], [], [], []
-    cfg = {"scenario": scenario.to_dict(), "model": model.config(), "planner": planner.config_dict(),
+    model_cfg = {**model.config(), "position_index": list(model.position_index),
+                 "velocity_index": list(model.velocity_index)}
+    cfg = {"scenario": scenario.to_dict(), "model": model_cfg, "planner": planner.config_dict(),
            "filter": ekf.config_dict(), "order": order, "trials": B, "steps": T, **(extra_config or {})}
     pname = planner_name or type(planner).__name__
     recorder = None
     if record is not False:
         from .recording.writer import RunRecorder, default_runs_dir, run_folder_name
 
-        folder = Path(record) if not isinstance(record, bool) else \
-            default_runs_dir() / run_folder_name(scenario.model, pname, seed=seed)
+        if isinstance(record, bool):
+            root = Path(runs_dir) if runs_dir is not None else default_runs_dir()
+            folder, exclusive = root / run_folder_name(scenario.model_label, pname, seed=seed), True
+        else:
+            folder, exclusive = Path(record), False
         recorder = RunRecorder(folder, config=cfg, trials=B, dt=model.dt, trial_ids=trial_ids.tolist(), seed=seed,
+                               planner_seed=planner_seed, exclusive_folder=exclusive,
                                names={"state": list(model.augmented_names), "action": list(model.action_names),
                                       "observation": list(model.observation_names)},
-                               scene=scenario.model == "planar-manipulation",
+                               scene=_is_planar(model),
                                initial={"state": s, "mean": b.mean, "cov": b.cov})
     try:
         for t in range(T):

@@ -10,7 +10,7 @@ Topics and schemas: :mod:`torchbamdp.recording.schemas`.
 
 from .reader import LogError, RunLog, find_logs, inspect_log, load_runs, read_run, recover
 from .schemas import TOPICS
-from .writer import RunRecorder, TrialWriter, default_runs_dir, run_folder_name
+from .writer import RecordingError, RunRecorder, TrialWriter, default_runs_dir, run_folder_name
 
 __all__ = ["RunRecorder", "TrialWriter", "RunLog", "LogError", "read_run", "load_runs", "find_logs", "recover",
-           "inspect_log", "default_runs_dir", "run_folder_name", "TOPICS"]
+           "inspect_log", "RecordingError", "default_runs_dir", "run_folder_name", "TOPICS"]

@@ -304,32 +304,55 @@ def inspect_log(path: str | Path) -> dict:
             "outcome": meta.get("outcome", {"status": "unfinished"})}
 
 
-def recover(path: str | Path, out: str | Path | None = None) -> Path:
+def recover(path: str | Path, out: str | Path | None = None, *, force: bool = False) -> Path:
     """Rewrite every complete step of a (possibly unfinished) log into a valid, finished file.
 
     The outcome is ``recovered`` with the number of steps kept. Returns the new file's path
-    (default: ``<name>.recovered.mcap`` beside the input).
+    (default: ``<name>.recovered.mcap`` beside the input). Atomic: the file is written beside its
+    destination under a temporary name that scans ignore (``.<name>.<pid>.partial``), fsynced, then
+    renamed with ``os.replace``; on any failure (a full disk) the temporary file is removed and nothing is
+    left that :func:`find_logs` would pick up.
+
+    Raises:
+        LogError: unreadable source, an existing destination without ``force``, or a failed write.
     """
+    import os
+    import secrets
+
     from .writer import TrialWriter
 
     src = _check_path(Path(path))
-    log = read_run(src)
     dst = Path(out) if out is not None else src.with_suffix(".recovered.mcap")
+    if dst.exists() and not force:
+        raise LogError(f"{dst}: already exists; pass force=True (--force) to replace it")
+    if dst.resolve() == src.resolve():
+        raise LogError(f"{dst}: the output would replace its own source; choose another --out")
+    log = read_run(src)
     model = log.config.get("model", {})
     names = {"state": list(model.get("state_names", [])) + list(model.get("param_names", [])),
              "action": list(model.get("action_names", [])), "observation": list(model.get("observation_names", []))}
-    w = TrialWriter(dst, config=log.config, run_info={**log.run, "recovered_from": str(src)}, names=names,
-                    dt=float(model.get("dt", 1.0)), scene=log.config.get("scenario", {}).get("model")
-                    == "planar-manipulation")
+    tmp = dst.parent / f".{dst.name}.{os.getpid()}.{secrets.token_hex(3)}.partial"
+    scene = model.get("class") == "PlanarManipulation" or \
+        log.config.get("scenario", {}).get("model") == "planar-manipulation"
     try:
-        for t in range(log.steps):
-            p = {k: v for k, v in log.planner[t].items() if k not in ("step", "time_s")}
-            w.write_step(t, {"state": log.states[t + 1].tolist(), "mean": log.means[t + 1].tolist(),
-                             "cov": log.covs[t + 1].flatten().tolist(), "action": log.actions[t].tolist(),
-                             "observation": log.observations[t].tolist(), "reward": float(log.rewards[t]),
-                             "belief_reward": float(log.belief_rewards[t]), "planner": p,
-                             "timing": log.timing[t],
-                             "update_ok": bool(log.update_ok[t])})
+        w = TrialWriter(tmp, config=log.config, run_info={**log.run, "recovered_from": str(src)}, names=names,
+                        dt=float(model.get("dt", 1.0)), scene=scene)
+        try:
+            for t in range(log.steps):
+                p = {k: v for k, v in log.planner[t].items() if k not in ("step", "time_s")}
+                w.write_step(t, {"state": log.states[t + 1].tolist(), "mean": log.means[t + 1].tolist(),
+                                 "cov": log.covs[t + 1].flatten().tolist(), "action": log.actions[t].tolist(),
+                                 "observation": log.observations[t].tolist(), "reward": float(log.rewards[t]),
+                                 "belief_reward": float(log.belief_rewards[t]), "planner": p,
+                                 "timing": log.timing[t],
+                                 "update_ok": bool(log.update_ok[t])})
+        finally:
+            w.close(status="recovered" if not log.complete else log.outcome.get("status", "complete"), sync=True)
+        os.replace(tmp, dst)
+    except OSError as e:
+        raise LogError(f"{dst}: could not write the recovered file ({e.strerror or e}); nothing was "
+                       f"replaced") from None
     finally:
-        w.close(status="recovered" if not log.complete else log.outcome.get("status", "complete"))
+        if tmp.exists():
+            tmp.unlink()
     return dst

@@ -8,6 +8,7 @@ import math
 import os
 import platform
 import re
+import secrets
 import subprocess
 from pathlib import Path
 from typing import Any, Sequence
@@ -16,7 +17,7 @@ import torch
 
 from .schemas import FOXGLOVE_SCHEMAS, FORMAT_VERSION, SCHEMAS, TOPICS, schema_bytes
 
-__all__ = ["RunRecorder", "TrialWriter", "default_runs_dir", "run_folder_name", "to_json"]
+__all__ = ["RunRecorder", "TrialWriter", "RecordingError", "default_runs_dir", "run_folder_name", "to_json"]
 
 PROFILE = "torchbamdp"
 
@@ -31,12 +32,43 @@ def _slug(text: str) -> str:
 
 
 def run_folder_name(model: str, planner: str, *, seed: int | None = None, when: _dt.datetime | None = None) -> str:
-    """``YYYYmmdd-HHMMSS_<model>_<planner>[_seed<S>]``: sorts by time and says what the run is."""
+    """``YYYYmmdd-HHMMSS-mmm_<model>_<planner>[_seed<S>]_<6 random hex>``: sorts by time, says what the run
+    is, and is unique across processes (the random tag; folders are also created exclusively)."""
     when = when or _dt.datetime.now()
-    parts = [when.strftime("%Y%m%d-%H%M%S-%f")[:-3], _slug(model), _slug(planner)]
+    parts = [when.strftime("%Y%m%d-%H%M%S-%f")[:-3], _slug(model) or "model", _slug(planner) or "planner"]
     if seed is not None:
         parts.append(f"seed{seed}")
+    parts.append(secrets.token_hex(3))
     return "_".join(parts)
+
+
+class RecordingError(ValueError):
+    """A run that cannot be recorded as asked (folder taken, too many files), raised before any step."""
+
+
+def _ensure_open_files(n: int, folder: Path) -> None:
+    """Raise RecordingError before anything is written if ``n`` more files cannot be open at once (after
+    raising the soft limit towards the hard one)."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover
+        return
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY:
+        return
+    in_use = len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else 16
+    need = in_use + n + 16
+    if need <= soft:
+        return
+    if hard == resource.RLIM_INFINITY or need <= hard:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (need if hard == resource.RLIM_INFINITY else hard, hard))
+            return
+        except (ValueError, OSError):
+            pass
+    raise RecordingError(f"trials: recording {n} trials keeps {n} files open, more than the open-file limit "
+                         f"allows ({soft}, {in_use} in use; `ulimit -n`); record fewer trials per run, raise "
+                         f"the limit, or pass record=False / --no-record (nothing was written to {folder})")
 
 
 def _clean(x: Any) -> Any:
@@ -102,7 +134,11 @@ class TrialWriter:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
-        self._fh = open(self.path, "wb")
+        try:
+            self._fh = open(self.path, "xb")  # exclusive: never write over (or into) another run's file
+        except FileExistsError:
+            raise RecordingError(f"{self.path}: already exists (another run recording into the same folder?); "
+                                 f"record into a new folder") from None
         # Unchunked: every record goes straight to the file, so a flush per step is cheap and a killed writer
         # loses nothing already flushed; the summary still indexes channels, statistics and metadata.
         self._w = Writer(self._fh, use_chunking=False, compression=CompressionType.NONE)
@@ -177,8 +213,9 @@ class TrialWriter:
         self._add("/tf", t_ns, {"timestamp": ts, "parent_frame_id": "world", "child_frame_id": "box",
                                 "translation": {"x": s[0], "y": s[1], "z": 0.0}, "rotation": quat(s[2])})
 
-    def close(self, *, status: str, total_reward: float | None = None) -> None:
-        """Write the outcome (metadata ``outcome``, last) and the summary, then close the file."""
+    def close(self, *, status: str, total_reward: float | None = None, sync: bool = False) -> None:
+        """Write the outcome (metadata ``outcome``, last) and the summary, then close the file (``sync``:
+        fsync it first, for atomic replacement)."""
         if self._closed:
             return
         self._closed = True
@@ -187,6 +224,9 @@ class TrialWriter:
                                              "total_reward": to_json(self.cumulative if total_reward is None
                                                                      else total_reward).decode()})
             self._w.finish()
+            if sync:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
         finally:
             self._fh.close()
 
@@ -206,15 +246,22 @@ class RunRecorder:
 
     def __init__(self, folder: Path, *, config: dict, trials: int, names: dict, dt: float,
                  trial_ids: Sequence[int] | None = None, seed: int | None = None, scene: bool = False,
-                 initial: dict | None = None) -> None:
+                 initial: dict | None = None, planner_seed: int | None = None,
+                 exclusive_folder: bool = False) -> None:
         self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
         ids = list(range(trials)) if trial_ids is None else [int(i) for i in trial_ids]
+        _ensure_open_files(len(ids), self.folder)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=not exclusive_folder)
+        except FileExistsError:
+            raise RecordingError(f"{self.folder}: run folder already exists; record into a new folder") from None
+        except OSError as e:
+            raise RecordingError(f"{self.folder}: cannot create the record folder ({e.strerror or e})") from None
         versions, rev = _versions(), _git_revision()
         self.writers = []
         for row, i in enumerate(ids):
-            info = {"trial": i, "trials": trials, "seed": seed, "versions": versions, "git_revision": rev,
-                    "created": _dt.datetime.now().isoformat(timespec="seconds")}
+            info = {"trial": i, "trials": trials, "seed": seed, "planner_seed": planner_seed, "versions": versions,
+                    "git_revision": rev, "created": _dt.datetime.now().isoformat(timespec="seconds")}
             if initial is not None:
                 info["initial_state"] = initial["state"][row].tolist()
                 info["initial_mean"] = initial["mean"][row].tolist()
