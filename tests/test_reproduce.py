@@ -280,4 +280,4 @@ def test_sweep_through_an_executor_gives_the_rows_of_the_plain_loop(tmp_path):
     viaex = run_sweep(sw, trials=2, steps=3, out=tmp_path / "ex", executor=LocalExecutor())
     keys = ("swept", "x", "planner", "trials", "mean_total_reward", "sem")
     assert [{k: r[k] for k in keys} for r in viaex] == [{k: r[k] for k in keys} for r in plain]
-    assert (tmp_path / "ex" / "s.csv").is_file() and len(list((tmp_path / "ex").rglob("*.mcap"))) == 8
+    assert len(list((tmp_path / "ex").glob("*.csv"))) == 1 and len(list((tmp_path / "ex").rglob("*.mcap"))) == 8

@@ -147,7 +147,7 @@ def run_task(task: Task, out: str | Path, *, on_step: Callable[[int, dict], None
     planner = task.spec.make(task.scenario)
     t0 = time.perf_counter()
     tr = simulate(task.scenario, planner, trials=len(task.trial_ids), steps=task.steps,
-                  generator=torch.Generator().manual_seed(task.seed), trial_ids=list(task.trial_ids),
+                  trial_ids=list(task.trial_ids),
                   order=task.spec.order, record=tmp, seed=task.seed, planner_name=task.spec.label, on_step=on_step,
                   extra_config={"sweep": {"name": task.experiment, "swept": task.swept, "x": task.x,
                                           "planner": task.spec.label, "case": task.case, **dict(task.extra)}})
@@ -165,7 +165,7 @@ def run_task(task: Task, out: str | Path, *, on_step: Callable[[int, dict], None
     ms = float(tr.plan_time_s.median()) * 1e3 / B
     rows = []
     for i, tid in enumerate(task.trial_ids):
-        rows.append({"experiment": task.experiment, "model": task.scenario.model, "case": task.case,
+        rows.append({"experiment": task.experiment, "model": task.scenario.model_label, "case": task.case,
                      "swept": task.swept, "x": task.x, **dict(task.extra), "planner": task.spec.label,
                      "trial": int(tid), "seed": task.seed, "steps": task.steps, "total_reward": float(totals[i]),
                      "belief_total_reward": float(btotals[i]), "update_failures": int(fails[i]),

@@ -548,7 +548,8 @@ def _check_manifest(out: Path, settings: dict) -> None:
 def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None = None, quick_mode: bool = False,
               only: Sequence[str | Experiment] | None = None, ablations: bool = False, executor: Executor | None = None,
               seed: int = 0, chunk: int | None = None, figures: bool = True, command: str = "",
-              progress: Callable[[str], None] | None = None) -> dict:
+              progress: Callable[[str], None] | None = None,
+              on_task: Callable[[int, int, Task, float], None] | None = None) -> dict:
     """Run the selected experiments into ``out`` (resumable) and write the CSVs, figures and ``report.md``.
 
     Args:
@@ -566,7 +567,8 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
         chunk: trials per task (default: all trials of a case in one batched task).
         figures: draw the figures.
         command: the command line, written into the report.
-        progress: called with one line per finished task.
+        progress: called with one-line messages (resumption, each finished task).
+        on_task: called as ``on_task(done, total, task, seconds)`` after each task (progress bars).
 
     Returns: ``{"report": path, "ran": tasks run now, "skipped": tasks found complete, "seconds": wall time,
     "experiments": {name: {"summary", "paired", "figures", "seconds"}}}``.
@@ -609,7 +611,9 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
         progress(f"resuming: {skipped} tasks already complete, {len(todo)} to run")
 
     def prog(i: int, n: int, task: Task, sec: float) -> None:
-        if progress:
+        if on_task:
+            on_task(i, n, task, sec)
+        elif progress:
             progress(f"[{i}/{n}] {task.key} ({len(task.trial_ids)} trials, {sec:.1f} s)")
 
     executor.run(todo, out, progress=prog)
@@ -634,38 +638,3 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
     result["report"] = out / "report.md"
     result["seconds"] = wall
     return result
-
-
-# ----- command line (called from torchbamdp.cli) -----------------------------------------------------------
-
-def add_arguments(p) -> None:
-    """The ``reproduce`` subcommand's options on an argparse parser."""
-    p.add_argument("--trials", type=int, default=None, help="paired trials per case (default 30; --quick: 3)")
-    p.add_argument("--steps", type=int, default=None, help="steps per trial (default 100; --quick: 20)")
-    p.add_argument("--out", default="reproduction", help="output folder (default ./reproduction); an existing "
-                                                        "folder of a killed run is resumed")
-    p.add_argument("--quick", action="store_true", help="3 trials, 20 steps, small MCTS n (a smoke run)")
-    p.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT",
-                   help=f"run only these experiments: {', '.join(EXPERIMENTS)}")
-    p.add_argument("--ablations", action="store_true", help="also run the ablations (1D, sigma 0.1 and 1.0)")
-    p.add_argument("--executor", choices=("local", "ray"), default="local",
-                   help="local (default, in this process) or ray (pip install -e '.[ray]')")
-    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
-    p.add_argument("--chunk", type=int, default=None,
-                   help="trials per task (default: all trials of a case; with Ray smaller chunks spread better)")
-    p.add_argument("--seed", type=int, default=0, help="environment seed shared by every planner (default 0)")
-    p.add_argument("--no-figures", action="store_true", help="do not draw figures")
-
-
-def run_cli(args) -> int:
-    """The ``reproduce`` subcommand."""
-    from .executors import make_executor
-
-    ex = make_executor(args.executor, address=args.address, num_cpus=args.num_cpus)
-    res = reproduce(args.out, trials=args.trials, steps=args.steps, quick_mode=args.quick, only=args.only,
-                    ablations=args.ablations, executor=ex, seed=args.seed, chunk=args.chunk,
-                    figures=not args.no_figures, command="torchbamdp " + " ".join(sys.argv[1:]),
-                    progress=lambda m: sys.stderr.write(m + "\n"))
-    print(f"{res['report']}  ({res['ran']} tasks run, {res['skipped']} already complete, {res['seconds']:.1f} s)")
-    return 0
