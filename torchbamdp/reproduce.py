@@ -22,7 +22,6 @@ import csv
 import json
 import math
 import platform
-import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -376,7 +375,8 @@ def render_section(exp: Experiment, summary: Sequence[dict], paired: Sequence[di
                      f"{_fmt(r['sem'])} | {_fmt(r['paper_mean'])} +- {_fmt(r['paper_sem'])} | "
                      f"{_fmt(r['ratio_to_paper'], 2)} | {_fmt(r['ms_per_step'], 2)} |")
     lines += ["", "Paired differences (same trials: same true mass and noise; > 0: A collects more reward):", "",
-              "| case | A - B | n | difference +- SE | bootstrap 95% CI | paired t-test p |", "|---|---|---|---|---|---|"]
+              "| case | A - B | n | difference +- SE | bootstrap 95% CI | paired t-test p |",
+              "|---|---|---|---|---|---|"]
     for r in paired:
         lines.append(f"| {r['label']} | {r['a']} - {r['b']} | {r['n']} | {_fmt(r['diff'])} +- {_fmt(r['se'])} | "
                      f"[{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}] | {_p(r['p_value'])} |")
@@ -390,8 +390,9 @@ def render_section(exp: Experiment, summary: Sequence[dict], paired: Sequence[di
 
 
 def render_report(sections: Sequence[str], *, settings: Mapping[str, Any], wall_s: float,
-                  times: Mapping[str, float]) -> str:
-    """The whole report: header (command, settings, versions, git revision, run time), then the sections."""
+                  times: Mapping[str, float], revision: str | None = None) -> str:
+    """The whole report: header (command, settings, versions, git revision, run time), then the sections.
+    ``revision``: the git revision the run started at (default: the current one)."""
     from .recording.writer import _git_revision, _versions
 
     vers = dict(_versions())
@@ -406,9 +407,10 @@ def render_report(sections: Sequence[str], *, settings: Mapping[str, Any], wall_
         vers["ray"] = ray.__version__
     except ImportError:
         pass
+    rev = (revision if revision is not None else _git_revision()) or "unknown"
     lines = ["# torchbamdp reproduction report", "",
              f"Command: `{settings.get('command', '')}`", "",
-             f"Git revision: `{_git_revision() or 'unknown'}`; platform: {platform.platform()}, "
+             f"Git revision: `{rev}`; platform: {platform.platform()}, "
              f"{platform.processor() or platform.machine()}.", "",
              "Versions: " + ", ".join(f"{k} {v}" for k, v in sorted(vers.items())), "",
              "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items() if k != "command"), "",
@@ -573,7 +575,10 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
     Returns: ``{"report": path, "ran": tasks run now, "skipped": tasks found complete, "seconds": wall time,
     "experiments": {name: {"summary", "paired", "figures", "seconds"}}}``.
     """
+    from .recording.writer import _git_revision
+
     t_start = time.perf_counter()
+    revision = _git_revision()
     out = Path(out)
     trials = trials if trials is not None else (QUICK_TRIALS if quick_mode else 30)
     steps = steps if steps is not None else (QUICK_STEPS if quick_mode else 100)
@@ -633,7 +638,7 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
         sections.append(render_section(e, summary, paired, seconds=secs, tasks=len(all_tasks[e.name]), figure=fig))
         result["experiments"][e.name] = {"summary": summary, "paired": paired, "figures": figs, "seconds": secs}
     wall = time.perf_counter() - t_start
-    report = render_report(sections, settings=settings, wall_s=wall, times=times)
+    report = render_report(sections, settings=settings, wall_s=wall, times=times, revision=revision)
     (out / "report.md").write_text(report)
     result["report"] = out / "report.md"
     result["seconds"] = wall
