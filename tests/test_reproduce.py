@@ -78,9 +78,10 @@ def test_mpc_swapped_initial_state_plans_from_the_exchanged_estimate():
     swapped = mean.clone()
     swapped[:, 0], swapped[:, 1] = mean[:, 1], mean[:, 0]
     quirk = MPC(model, MPCConfig(swap_initial_state=True)).plan(tb.Belief(mean, b.cov))
-    plain = MPC(model).plan(tb.Belief(swapped, b.cov))
+    plain_mpc = MPC(model)
+    plain = plain_mpc.plan(tb.Belief(swapped, b.cov))
     torch.testing.assert_close(quirk.action, plain.action, atol=1e-5, rtol=0)
-    assert not torch.allclose(quirk.action, MPC(model).plan(tb.Belief(mean, b.cov)).action, atol=1e-3)
+    assert not torch.allclose(quirk.action, plain_mpc.plan(tb.Belief(mean, b.cov)).action, atol=1e-3)
     with pytest.raises(ValueError, match="swap_initial_state"):
         MPCConfig(swap_initial_state=1)
 
@@ -125,11 +126,11 @@ def test_catalogue_uses_the_papers_settings_and_pairs_every_planner_on_the_same_
         experiment("fig-9")
 
 
-def _tiny_experiment():
+def _tiny_experiment(sigmas=(0.1, 1.0), mpc=True):
     base = tb.default_scenario().replace(steps=4)
-    cases = tuple(Case(base.replace(process_noise_std=s), "process_noise_std", s) for s in (0.1, 1.0))
-    specs = (PlannerSpec("MPC", "mpc", paper_label="MPC"), PlannerSpec("rollout", "rollout"),
-             PlannerSpec("MCTS n=4", "mcts", iterations=4, in_flight=2))
+    cases = tuple(Case(base.replace(process_noise_std=s), "process_noise_std", s) for s in sigmas)
+    specs = (PlannerSpec("MPC", "mpc", paper_label="MPC"),) * mpc + (
+        PlannerSpec("rollout", "rollout"), PlannerSpec("MCTS n=4", "mcts", iterations=4, in_flight=2))
     return Experiment("tiny", "process1D", "a tiny check", cases, specs,
                       (("MCTS n=4", "MPC"), ("rollout", "MPC")), xlabel="sigma")
 
@@ -140,18 +141,18 @@ def _read(path: Path, drop=TIMING) -> list[dict]:
 
 
 def test_reproduce_resumes_chunks_do_not_change_rows_and_no_partial_logs_remain(tmp_path):
-    exp = _tiny_experiment()
-    a = reproduce(tmp_path / "a", only=[exp], trials=3, steps=4, figures=False)
-    assert a["ran"] == 6 and a["skipped"] == 0
+    exp = _tiny_experiment((1.0,), mpc=False)  # (MPC's cvxpy compile is slow; MPC rows are checked with Ray)
+    a = reproduce(tmp_path / "a", only=[exp], trials=3, steps=3, figures=False)
+    assert a["ran"] == 2 and a["skipped"] == 0
     rows_a = _read(tmp_path / "a" / "tiny_trials.csv")
-    assert len(rows_a) == 2 * 3 * 3
+    assert len(rows_a) == 2 * 3
     # the same trials in chunks of 2 + 1 give the same rows (each trial has its own random streams)
-    c = reproduce(tmp_path / "c", only=[exp], trials=3, steps=4, chunk=2, figures=False)
-    assert c["ran"] == 12
+    c = reproduce(tmp_path / "c", only=[exp], trials=3, steps=3, chunk=2, figures=False)
+    assert c["ran"] == 4
     assert _read(tmp_path / "c" / "tiny_trials.csv", drop=TIMING + ("log",)) == \
         [{k: v for k, v in r.items() if k != "log"} for r in rows_a]
     # kill one task: its folder gone, a half-written .partial folder left behind; the rerun runs it alone
-    task = build_tasks(exp, trials=3, steps=4, seed=0)[3]
+    task = build_tasks(exp, trials=3, steps=3, seed=0)[1]
     final = tmp_path / "a" / task.key
     for p in final.iterdir():
         p.unlink()
@@ -159,14 +160,14 @@ def test_reproduce_resumes_chunks_do_not_change_rows_and_no_partial_logs_remain(
     stale = final.with_name(final.name + PARTIAL + "dead")
     stale.mkdir()
     (stale / "trial_000.mcap").write_bytes(b"\x89MCAP0\r\nhalf")
-    b = reproduce(tmp_path / "a", only=[exp], trials=3, steps=4, figures=False)
-    assert b["ran"] == 1 and b["skipped"] == 5
+    b = reproduce(tmp_path / "a", only=[exp], trials=3, steps=3, figures=False)
+    assert b["ran"] == 1 and b["skipped"] == 1
     assert _read(tmp_path / "a" / "tiny_trials.csv") == rows_a
     logs = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a" / "logs").rglob("*.mcap"))
-    assert len(logs) == 18 and not any(PARTIAL in str(p) for p in logs)
-    assert all(tb.recording.read_run(tmp_path / "a" / p).complete for p in logs[:3])
+    assert len(logs) == 6 and not any(PARTIAL in str(p) for p in logs)
+    assert all(tb.recording.read_run(tmp_path / "a" / p).complete for p in logs)
     with pytest.raises(ValueError, match="trials"):
-        reproduce(tmp_path / "a", only=[exp], trials=4, steps=4, figures=False)
+        reproduce(tmp_path / "a", only=[exp], trials=4, steps=3, figures=False)
 
 
 def test_summary_paired_table_and_report_hold_the_known_numbers():

@@ -371,9 +371,9 @@ def render_section(exp: Experiment, summary: Sequence[dict], paired: Sequence[di
     lines += ["| case | planner | trials | ours mean +- SE | paper mean +- SE | ours / paper | ms per step |",
               "|---|---|---|---|---|---|---|"]
     for r in summary:
+        paper = "-" if not math.isfinite(r["paper_mean"]) else f"{_fmt(r['paper_mean'])} +- {_fmt(r['paper_sem'])}"
         lines.append(f"| {r['label']} | {r['planner']} | {r['trials']} | {_fmt(r['mean_total_reward'])} +- "
-                     f"{_fmt(r['sem'])} | {_fmt(r['paper_mean'])} +- {_fmt(r['paper_sem'])} | "
-                     f"{_fmt(r['ratio_to_paper'], 2)} | {_fmt(r['ms_per_step'], 2)} |")
+                     f"{_fmt(r['sem'])} | {paper} | {_fmt(r['ratio_to_paper'], 2)} | {_fmt(r['ms_per_step'], 2)} |")
     lines += ["", "Paired differences (same trials: same true mass and noise; > 0: A collects more reward):", "",
               "| case | A - B | n | difference +- SE | bootstrap 95% CI | paired t-test p |",
               "|---|---|---|---|---|---|"]
