@@ -489,7 +489,9 @@ def _plot_heatmap(exp: Experiment, paired: Sequence[dict], out_dir: Path) -> lis
     umax = sorted({r["u_max"] for r in rs})
     mstd = sorted({r["initial_mass_std"] for r in rs})
     vmax = max([abs(r["diff"]) for r in rs] + [1.0])
-    fig, axes = plt.subplots(1, max(1, len(meas)), figsize=(4 * max(1, len(meas)), 3.6), squeeze=False)
+    k_panels = max(1, len(meas))
+    fig, axes = plt.subplots(1, k_panels + 1, figsize=(4 * k_panels + 0.6, 3.6), squeeze=False,
+                             gridspec_kw={"width_ratios": [1.0] * k_panels + [0.06]})
     im = None
     for k, r_std in enumerate(meas):
         ax = axes[0][k]
@@ -511,7 +513,7 @@ def _plot_heatmap(exp: Experiment, paired: Sequence[dict], out_dir: Path) -> lis
         ax.set_ylabel("u_max")
         ax.set_title(f"measurement noise std {r_std:g}", fontsize=9)
     if im is not None:
-        fig.colorbar(im, ax=axes[0].tolist(), label=f"{exp.comparisons[0][0]} - {exp.comparisons[0][1]}")
+        fig.colorbar(im, cax=axes[0][-1], label=f"{exp.comparisons[0][0]} - {exp.comparisons[0][1]}")
     fig.suptitle("paired difference (blue: MCTS better; * p < 0.05)", fontsize=9)
     return _save(fig, out_dir, exp.name)
 
