@@ -51,7 +51,10 @@ def test_round_trip_equals_the_trajectory(tmp_path):
         q = log.planner[0]
         assert len(q["root_q"]) == DPWConfig.paper_1d(n_iterations=20).action_slots and q["tree_size"] == 21
         df = read_run(p, dataframe=True)
-        assert len(df) == 6 and "mean.m" in df.columns and "u.f" in df.columns
+        assert len(df) == 7 and "mean.m" in df.columns and "u.f" in df.columns  # t = 0 .. 6
+        np.testing.assert_array_equal(df["true.m"].to_numpy(), tr.states[i, :, 2].numpy())
+        assert df["time_s"].iloc[0] == 0.0 and df["step"].iloc[0] == 0 and np.isnan(df["u.f"].iloc[-1])
+        np.testing.assert_array_equal(df["u.f"].to_numpy()[:-1], tr.actions[i, :, 0].numpy())
 
 
 def test_every_message_is_strict_json_with_step_and_sim_time(tmp_path):
@@ -193,7 +196,9 @@ def test_recording_is_on_by_default(tmp_path, monkeypatch):
 def test_foxglove_layout_paths_name_real_topics_and_fields():
     from torchbamdp.recording.schemas import SCHEMAS
 
-    layout = json.loads((Path(__file__).parents[1] / "data" / "foxglove_layout.json").read_text())
+    from torchbamdp.plots import data_file
+
+    layout = json.loads(data_file("foxglove_layout.json").read_text())
     for key, panel in layout["configById"].items():
         for p in panel.get("paths", []):
             topic, field = p["value"].split(".", 1)
@@ -201,19 +206,6 @@ def test_foxglove_layout_paths_name_real_topics_and_fields():
             assert field.split(".")[0].split("[")[0] in SCHEMAS[TOPICS[topic]]["properties"], p["value"]
         for topic in panel.get("topics", {}):
             assert topic in ("/scene", "/tf")
-
-
-def test_log_analysis_notebook_runs(tmp_path, monkeypatch):
-    import nbformat
-    from nbclient import NotebookClient
-
-    monkeypatch.setenv("NB_TRIALS", "2")
-    monkeypatch.setenv("NB_STEPS", "5")
-    monkeypatch.setenv("NB_OUT", str(tmp_path / "nb"))
-    nb = nbformat.read(Path(__file__).parents[1] / "notebooks" / "log_analysis.ipynb", as_version=4)
-    NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
-    outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
-    assert "cases written" in outputs and "complete" in outputs
 
 
 def test_a_diverged_filter_update_does_not_crash_the_run(tmp_path):
@@ -247,3 +239,59 @@ def test_innovation_log_likelihood_is_nan_not_an_exception_for_a_singular_s():
                             torch.zeros(1, 1, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64),
                             innovation=True)
     assert torch.isnan(inn.log_likelihood).all()
+
+
+def _foxglove_json_schema(descriptor, defs=None):
+    """A JSON Schema built from Foxglove's published protobuf definition (foxglove-schemas-protobuf), following
+    Foxglove's JSON conventions: every field required, time as {sec, nsec}, enums as integers, bytes as
+    base64 strings. Nothing about the message is written by hand here."""
+    from google.protobuf.descriptor import FieldDescriptor as F
+
+    scalar = {F.TYPE_DOUBLE: {"type": "number"}, F.TYPE_FLOAT: {"type": "number"},
+              F.TYPE_BOOL: {"type": "boolean"}, F.TYPE_STRING: {"type": "string"},
+              F.TYPE_BYTES: {"type": "string", "contentEncoding": "base64"}, F.TYPE_ENUM: {"type": "integer"}}
+    for t in (F.TYPE_INT32, F.TYPE_INT64, F.TYPE_SINT32, F.TYPE_SINT64, F.TYPE_SFIXED32, F.TYPE_SFIXED64):
+        scalar[t] = {"type": "integer"}
+    for t in (F.TYPE_UINT32, F.TYPE_UINT64, F.TYPE_FIXED32, F.TYPE_FIXED64):
+        scalar[t] = {"type": "integer", "minimum": 0}
+    time = {"type": "object", "required": ["sec", "nsec"], "additionalProperties": False,
+            "properties": {"sec": {"type": "integer", "minimum": 0},
+                           "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+
+    def field(f):
+        if f.type == F.TYPE_MESSAGE:
+            name = f.message_type.full_name
+            item = time if name in ("google.protobuf.Timestamp", "google.protobuf.Duration") else \
+                _foxglove_json_schema(f.message_type)
+        else:
+            item = scalar[f.type]
+        repeated = f.is_repeated if hasattr(f, "is_repeated") else f.label == F.LABEL_REPEATED
+        return {"type": "array", "items": item} if repeated else item
+
+    return {"type": "object", "title": descriptor.full_name, "required": [f.name for f in descriptor.fields],
+            "properties": {f.name: field(f) for f in descriptor.fields}}
+
+
+def test_scene_and_tf_validate_against_foxglove_published_schemas(tmp_path):
+    pytest.importorskip("foxglove_schemas_protobuf")
+    jsonschema = pytest.importorskip("jsonschema")
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    validators = {"foxglove.SceneUpdate": jsonschema.Draft7Validator(_foxglove_json_schema(SceneUpdate.DESCRIPTOR)),
+                  "foxglove.FrameTransform": jsonschema.Draft7Validator(
+                      _foxglove_json_schema(FrameTransform.DESCRIPTOR))}
+    assert "models" in validators["foxglove.SceneUpdate"].schema["properties"]["entities"]["items"]["required"]
+    sc = tb.default_scenario("planar-manipulation")
+    tr = tb.simulate(sc, PositionController(sc.make_model(), 8.0), trials=1, steps=3, record=tmp_path / "r")
+    checked = 0
+    for topic, schema, data, _ in _strict_messages(tr.log_paths[0]):
+        if topic in ("/scene", "/tf"):
+            errors = [e.message for e in validators[schema].iter_errors(data)]
+            assert not errors, (topic, errors[:3])
+            checked += 1
+    assert checked == 6
+    # the check can fail: an entity without one of Foxglove's required fields is rejected
+    bad = next(d for t, _, d, _ in _strict_messages(tr.log_paths[0]) if t == "/scene")
+    del bad["entities"][0]["texts"]
+    assert not validators["foxglove.SceneUpdate"].is_valid(bad)

@@ -6,22 +6,32 @@ import math
 from pathlib import Path
 from typing import Iterable
 
-__all__ = ["plot_sweep", "plot_profiles", "paper_results", "paper_points", "summarize"]
+__all__ = ["plot_sweep", "plot_profiles", "sweep_figures", "profile_figure", "profile_labels", "paper_results",
+           "paper_points", "summarize", "data_file", "PAPER_STEPS"]
 
 _SWEPT_TO_PAPER = {"process_noise_std": "process_noise_std", "initial_mass_std": "initial_mass_std",
                    "reward_function": "reward_function"}
 _MODEL_TO_PAPER = {"double-integrator": "double_integrator", "planar-manipulation": "planar_manipulation"}
 
 
+def data_file(name: str):
+    """A file shipped inside the package (``torchbamdp/data/<name>``: ``paper_results.csv``,
+    ``foxglove_layout.json``) as an ``importlib.resources`` Traversable (``.read_text()``, ``.open()``)."""
+    from importlib.resources import files
+
+    f = files("torchbamdp").joinpath("data", name)
+    if not f.is_file():
+        raise FileNotFoundError(f"torchbamdp/data/{name}: not in the installed package (a broken install?)")
+    return f
+
+
 def paper_results():
-    """The paper's figure values (``data/paper_results.csv``) as a DataFrame, or None if not found."""
+    """The paper's figure values (``torchbamdp/data/paper_results.csv``, shipped in the package) as a
+    DataFrame."""
     import pandas as pd
 
-    for base in (Path(__file__).resolve().parents[1] / "data", Path.cwd() / "data"):
-        f = base / "paper_results.csv"
-        if f.is_file():
-            return pd.read_csv(f)
-    return None
+    with data_file("paper_results.csv").open("r") as fh:
+        return pd.read_csv(fh)
 
 
 def paper_points(model: str, swept: str):
@@ -47,84 +57,128 @@ def summarize(table):
     return out
 
 
-def plot_sweep(table, out_dir: str | Path, *, name: str = "sweep") -> list[Path]:
-    """Total reward against the swept variable, one line per planner, standard-error bars, the paper's
-    values overlaid (dashed) where they exist. Writes ``<name>.png`` and ``<name>.pdf``."""
-    import matplotlib
+PAPER_STEPS = 100  # the paper's figures are 100-step trials
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def sweep_figures(table) -> dict:
+    """Figures (``matplotlib.figure.Figure``, no pyplot state; display them in a notebook with
+    ``display(fig)`` or save them) of total reward against the swept variable, one per (model, swept),
+    one line per planner with standard-error bars, the paper's values overlaid (dashed) where they exist.
+
+    When the runs' steps differ from the paper's 100 the overlay is labelled so and a ``UserWarning`` says
+    that the curves are not comparable."""
+    import warnings
+
+    from matplotlib.figure import Figure
 
     summ = summarize(table)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
+    t = table[table["status"] == "complete"]
+    figs = {}
     for (swept, model), part in summ.groupby(["sweep.swept", "scenario.model"]):
-        fig, ax = plt.subplots(figsize=(5, 3.5))
+        fig = Figure(figsize=(5, 3.5))
+        ax = fig.add_subplot()
         for planner, rows in part.groupby("sweep.planner"):
             rows = rows.sort_values("sweep.x")
             ax.errorbar(rows["sweep.x"], rows["mean"], yerr=rows["sem"], marker="o", capsize=3, label=planner)
         pp = paper_points(model, swept)
-        if pp is not None:
+        if pp is not None and len(pp):
+            sel = t[(t["sweep.swept"] == swept) & (t["scenario.model"] == model)]
+            steps = sorted({int(v) for v in sel["steps"].dropna()}) if "steps" in sel else []
+            differs = bool(steps) and steps != [PAPER_STEPS]
+            if differs:
+                warnings.warn(f"{model} {swept}: these runs have {', '.join(map(str, steps))} steps per trial, the "
+                              f"paper's values are for {PAPER_STEPS}; the dashed paper curves are not comparable",
+                              UserWarning, stacklevel=2)
+            tag = f" ({PAPER_STEPS} steps)" if differs else ""
             for planner, rows in pp.groupby("planner"):
                 rows = rows.sort_values("x")
                 ax.errorbar(rows["x"], rows["mean_total_reward"], yerr=rows["sem"], ls="--", alpha=0.6,
-                            capsize=2, label=f"paper {planner}")
+                            capsize=2, label=f"paper {planner}{tag}")
         if swept in ("process_noise_std", "initial_mass_std"):
             ax.set_xscale("log")
         ax.set_xlabel(swept)
         ax.set_ylabel("total reward")
         ax.set_title(f"{model}: {swept}")
         ax.legend(fontsize=7)
-        paths += _save(fig, out_dir, f"{name}_{model}_{swept}")
+        fig.tight_layout()
+        figs[f"{model}_{swept}"] = fig
+    return figs
+
+
+def plot_sweep(table, out_dir: str | Path, *, name: str = "sweep") -> list[Path]:
+    """:func:`sweep_figures`, written as ``<name>_<model>_<swept>.png`` and ``.pdf`` under ``out_dir``."""
+    paths = []
+    for stem, fig in sweep_figures(table).items():
+        paths += _save(fig, Path(out_dir), f"{name}_{stem}")
     return paths
 
 
-def plot_profiles(logs: Iterable, out_dir: str | Path, *, name: str = "profile") -> list[Path]:
-    """Position, velocity, force and parameter-estimate profiles (the paper's Fig. profile) of runs
-    read with :func:`~torchbamdp.recording.read_run`; one line per run, the first actuated axis."""
-    import matplotlib
+def profile_labels(model_config: dict) -> dict:
+    """Axis labels and indices of a profile figure from a logged model configuration (``RunLog.config
+    ["model"]``): the first action's position and velocity states (``position_index``/``velocity_index``),
+    the action and the first parameter, by the model's own names."""
+    states = list(model_config.get("state_names", []))
+    params = list(model_config.get("param_names", []))
+    actions = list(model_config.get("action_names", [])) or ["u"]
+    pos = model_config.get("position_index")
+    vel = model_config.get("velocity_index")
+    if pos is None:  # logs written before the indices were recorded
+        pos = [states.index("p") if "p" in states else 0]
+        vel = [states.index("v") if "v" in states else (3 if len(states) > 3 else min(1, len(states) - 1))]
+    pi, vi = int(pos[0]), int(vel[0])
+    name = lambda i: states[i] if i < len(states) else str(i)  # noqa: E731
+    return {"position": pi, "velocity": vi, "param": len(states),
+            "labels": [f"{name(pi)} (position)", f"{name(vi)} (velocity)", f"{actions[0]} (action)",
+                       f"{params[0] if params else 'parameter'} estimate"]}
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def profile_figure(logs: Iterable):
+    """One figure (``matplotlib.figure.Figure``) of position, velocity, action and parameter-estimate
+    profiles (the paper's Fig. profile) of runs read with :func:`~torchbamdp.recording.read_run`; one line
+    per run, the first action's axis, labelled with the model's own state, action and parameter names."""
+    from matplotlib.figure import Figure
 
     logs = list(logs)
-    fig, axes = plt.subplots(4, 1, figsize=(6, 8), sharex=True)
+    fig = Figure(figsize=(6, 8))
+    axes = fig.subplots(4, 1, sharex=True)
+    labels = None
     for log in logs:
         model = log.config.get("model", {})
-        names = list(model.get("state_names", [])) + list(model.get("param_names", []))
+        lab = profile_labels(model)
+        labels = labels or lab["labels"]
         dt = float(model.get("dt", 1.0))
         t = [i * dt for i in range(log.states.shape[0])]
-        pos = names.index("p") if "p" in names else 0
-        vel = names.index("v") if "v" in names else (3 if len(model.get("state_names", [])) > 3 else 1)
-        par = len(model.get("state_names", []))
+        pos, vel, par = lab["position"], lab["velocity"], lab["param"]
         label = f"{log.config.get('planner', {}).get('class', '')} trial {log.run.get('trial')}"
         axes[0].plot(t, log.states[:, pos], label=label)
         axes[1].plot(t, log.states[:, vel])
         axes[2].step(t[:-1], log.actions[:, 0], where="post")
-        line, = axes[3].plot(t, log.means[:, par])
-        axes[3].axhline(log.states[0, par], color=line.get_color(), ls=":", lw=0.8)
-        sd = [math.sqrt(max(c[par, par], 0.0)) for c in log.covs]
-        axes[3].fill_between(t, log.means[:, par] - sd, log.means[:, par] + sd, color=line.get_color(), alpha=0.15)
-    axes[0].set_ylabel("position")
-    axes[1].set_ylabel("velocity")
-    axes[2].set_ylabel("force")
-    axes[3].set_ylabel("mass estimate")
+        if par < log.states.shape[1]:
+            line, = axes[3].plot(t, log.means[:, par])
+            axes[3].axhline(log.states[0, par], color=line.get_color(), ls=":", lw=0.8)
+            sd = [math.sqrt(max(c[par, par], 0.0)) for c in log.covs]
+            axes[3].fill_between(t, log.means[:, par] - sd, log.means[:, par] + sd, color=line.get_color(),
+                                 alpha=0.15)
+    for ax, text in zip(axes, labels or ["position", "velocity", "action", "parameter estimate"]):
+        ax.set_ylabel(text)
     axes[3].set_xlabel("time [s]")
-    axes[0].legend(fontsize=6)
-    return _save(fig, Path(out_dir), name)
+    if logs:
+        axes[0].legend(fontsize=6)
+    fig.tight_layout()
+    return fig
+
+
+def plot_profiles(logs: Iterable, out_dir: str | Path, *, name: str = "profile") -> list[Path]:
+    """:func:`profile_figure`, written as ``<name>.png`` and ``<name>.pdf`` under ``out_dir``."""
+    return _save(profile_figure(logs), Path(out_dir), name)
 
 
 def _save(fig, out_dir: Path, stem: str) -> list[Path]:
-    """Write ``fig`` as <stem>.png and <stem>.pdf under ``out_dir`` and close it."""
-    import matplotlib.pyplot as plt
-
+    """Write ``fig`` as <stem>.png and <stem>.pdf under ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
     paths = []
     for ext in ("png", "pdf"):
         p = out_dir / f"{stem}.{ext}"
         fig.savefig(p)
         paths.append(p)
-    plt.close(fig)
     return paths

@@ -69,23 +69,31 @@ class RunLog:
         return float(self.rewards.sum())
 
     def to_dataframe(self):
-        """One row per step: step, time, rewards, actions, state, belief mean and std by name."""
+        """One row per time index k = 0..T (t = 0 included): ``step`` k, ``time_s`` k dt, the true state,
+        belief mean and std at k by name (``true.<name>``, ``mean.<name>``, ``std.<name>``), and the action
+        taken at k with its rewards (``u.<name>``, ``reward``, ``belief_reward``, ``plan_time_s``; NaN in the
+        last row, after the final step)."""
         import pandas as pd
 
-        names = self.config.get("model", {}).get("state_names", []) + \
-            self.config.get("model", {}).get("param_names", [])
-        act_names = self.config.get("model", {}).get("action_names", [])
-        dt = self.config.get("model", {}).get("dt", 1.0)
+        model = self.config.get("model", {})
+        names = list(model.get("state_names", [])) + list(model.get("param_names", []))
+        act_names = model.get("action_names", [])
+        dt = model.get("dt", 1.0)
         T = self.steps
-        d: dict[str, Any] = {"step": np.arange(T), "time_s": (np.arange(T) + 1) * dt, "reward": self.rewards,
-                             "belief_reward": self.belief_rewards, "plan_time_s": self.plan_time_s}
+
+        def pad(a: np.ndarray) -> np.ndarray:  # (T, ...) -> (T+1, ...), NaN after the last step
+            return np.concatenate([a.astype(np.float64), np.full((1,) + a.shape[1:], np.nan)])
+
+        d: dict[str, Any] = {"step": np.arange(T + 1), "time_s": np.arange(T + 1) * dt,
+                             "reward": pad(self.rewards), "belief_reward": pad(self.belief_rewards),
+                             "plan_time_s": pad(self.plan_time_s)}
         for j in range(self.actions.shape[1]):
-            d[f"u.{act_names[j] if j < len(act_names) else j}"] = self.actions[:, j]
-        std = np.sqrt(np.clip(np.diagonal(self.covs[1:], axis1=1, axis2=2), 0, None))
+            d[f"u.{act_names[j] if j < len(act_names) else j}"] = pad(self.actions[:, j])
+        std = np.sqrt(np.clip(np.diagonal(self.covs, axis1=1, axis2=2), 0, None))
         for j in range(self.states.shape[1]):
             n = names[j] if j < len(names) else str(j)
-            d[f"true.{n}"] = self.states[1:, j]
-            d[f"mean.{n}"] = self.means[1:, j]
+            d[f"true.{n}"] = self.states[:, j]
+            d[f"mean.{n}"] = self.means[:, j]
             d[f"std.{n}"] = std[:, j]
         return pd.DataFrame(d)
 

@@ -77,7 +77,9 @@ FOXGLOVE_SCHEMAS = {
                     "pose": _pose, "size": _vec3, "color": _color}}},
                 "arrows": {"type": "array", "items": {"type": "object", "properties": {
                     "pose": _pose, "shaft_length": {"type": "number"}, "shaft_diameter": {"type": "number"},
-                    "head_length": {"type": "number"}, "head_diameter": {"type": "number"}, "color": _color}}}}}}}},
+                    "head_length": {"type": "number"}, "head_diameter": {"type": "number"}, "color": _color}}},
+                **{k: {"type": "array", "items": {"type": "object"}} for k in (
+                    "metadata", "spheres", "cylinders", "lines", "triangles", "texts", "models")}}}}}},
 }
 
 

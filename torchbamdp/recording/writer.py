@@ -205,7 +205,10 @@ class TrialWriter:
             return {"timestamp": ts, "frame_id": "world", "id": ident, "lifetime": {"sec": 0, "nsec": 0},
                     "frame_locked": False,
                     "cubes": [{"pose": {"position": {"x": st[0], "y": st[1], "z": 0.25}, "orientation": quat(st[2])},
-                               "size": {"x": 1.0, "y": 1.0, "z": 0.5}, "color": color}], "arrows": []}
+                               "size": {"x": 1.0, "y": 1.0, "z": 0.5}, "color": color}],
+                    # every other field of foxglove.SceneEntity, empty (Foxglove's JSON schema requires them)
+                    "metadata": [], "arrows": [], "spheres": [], "cylinders": [], "lines": [], "triangles": [],
+                    "texts": [], "models": []}
 
         self._add("/scene", t_ns, {"deletions": [], "entities": [
             box("true_box", s, {"r": 0.2, "g": 0.5, "b": 1.0, "a": 0.9}),

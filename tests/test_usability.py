@@ -1,0 +1,309 @@
+"""A user's path through the library: own models end to end, seeds, logs that cannot be mixed up, atomic
+recovery, packaged data, the CLI's surface (help, version, progress, inspect)."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torchbamdp as tb
+from torchbamdp.cli import main
+from torchbamdp.examples import Pendulum
+from torchbamdp.experiments import make_planner
+from torchbamdp.planners import PositionController
+from torchbamdp.recording import LogError, RecordingError, find_logs, load_runs, read_run, recover
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*argv, env=None, cwd=None, timeout=300):
+    e = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
+    return subprocess.run([sys.executable, "-m", "torchbamdp", *argv], capture_output=True, text=True, env=e,
+                          cwd=cwd, timeout=timeout)
+
+
+class _Zero:
+    """A planner that always applies zero torque (the do-nothing baseline)."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def plan(self, belief, *, generator=None, row_ids=None):
+        from torchbamdp.planners import PlanResult
+
+        return PlanResult(torch.zeros(belief.mean.shape[0], self.model.u_dim, dtype=belief.mean.dtype), None, {})
+
+    def config_dict(self):
+        return {"class": "Zero"}
+
+
+# ----- any Model end to end ---------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_readme_python_quick_start_runs(tmp_path, capsys):
+    code = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert code, "the README has no Python block"
+    exec(compile(code[0], "README.md", "exec"), {})
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in out] == ["mpc", "mcts"]
+    for line in out:
+        assert np.isfinite(float(line.split()[1])) and read_run(line.split()[2]).complete
+
+
+@pytest.mark.slow
+def test_pendulum_runs_mpc_and_mcts_and_both_beat_doing_nothing(tmp_path):
+    from torchbamdp.models import check_model
+    from torchbamdp.plots import profile_labels
+
+    check_model(Pendulum())
+    sc = tb.default_scenario(Pendulum)
+    model = sc.make_model()
+    runs = {name: tb.simulate(sc, planner, trials=3, steps=30, seed=5, record=tmp_path / name)
+            for name, planner in (("zero", _Zero(model)), ("mpc", make_planner("mpc", model)),
+                                  ("mcts", make_planner("mcts", model, iterations=40)))}
+    assert torch.equal(runs["mpc"].states[:, 0], runs["mcts"].states[:, 0])  # paired: same true lengths
+    zero = runs["zero"].total_reward
+    # the undriven pendulum swings from theta = 1 rad through the bottom and back (1.5 s); both planners
+    # hold it nearer the bottom on every paired trial (measured: zero -23..-25, MCTS -20..-22, MPC -7..-11)
+    assert bool((runs["mpc"].total_reward > zero).all()) and bool((runs["mcts"].total_reward > zero).all())
+    for name in ("mpc", "mcts"):  # the closed loop learns the length: prior std 0.3 -> a few centimetres
+        assert bool((runs[name].covs[:, -1, 2, 2].sqrt() < 0.05).all())
+    log = read_run(runs["mcts"].log_paths[0])
+    assert log.config["model"]["class"] == "Pendulum" and log.config["scenario"]["model"].endswith(":Pendulum")
+    assert profile_labels(log.config["model"])["labels"] == ["theta (position)", "omega (velocity)",
+                                                             "torque (action)", "length estimate"]
+    df = log.to_dataframe()
+    assert {"true.length", "mean.length", "std.length", "u.torque"} <= set(df.columns) and len(df) == 31
+
+
+def test_scenario_takes_an_instance_a_class_a_factory_or_an_import_path():
+    from helpers import make_spring
+
+    spring = make_spring()
+    sc = tb.Scenario(model=spring, x0=(1.0, 0.0), param_mean=(2.0,), param_std=(0.5,))
+    assert sc.make_model() is spring and sc.process_noise_std == pytest.approx(0.01)
+    truth = sc.make_model(for_filter=False)
+    assert truth is not spring and float(truth.param_drift_std.abs().max()) == 0.0
+    assert float(spring.param_drift_std[0]) == pytest.approx(1e-3)  # the user's model is left as it was
+    with pytest.raises(ValueError, match="scenario.process_noise_std: the model is an instance"):
+        sc.replace(process_noise_std=0.5)
+    seen = {}
+
+    def factory(*, process_noise_std, reward, dtype):
+        seen.update(noise=process_noise_std, reward=reward)
+        return make_spring(process_noise_std=process_noise_std, reward=reward, dtype=dtype)
+
+    fs = tb.Scenario(model=factory, x0=(1.0, 0.0), param_mean=(2.0,), param_std=(0.5,), process_noise_std=0.3,
+                     reward="l2")
+    m = fs.make_model()
+    assert seen == {"noise": 0.3, "reward": "l2"} and float(m.process_noise_std[0]) == pytest.approx(0.3)
+    assert tb.default_scenario(Pendulum) == tb.default_scenario("torchbamdp.examples.pendulum:Pendulum").replace(
+        model=Pendulum)
+    with pytest.raises(ValueError, match="scenario.x0: expected 2 values"):
+        tb.Scenario(model=Pendulum, x0=(1.0, 2.0, 3.0), param_mean=(1.0,), param_std=(0.1,))
+    with pytest.raises(ValueError, match="cannot import 'no_such_module:X'"):
+        tb.Scenario(model="no_such_module:X")
+    with pytest.raises(ValueError, match="wrap it with its prior"):
+        tb.simulate(Pendulum(), PositionController(Pendulum()))
+
+
+def test_cli_runs_a_model_given_as_an_import_path(capsys, tmp_path):
+    assert main(["run", "--model", "torchbamdp.examples.pendulum:Pendulum", "--planner", "rollout", "--trials",
+                 "2", "--steps", "3", "--json", "--out", str(tmp_path)]) == 0
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert out["config"]["model"]["class"] == "Pendulum" and len(out["files"]) == 2
+    assert "3/3" in cap.err  # the progress bar is on stderr, also with --json
+
+
+# ----- seeds --------------------------------------------------------------------------------------------------
+
+
+def test_seed_seeds_every_generator_and_the_log_says_which(tmp_path):
+    sc = tb.default_scenario().replace(process_noise_std=1.0)
+    model = sc.make_model()
+
+    def run(seed, name):
+        return tb.simulate(sc, make_planner("mcts", model, iterations=8, depth=3), trials=2, steps=4, seed=seed,
+                           record=tmp_path / name)
+
+    a, b, c = run(0, "a"), run(0, "b"), run(123, "c")
+    assert torch.equal(a.states, b.states) and torch.equal(a.actions, b.actions)
+    assert not torch.equal(a.states[:, 1:], c.states[:, 1:]) and not torch.equal(a.states[:, 0], c.states[:, 0])
+    for pa, pb in zip(a.log_paths, b.log_paths):  # same seed, same logs
+        la, lb = read_run(pa), read_run(pb)
+        np.testing.assert_array_equal(la.states, lb.states)
+        np.testing.assert_array_equal(la.actions, lb.actions)
+        assert la.run["seed"] == 0 and la.run["planner_seed"] == lb.run["planner_seed"]
+    lc = read_run(c.log_paths[0])
+    assert lc.run["seed"] == 123 and lc.run["planner_seed"] != read_run(a.log_paths[0]).run["planner_seed"]
+
+
+# ----- logs that cannot be mixed up ----------------------------------------------------------------------------
+
+
+def test_two_processes_recording_into_one_out_folder_keep_their_files_apart(tmp_path):
+    argv = [sys.executable, "-m", "torchbamdp", "run", "--planner", "rollout", "--trials", "3", "--steps", "5",
+            "--no-progress", "--json", "--out", str(tmp_path)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    procs = [subprocess.Popen(argv + ["--seed", str(s)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=env) for s in (1, 2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1] for o in outs]
+    files = [json.loads(o[0])["files"] for o in outs]
+    assert len({os.path.dirname(f[0]) for f in files}) == 2
+    table = load_runs(tmp_path)
+    assert len(table) == 6 and set(table["status"]) == {"complete"}
+    assert sorted(table.groupby("seed")["trial"].apply(sorted).tolist()) == [[0, 1, 2], [0, 1, 2]]
+    for run_files, seed in zip(files, (1, 2)):
+        for f in run_files:
+            log = read_run(f)
+            assert log.complete and log.run["seed"] == seed and log.steps == 5
+
+
+def test_a_trial_file_is_never_written_over(tmp_path):
+    sc = tb.default_scenario()
+    first = tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=3, record=tmp_path / "r")
+    before = [p.read_bytes() for p in first.log_paths]
+    with pytest.raises(RecordingError, match="trial_000.mcap: already exists"):
+        tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=3, record=tmp_path / "r")
+    assert [p.read_bytes() for p in first.log_paths] == before and len(list((tmp_path / "r").iterdir())) == 2
+
+
+def test_more_trials_than_the_open_file_limit_is_refused_before_anything_is_written(tmp_path):
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_NOFILE, (64, 64)); "
+            "from torchbamdp.cli import main; "
+            f"sys.exit(main(['run', '--planner', 'rollout', '--trials', '100', '--steps', '2', '--out', "
+            f"{str(tmp_path / 'out')!r}]))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
+    assert p.returncode == 2 and "open-file limit" in p.stderr and "--no-record" in p.stderr, p.stderr
+    assert not list((tmp_path / "out").rglob("*.mcap"))
+
+
+def test_sweep_names_cannot_leave_out_and_tables_are_per_run(tmp_path, capsys):
+    spec = tmp_path / "s.json"
+    spec.write_text(json.dumps({"name": "../../escape", "swept": "process_noise_std", "values": [0.1]}))
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "o")]) == 2
+    assert "sweep name" in capsys.readouterr().err
+    spec.write_text(json.dumps({"name": "t", "swept": "process_noise_std", "values": [0.1], "planners": ["rollout"]}))
+    for seed in ("1", "2"):
+        assert main(["sweep", str(spec), "--trials", "2", "--steps", "2", "--seed", seed, "--no-progress", "--out",
+                     str(tmp_path / "o")]) == 0
+    tables = sorted((tmp_path / "o").glob("*.csv"))
+    import csv
+
+    seeds = {row["seed"] for t in tables for row in csv.DictReader(t.open())}
+    assert len(tables) == 2 and seeds == {"1", "2"}
+    assert not list(tmp_path.parent.glob("escape*"))
+
+
+# ----- atomic recover ----------------------------------------------------------------------------------------------
+
+
+def test_recover_is_atomic_and_refuses_to_overwrite(tmp_path, monkeypatch):
+    from torchbamdp.recording.writer import TrialWriter
+
+    sc = tb.default_scenario()
+    tr = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=6, record=tmp_path / "r")
+    src = tr.log_paths[0]
+    real = TrialWriter.write_step
+
+    def disk_full(self, step, rec):
+        if step == 3:
+            raise OSError(28, "No space left on device")
+        real(self, step, rec)
+
+    monkeypatch.setattr(TrialWriter, "write_step", disk_full)
+    with pytest.raises(LogError, match="No space left on device"):
+        recover(src)
+    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["trial_000.mcap"]  # no partial file
+    assert find_logs(tmp_path) == [src]
+    monkeypatch.setattr(TrialWriter, "write_step", real)
+    dst = recover(src)
+    assert read_run(dst).steps == 6 and read_run(dst).outcome["status"] == "complete"
+    with pytest.raises(LogError, match="already exists; pass force=True"):
+        recover(src)
+    assert recover(src, force=True) == dst
+    p = _cli("recover", str(src))
+    assert p.returncode == 2 and "--force" in p.stderr
+    assert _cli("recover", str(src), "--force").returncode == 0
+
+
+# ----- packaged data, CLI surface ----------------------------------------------------------------------------------
+
+
+def test_packaged_data_is_read_through_importlib_resources():
+    from torchbamdp.plots import data_file, paper_results
+
+    assert len(paper_results()) > 10
+    assert "configById" in json.loads(data_file("foxglove_layout.json").read_text())
+    assert not (ROOT / "data").exists()  # the only copy is inside the package
+
+
+def test_help_and_version_do_not_import_torch():
+    code = ("import contextlib, io, sys; from torchbamdp.cli import COMMANDS, main\n"
+            "for argv in [['--help'], ['--version']] + [[c, '--help'] for c in COMMANDS]:\n"
+            "    with contextlib.redirect_stdout(io.StringIO()):\n"
+            "        try: main(argv)\n"
+            "        except SystemExit as e: assert e.code == 0, argv\n"
+            "print([m for m in ('torch', 'numpy', 'pandas', 'mcap', 'matplotlib', 'cvxpy') if m in sys.modules])")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert p.returncode == 0 and p.stdout.strip() == "[]", p.stdout + p.stderr
+    v = _cli("--version")
+    assert v.returncode == 0 and v.stdout.strip() == f"torchbamdp {tb.__version__}"
+
+
+def test_inspect_prints_one_row_per_trial_and_json(tmp_path, capsys):
+    sc = tb.default_scenario()
+    tb.simulate(sc, PositionController(sc.make_model()), trials=3, steps=4, seed=9, record=tmp_path / "r")
+    assert main(["inspect", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 4 and lines[0].split()[:3] == ["file", "status", "steps"]
+    for line in lines[1:]:
+        cells = line.split()
+        assert cells[1] == "complete" and cells[2] == "4" and re.fullmatch(r"-?\d+\.\d", cells[3])
+    assert main(["inspect", "--json", str(tmp_path)]) == 0
+    infos = json.loads(capsys.readouterr().out)
+    assert len(infos) == 3 and all(i["run"]["seed"] == 9 and i["outcome"]["status"] == "complete" for i in infos)
+
+
+def test_interrupt_message_starts_on_its_own_line(tmp_path, capsys, monkeypatch):
+    import torchbamdp.simulation as simulation
+
+    real = simulation.simulate
+
+    def interrupted(*a, on_step=None, **k):
+        def step(t, rec):
+            on_step(t, rec)
+            if t == 1:
+                raise KeyboardInterrupt
+        return real(*a, on_step=step, **k)
+
+    monkeypatch.setattr(simulation, "simulate", interrupted)
+    assert main(["run", "--planner", "rollout", "--trials", "1", "--steps", "5", "--out", str(tmp_path)]) == 130
+    err = capsys.readouterr().err
+    assert "\ntorchbamdp: interrupted" in err and read_run(next(tmp_path.rglob("*.mcap"))).outcome["status"] == \
+        "interrupted"
+
+
+def test_sweep_plot_warns_when_steps_differ_from_the_papers(tmp_path):
+    from torchbamdp.experiments import load_sweep, run_sweep
+    from torchbamdp.plots import sweep_figures
+
+    sw = load_sweep("1d-process-noise")
+    sw = sw.replace(cases=sw.cases[:1], planners=("rollout",))
+    run_sweep(sw, trials=2, steps=3, out=tmp_path)
+    with pytest.warns(UserWarning, match="3 steps per trial, the paper's values are for 100"):
+        figs = sweep_figures(load_runs(tmp_path))
+    (fig,) = figs.values()
+    labels = fig.axes[0].get_legend_handles_labels()[1]
+    assert "rollout" in labels and any(lab.startswith("paper") and "(100 steps)" in lab for lab in labels)
