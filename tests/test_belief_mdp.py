@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -70,3 +72,25 @@ def test_bad_action_shape():
     b = tb.default_scenario("planar-manipulation").initial_belief(2)
     with pytest.raises(ValueError, match=r"action: expected shape \(2, 3\), got \(2, 1\)"):
         G.generate(b, torch.zeros(2, 1, dtype=f64), generator=torch.Generator())
+
+
+def test_one_validity_rule_for_beliefs():
+    from torchbamdp.belief import valid_moments, valid_rows
+    from torchbamdp.shapes import valid_gaussian_rows
+
+    eye = torch.eye(3, dtype=f64)
+    good = eye.clone()
+    nan_mean = eye.clone()
+    asym = eye.clone()
+    asym[0, 1] = 1e-3
+    not_psd = torch.diag(torch.tensor([1.0, 1.0, -1e-6], dtype=f64))
+    tiny_neg = torch.diag(torch.tensor([1.0, 1.0, -1e-12], dtype=f64))  # within the 1e-9 tolerance
+    inf_cov = eye.clone()
+    inf_cov[2, 2] = math.inf
+    cov = torch.stack([good, nan_mean, asym, not_psd, tiny_neg, inf_cov, torch.zeros(3, 3, dtype=f64)])
+    mean = torch.zeros(7, 3, dtype=f64)
+    mean[1, 0] = math.nan
+    expect = [True, False, False, False, True, False, True]
+    assert valid_moments(mean, cov).tolist() == expect
+    assert valid_rows(Belief(mean, cov)).tolist() == expect == Belief(mean, cov).valid_rows().tolist()
+    assert valid_gaussian_rows(mean, cov).tolist() == expect  # the closed loop's name for the same rule

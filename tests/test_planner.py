@@ -4,7 +4,11 @@ import pytest
 import torch
 
 import torchbamdp as tb
+from torchbamdp.models import DoubleIntegrator1D
 from torchbamdp.planners import DPWConfig, MCTSDPW, PositionController, check_planner
+from torchbamdp.planners.mcts_dpw import numba_available
+from dpw_reference import ReferenceDPW
+from helpers import make_spring
 
 f64 = torch.float64
 
@@ -20,7 +24,9 @@ def _plan(cfg, B=1, seed=0, scenario=None, **kw):
 @pytest.mark.parametrize("field,value", [("exploration", -1.0), ("alpha_action", 1.5), ("alpha_state", -0.1),
                                          ("depth", 0), ("n_iterations", 0), ("discount", 2.0),
                                          ("root_action", "best"), ("simulations_in_flight", 0),
-                                         ("time_budget_s", 0.0)])
+                                         ("time_budget_s", 0.0), ("action_proposal", "greedy"),
+                                         ("rollout_mode", "mean"), ("proposal_std", 0.0), ("descent", "cuda"),
+                                         ("rollout_depth", -1)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"DPWConfig.{field}"):
         DPWConfig(**{field: value})
@@ -39,7 +45,8 @@ def test_one_step_problem_best_action_approaches_zero_force():
     # depth 1: Q(root, a) = R(mean, a) = const - |a|, so the best action is 0 and Q is exact.
     errs = []
     for n in (10, 100, 1000):
-        cfg = DPWConfig.paper_1d(n_iterations=n, depth=1, k_action=4.0, alpha_action=0.5)
+        cfg = DPWConfig.paper_1d(n_iterations=n, depth=1, k_action=4.0, alpha_action=0.5,
+                                 simulations_in_flight=1 if n < 1000 else 25)  # depth 1: Q exact for any W
         planner, res = _plan(cfg)
         tree = res.info["tree"]
         na = int(tree.n_actions[0, 0])
@@ -60,7 +67,7 @@ def _expected_widened(visits: int, k: float, alpha: float, cap: int, first_alway
 
 
 def test_widening_counts_and_tree_consistency():
-    cfg = DPWConfig.paper_1d(n_iterations=300, depth=4, k_action=2.0, alpha_action=0.5, k_state=1.5,
+    cfg = DPWConfig.paper_1d(n_iterations=300, depth=3, k_action=2.0, alpha_action=0.5, k_state=1.5,
                              alpha_state=0.4)
     _, res = _plan(cfg, B=2)
     for row in range(2):
@@ -107,7 +114,7 @@ def test_q_is_the_mean_of_backed_up_returns():
 
 
 def test_rows_independent_of_batch_and_seed_deterministic():
-    cfg = DPWConfig.paper_1d(n_iterations=60)
+    cfg = DPWConfig.paper_1d(n_iterations=60, depth=6, simulations_in_flight=6)
     sc = tb.default_scenario()
     model = sc.make_model()
     planner = MCTSDPW(model, cfg)
@@ -130,7 +137,7 @@ def test_rows_independent_of_batch_and_seed_deterministic():
 def test_check_planner_on_mcts_and_rollout(W):
     sc = tb.default_scenario("planar-manipulation")
     model = sc.make_model()
-    check_planner(MCTSDPW(model, DPWConfig.paper_planar(10, simulations_in_flight=W)), sc.initial_belief(3))
+    check_planner(MCTSDPW(model, DPWConfig.paper_planar(10, depth=6, simulations_in_flight=W)), sc.initial_belief(3))
     check_planner(PositionController(model, 8.0), sc.initial_belief(3))
 
 
@@ -183,15 +190,211 @@ def test_closed_loop_paired_and_reproducible():
     assert a.total_reward.shape == (4,) and math.isfinite(a.sem_total_reward)
 
 
-def test_mcts_with_the_paper_preset_beats_its_rollout_policy_in_closed_loop():
-    # Paired seeds: the same true masses and noise for both controllers. The paper's 1D preset (n = 2000),
-    # in the batched mode (100 simulations in flight), 6 trials of 40 steps: the un-damped roll-out controller
-    # alone overshoots and keeps oscillating around the goal, which the search avoids.
+def _mcts_vs_rollout(n, W, trials):
     sc = tb.default_scenario().replace(process_noise_std=0.1)
     model = sc.make_model()
-    kw = dict(trials=6, steps=40, generator=torch.Generator().manual_seed(11), record=False)
-    mcts = tb.simulate(sc, MCTSDPW(model, DPWConfig.paper_1d(simulations_in_flight=100)), **kw)
+    kw = dict(trials=trials, steps=40, generator=torch.Generator().manual_seed(11), record=False)
+    mcts = tb.simulate(sc, MCTSDPW(model, DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=W)), **kw)
     roll = tb.simulate(sc, PositionController(model, 4.0), **kw)
     diff = mcts.total_reward - roll.total_reward
     se = float(diff.std() / math.sqrt(diff.numel()))
     assert float(diff.mean()) > 2 * se, (mcts.total_reward, roll.total_reward)
+
+
+def test_mcts_beats_its_rollout_policy_in_closed_loop():
+    # Paired seeds: the same true masses and noise for both controllers; 40 steps from p = 10 at sigma = 0.1.
+    # The un-damped roll-out controller alone overshoots and keeps oscillating around the goal, which the
+    # search avoids. Small search (n = 200, 20 in flight): measured +212 +- 79 over 4 trials.
+    _mcts_vs_rollout(200, 20, 4)
+
+
+@pytest.mark.slow
+def test_mcts_with_the_paper_preset_beats_its_rollout_policy_in_closed_loop():
+    # The paper's 1D preset (n = 2000) with the default 100 in flight: measured +1310 +- 169 over 6 trials.
+    _mcts_vs_rollout(2000, 100, 6)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# exactness (W = 1 is MCTS.jl), the two descent kernels, the in-flight rule, diverged children, settings
+# ------------------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name,cfg", [
+    ("double-integrator", DPWConfig.paper_1d(n_iterations=100, depth=5)),
+    ("planar-manipulation", DPWConfig.paper_planar(50, depth=4)),
+])
+def test_w1_builds_the_tree_of_a_line_by_line_port_of_mcts_jl(name, cfg):
+    sc = tb.default_scenario(name)
+    planner = MCTSDPW(sc.make_model(), cfg)
+    b = sc.initial_belief(1)
+    act, q, ns, qs, size = ReferenceDPW(planner, torch.Generator().manual_seed(3)).plan(b)
+    res = planner.plan(b, generator=torch.Generator().manual_seed(3))
+    na = len(ns)
+    assert res.info["tree_size"].tolist() == [size]
+    assert res.info["root_n"][0, :na].tolist() == ns
+    torch.testing.assert_close(res.info["root_q"][0, :na], torch.tensor(qs, dtype=f64), rtol=1e-12, atol=1e-9)
+    assert torch.equal(res.action[0], act) and res.value.item() == pytest.approx(q, rel=1e-12)
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@pytest.mark.parametrize("name,cfg", [
+    ("double-integrator", DPWConfig.paper_1d(n_iterations=120, depth=4)),
+    ("double-integrator", DPWConfig.paper_1d(n_iterations=240, depth=6, simulations_in_flight=12)),
+    ("planar-manipulation", DPWConfig.paper_planar(100, depth=4, simulations_in_flight=5)),
+])
+def test_numba_descents_give_bit_identical_plans_to_the_torch_reference(name, cfg):
+    sc = tb.default_scenario(name)
+    model = sc.make_model()
+    out = {}
+    for d in ("torch", "numba"):
+        out[d] = MCTSDPW(model, cfg.replace(descent=d)).plan(sc.initial_belief(3),
+                                                          generator=torch.Generator().manual_seed(5))
+    a, b = out["torch"], out["numba"]
+    assert torch.equal(a.action, b.action) and torch.equal(a.value, b.value)
+    assert torch.equal(a.info["root_n"], b.info["root_n"]) and torch.equal(a.info["tree_size"], b.info["tree_size"])
+    assert torch.equal(a.info["root_q"].nan_to_num(), b.info["root_q"].nan_to_num())
+    assert torch.equal(a.info["root_unreturned"], b.info["root_unreturned"])
+
+
+def _child_bound_violations(ex: dict, cfg: DPWConfig) -> int:
+    """Edges with more children than one-at-a-time DPW allows after N visits: k_s (N - 1)^alpha_s + 1."""
+    bad = 0
+    for e in ex["edges"]:
+        n = e["visits"]
+        allowed = 0 if n == 0 else math.floor(cfg.k_state * (n - 1) ** cfg.alpha_state) + 1
+        bad += len(e["children"]) > allowed
+    return bad
+
+
+@pytest.mark.parametrize("W,n", [(1, 120), (10, 400), (100, 1500)])
+def test_no_edge_gets_more_children_than_sequential_dpw_allows(W, n):
+    # k_s = 2: the bound binds early, so an in-flight rule that forced children would show at once.
+    cfg = DPWConfig.paper_1d(n_iterations=n, depth=4, k_state=2.0, alpha_state=0.3, simulations_in_flight=W)
+    _, res = _plan(cfg, B=2)
+    for row in range(2):
+        ex = res.info["tree"].export(row)
+        assert _child_bound_violations(ex, cfg) == 0
+        assert sum(len(e["children"]) for e in ex["edges"]) == int(res.info["tree_size"][row]) - 1
+    assert res.info["root_n"].sum(1).tolist() == (n - res.info["void_simulations"]).tolist()
+
+
+def test_in_flight_descents_to_actions_without_a_return_are_bounded():
+    # 1D preset at the initial belief, W = 100 (the default n // 20 at n = 2000), n = 1000. Before the in-flight
+    # rule one freshly unlocked root action took up to 38 of a wave's 100 descents (Q = 0 while in flight, with
+    # all-negative returns). With the parent-value prior such an action looks average: measured 14 at most.
+    cfg = DPWConfig.paper_1d(n_iterations=1000, depth=6, simulations_in_flight=100)
+    _, res = _plan(cfg, B=2)
+    ru = res.info["root_unreturned"]  # (B, waves, Ka)
+    assert ru.shape[1] == 10
+    assert float(ru[:, 1:].amax()) <= 20  # per action and wave, once the root has returns
+    share = ru[:, 1:].sum((1, 2)) / (1000 - 100)
+    assert float(share.max()) < 0.15
+    one = _plan(cfg.replace(simulations_in_flight=1, n_iterations=100, depth=3), B=1)[1].info["root_unreturned"]
+    assert float(one.amax()) == 1.0  # W = 1: an action's only descent without a return is its first
+
+
+class _DivergesForPositiveForce(DoubleIntegrator1D):
+    """The 1D model whose dynamics return NaN for u > 0: every EKF update after a > 0 diverges."""
+
+    def dynamics(self, s, u):
+        out = super().dynamics(s, u)
+        return out + torch.where(u[:, :1] > 0, math.nan, 0.0)
+
+
+def test_diverged_children_are_pessimistic_so_the_planner_avoids_them():
+    sc = tb.default_scenario()
+    model = _DivergesForPositiveForce()
+    cfg = DPWConfig.paper_1d(n_iterations=200, depth=6, simulations_in_flight=10)
+    res = MCTSDPW(model, cfg).plan(sc.initial_belief(2), generator=torch.Generator().manual_seed(0),
+                                   return_tree=True)
+    assert (res.action[:, 0] <= 0).all()
+    acts, q = res.info["root_actions"][:, :, 0], res.info["root_q"]
+    for row in range(2):
+        pos, neg = q[row][acts[row] > 0], q[row][acts[row] <= 0]
+        pos, neg = pos[~pos.isnan()], neg[~neg.isnan()]
+        assert pos.numel() > 0 and float(pos.max()) < float(neg.min())
+        t = res.info["tree"]
+        term = t.terminal[row, : int(t.size[row])]
+        assert term.any()
+        # the pessimistic value: the worst reward under u_max at the parent's mean (-10 |p| - 3 |v| - 300) for
+        # every step of the horizon left, never 0
+        ex = t.export(row)
+        for nd in ex["nodes"]:
+            if nd["terminal"]:
+                par = ex["nodes"][nd["parent"]]
+                v, p = par["mean"][0], par["mean"][1]
+                left = cfg.depth - nd["depth"]
+                geo = sum(cfg.discount ** k for k in range(left))
+                assert nd["terminal_value"] == pytest.approx((-3 * abs(v) - 10 * abs(p) - 300.0) * geo, rel=1e-12)
+
+
+def test_most_visited_root_action():
+    cfg = DPWConfig.paper_1d(n_iterations=200, depth=4, root_action="most_visited", simulations_in_flight=10)
+    _, res = _plan(cfg, B=3)
+    n, acts = res.info["root_n"], res.info["root_actions"]
+    best = n.argmax(1)
+    assert torch.equal(res.action, acts[torch.arange(3), best])
+    assert torch.equal(res.value, res.info["root_q"][torch.arange(3), best])
+    _, mq = _plan(cfg.replace(root_action="max_q"), B=3)
+    assert torch.equal(mq.info["root_n"], n)  # the rule only changes the decision, not the search
+
+
+def _deterministic_spring():
+    model = make_spring(process_noise_std=0.0, measurement_noise_std=0.0, param_drift_std=0.0)
+    b = tb.Belief(torch.tensor([[1.0, 0.0, 4.0]], dtype=f64), torch.zeros(1, 3, 3, dtype=f64))
+    return model, b
+
+
+def _by_hand(model, mean, a, k, gamma, kp=4.0, mode="belief"):
+    """r(b0, a) + gamma * (k-step roll-out of u = clip(-kp q)) on the noise-free spring."""
+    s = mean.clone()
+    q = float(model.reward(s, a))
+    s = model.dynamics(s, a)
+    disc = gamma
+    for _ in range(k):
+        u = torch.clamp(-kp * s[:, :1], -10.0, 10.0)
+        q += disc * float(model.reward(s, u))
+        s = model.dynamics(s, u)
+        disc *= gamma
+    return q
+
+
+@pytest.mark.parametrize("depth,rollout_depth,mode", [(1, None, "belief"), (1, 3, "belief"), (3, 5, "belief"),
+                                                      (3, None, "state"), (1, 4, "state")])
+def test_rollout_depth_is_a_fixed_roll_out_length(depth, rollout_depth, mode):
+    # Noise-free spring with a known parameter and an exact initial state: each root edge's first return is
+    # r + gamma * V with V the roll-out of exactly rollout_depth steps (None: depth - 1, the depth left).
+    model, b = _deterministic_spring()
+    cfg = DPWConfig(n_iterations=8, depth=depth, exploration=1.0, k_action=8.0, alpha_action=0.0,
+                    rollout_depth=rollout_depth, rollout_mode=mode)
+    res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(0), return_tree=True)
+    k = depth - 1 if rollout_depth is None else rollout_depth
+    for slot in range(8):  # alpha_action = 0: 8 actions, each visited once
+        a = res.info["root_actions"][:, slot]
+        assert int(res.info["root_n"][0, slot]) == 1
+        expect = _by_hand(model, b.mean, a, k, cfg.discount)
+        # (the G sampler's 1e-12 jitter on the zero covariance moves the samples by ~1e-6)
+        assert float(res.info["root_q"][0, slot]) == pytest.approx(expect, rel=1e-5, abs=1e-5)
+
+
+def test_action_proposals_put_the_policy_action_first():
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    pol = PositionController(model, 4.0)
+    b = sc.initial_belief(2)
+    first = pol.action(b.mean)
+    for prop in ("policy_first", "policy_gaussian"):
+        cfg = DPWConfig.paper_1d(n_iterations=300, depth=3, action_proposal=prop, proposal_std=0.05,
+                                 simulations_in_flight=30)
+        res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(0), return_tree=True)
+        t = res.info["tree"]
+        assert torch.equal(t.actions[:, 0, 0], first)
+        for row in range(2):  # every node's first candidate is the policy's action at its own mean
+            nm = t.mean[row, : int(t.size[row])]
+            torch.testing.assert_close(t.actions[row, : int(t.size[row]), 0], pol.action(nm))
+        rest = t.actions[:, :, 1:, 0].reshape(-1)
+        if prop == "policy_gaussian":  # around the policy action (-40 at the root), std 0.05 * 300 = 15
+            r0 = t.actions[:, 0, 1:, 0].reshape(-1)
+            assert abs(float(r0.mean()) + 40.0) < 3 * 15.0 / math.sqrt(r0.numel()) + 1e-9
+            assert 8.0 < float(r0.std()) < 22.0
+        else:
+            assert float(rest.abs().max()) > 200.0  # uniform over [-300, 300]

@@ -9,7 +9,37 @@ from torch import Tensor
 
 from .shapes import check_finite, check_symmetric_psd, check_tensor
 
-__all__ = ["Belief"]
+#: Tolerance of the validity rule, relative to the largest entry of each covariance (as check_symmetric_psd).
+VALID_ATOL = 1e-9
+
+
+def valid_moments(mean: Tensor, cov: Tensor, *, atol: float = VALID_ATOL) -> Tensor:
+    """The one validity rule for beliefs, on raw tensors: (B,) True where
+
+    * every entry of mean (B, S) and cov (B, S, S) is finite,
+    * cov is symmetric to ``atol`` relative to its largest entry (at least 1), and
+    * cov is positive semi-definite to the same tolerance: cov + atol * scale * I has a Cholesky factor
+      (the smallest eigenvalue is above -atol * scale, the criterion of
+      :func:`~torchbamdp.shapes.check_symmetric_psd`, without an eigendecomposition).
+
+    The search tree (a child belief or a roll-out step that breaks it is *diverged*) and the closed loop (an
+    update that breaks it keeps the previous belief) both use this rule; a row that fails it never raises.
+    """
+    ok = torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(1).all(-1)
+    safe = torch.where(ok.view(-1, 1, 1), cov, torch.zeros_like(cov))
+    scale = safe.abs().amax(dim=(-1, -2)).clamp_min(1.0)
+    asym = (safe - safe.transpose(-1, -2)).abs().amax(dim=(-1, -2)) / scale
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+    sym = 0.5 * (safe + safe.transpose(-1, -2)) + (atol * scale).view(-1, 1, 1) * eye
+    _, info = torch.linalg.cholesky_ex(sym)
+    return ok & (asym <= atol) & (info == 0)
+
+
+def valid_rows(belief: "Belief", *, atol: float = VALID_ATOL) -> Tensor:
+    """(B,) True where ``belief`` row is valid: :func:`valid_moments` of its mean and covariance."""
+    return valid_moments(belief.mean, belief.cov, atol=atol)
+
+__all__ = ["Belief", "valid_rows", "valid_moments"]
 
 
 @dataclass(frozen=True)
@@ -90,6 +120,10 @@ class Belief:
     def std(self) -> Tensor:
         """Marginal standard deviations, (B, S)."""
         return torch.diagonal(self.cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()
+
+    def valid_rows(self) -> Tensor:
+        """(B,) :func:`valid_rows` of this belief: the one validity rule shared by planners and the closed loop."""
+        return valid_moments(self.mean, self.cov)
 
     def validate(self, *, name: str = "belief", s_dim: int | None = None) -> "Belief":
         """Check values: finite mean, symmetric PSD covariance, and S equal to ``s_dim`` when given."""

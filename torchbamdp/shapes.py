@@ -70,12 +70,10 @@ def _psd_stats(cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
 
 def valid_gaussian_rows(mean: Tensor, cov: Tensor, *, atol: float = 1e-9) -> Tensor:
-    """(B,) True where mean (B, S) is finite and cov (B, S, S) is finite, symmetric and PSD (the criterion
-    of :func:`check_symmetric_psd`)."""
-    ok = torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(1).all(-1)
-    safe = torch.where(ok.view(-1, 1, 1), cov, torch.zeros_like(cov))
-    asym, _, low = _psd_stats(safe)
-    return ok & (asym <= atol) & (low >= -atol)
+    """Alias of :func:`torchbamdp.belief.valid_moments`, the one validity rule for beliefs."""
+    from .belief import valid_moments
+
+    return valid_moments(mean, cov, atol=atol)
 
 
 def check_symmetric_psd(name: str, cov: Tensor, *, atol: float = 1e-9) -> Tensor:

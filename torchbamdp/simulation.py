@@ -11,12 +11,11 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
-from .belief import Belief
+from .belief import Belief, valid_rows
 from .filters.ekf import EKF
 from .planners.base import Planner
 from .random import RowRNG
 from .scenarios import Scenario
-from .shapes import valid_gaussian_rows
 
 __all__ = ["simulate", "Trajectory", "ORDERS"]
 
@@ -175,7 +174,7 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
             if bool((rstd > 0).any()):
                 o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
             nb = ekf.step(b, u, o)
-            ok = valid_gaussian_rows(nb.mean, nb.cov)
+            ok = valid_rows(nb)
             if not bool(ok.all()):  # a diverged update (non-finite or not PSD): keep that trial's previous
                 # belief, and say so, rather than hand the planner a broken belief
                 nb = Belief(torch.where(ok.unsqueeze(1), nb.mean, b.mean),

@@ -5,9 +5,12 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, replace
 
-__all__ = ["DPWConfig", "ROOT_ACTION_RULES"]
+__all__ = ["DPWConfig", "ROOT_ACTION_RULES", "ACTION_PROPOSALS", "ROLLOUT_MODES", "DESCENT_KERNELS"]
 
 ROOT_ACTION_RULES = ("max_q", "most_visited")
+ACTION_PROPOSALS = ("uniform", "policy_first", "policy_gaussian")
+ROLLOUT_MODES = ("belief", "state")
+DESCENT_KERNELS = ("auto", "numba", "torch")
 
 
 @dataclass(frozen=True)
@@ -16,7 +19,7 @@ class DPWConfig:
 
     Attributes:
         n_iterations: simulations per tree and planning call (n). Default 2000 (Table I, 1D).
-        depth: maximum tree depth; a roll-out runs for the remaining depth. Default 20.
+        depth: maximum tree depth (d of MCTS.jl; at depth 0 a simulation returns 0). Default 20.
         exploration: UCB constant c in Q + c sqrt(log N(b) / N(b, a)). Default 300 (1D).
         k_action, alpha_action: action widening: a new action is drawn at a belief node when
             #actions <= k_action * N(b)^alpha_action. Default 8, 0.2.
@@ -25,20 +28,68 @@ class DPWConfig:
             drawn uniformly among the generated transitions. Default 8, 0.2.
         discount: gamma of the discounted returns. Default 0.99 (the paper's code).
         time_budget_s: stop adding simulations once this much wall time is spent (checked between waves;
-            at least one wave runs). ``None``: no budget.
+            at least one wave runs). ``None`` (default): no budget. With a budget the number of simulations
+            depends on the machine and on B, so this is the one exception to "a row's result depends only on
+            its belief, seed and row id".
         root_action: ``"max_q"`` (MCTS.jl: the root action of largest Q among those visited) or
-            ``"most_visited"``.
+            ``"most_visited"`` (largest N(b0, a); ties to the first unlocked).
         rollout_kp, rollout_kd: gains of the roll-out position controller
             u = clip(-K_p p_hat - K_d v_hat) per actuated axis (Table I: K_p = 4 in 1D, 8 planar; K_d = 0).
-        rollout_depth: roll-out length; ``None`` (default, the paper): the remaining tree depth.
-        simulations_in_flight: W, simulations per tree whose expansion and roll-out are batched together.
-            1 (default) is MCTS.jl's exact one-at-a-time semantics. With W > 1, W descents run one after
-            another on the current statistics, counting in-flight visits in N (as WU-UCT does) while Q
-            averages completed returns only; the W new children and their roll-outs are then computed as
-            one batch and backed up. A child still in flight cannot be revisited.
+        rollout_depth: roll-out length. ``None`` (default, the paper and MCTS.jl in 2017): the remaining tree
+            depth, depth - depth(child). An integer k: exactly k steps from every new child whatever its depth
+            (MCTS.jl's ``RolloutEstimator(max_depth=k)``); 0 values every new child by its reward alone.
+        rollout_mode: ``"belief"`` (default, the paper): the roll-out policy acts on the belief mean and G
+            (sample, EKF predict and update) advances the belief; the reward is at the belief mean.
+            ``"state"``: draw one augmented state (physical state and parameters) from the new child's
+            belief and roll the model's dynamics with process noise forward, the policy and the reward on
+            that sampled state: no filter in the roll-out (much cheaper), but a different value estimate
+            (it ignores what the roll-out would learn).
+        action_proposal: how a node's candidate actions are drawn (MCTS.jl's ``next_action`` hook, as data).
+            ``"uniform"`` (default, the paper): uniform in the box [-u_max, u_max]^U. ``"policy_first"``:
+            the roll-out policy's action at the node's belief mean is the first candidate, the others
+            uniform. ``"policy_gaussian"``: the policy's action first, the others drawn from
+            N(policy action, (proposal_std * u_max)^2) per axis, clipped to the box.
+        proposal_std: std of ``"policy_gaussian"`` proposals as a fraction of u_max per axis. Default 0.1.
+        simulations_in_flight: W, simulations per tree whose expansions and roll-outs are batched together.
+            1 (default) is MCTS.jl's exact one-at-a-time semantics. With W > 1 the W descents of a wave run
+            one after another on the current statistics, the earlier ones still "in flight" (their returns
+            unknown) while the later ones descend. The in-flight rule:
 
-    The action generator draws uniformly in the box [-u_max, u_max]^U; all Ka candidate actions of a node
-    are drawn when the node is created and unlocked in order (same distribution, static shapes).
+            * counts (WU-UCT, Liu et al., ICLR 2020, "Watch the Unobserved: a simple approach to
+              parallelizing Monte Carlo tree search"): an in-flight simulation counts as a visit in N(b)
+              and N(b, a) at once, so widening and the exploration term see it; Q averages completed
+              returns only;
+            * an edge with in-flight visits but no completed return takes its parent's current value
+              estimate as Q ("initialise to the parent's value", the first-play rule of mctx /
+              AlphaZero-style searches, e.g. mctx's ``qtransform_by_parent_and_siblings``): the node value
+              V(b) = (v0(b) + sum of completed returns through b) / (1 + their number), v0 the roll-out
+              value of b computed when b was created (for the root, one extra roll-out when W > 1). Such an
+              edge therefore looks average, never better than its siblings' mean merely for being unknown
+              (with all-negative rewards Q = 0 would be the most optimistic value there is);
+            * state widening counts in-flight children: a new child for (b, a) only when it has none or
+              #children (in flight included) <= k_state * N(b, a)^alpha_state with N(b, a) counting
+              in-flight visits, exactly the test one-at-a-time DPW applies after the same number of
+              visits, so no edge ever has more children than sequential DPW allows
+              (k_state (N - 1)^alpha_state + 1 for N visits). An edge that may not widen and whose children
+              are all in flight is not selectable during that wave; a descent that finds no selectable
+              action at a node is void (its in-flight visits are taken back, nothing is backed up;
+              ``info["void_simulations"]``).
+
+            All of this is inert at W = 1 (no edge is ever in flight when the next descent starts).
+        descent: the kernel that runs a wave's descents: ``"numba"`` (one compiled CPU loop over all B
+            trees and W descents), ``"torch"`` (tensor operations over B per level: any device, the
+            reference), ``"auto"`` (default): numba for CPU tensors when numba imports, else torch. Both give
+            bit-identical trees.
+
+    Diverged beliefs: a child belief (or a roll-out step) that fails :func:`torchbamdp.belief.valid_moments`
+    (non-finite, asymmetric or not PSD) is terminal, and the rest of its horizon is valued pessimistically:
+    r_worst * (1 + gamma + ... + gamma^(k - 1)) for the k steps left, r_worst the smallest reward over the
+    corners of the action box at the parent's (last valid) belief mean, the worst one-step reward reachable
+    under u_max there. It is never 0, which with all-negative rewards would make breaking the filter the best
+    thing the planner could do.
+
+    The action generator draws all Ka candidate actions of a node when the node is created and unlocks them
+    in order (same distribution, static shapes).
     """
 
     n_iterations: int = 2000
@@ -54,7 +105,11 @@ class DPWConfig:
     rollout_kp: float | tuple[float, ...] = 4.0
     rollout_kd: float | tuple[float, ...] = 0.0
     rollout_depth: int | None = None
+    rollout_mode: str = "belief"
+    action_proposal: str = "uniform"
+    proposal_std: float = 0.1
     simulations_in_flight: int = 1
+    descent: str = "auto"
 
     def __post_init__(self) -> None:
         def bad(field: str, expected: str) -> None:
@@ -78,6 +133,15 @@ class DPWConfig:
             bad("time_budget_s", "None or a positive number of seconds")
         if self.root_action not in ROOT_ACTION_RULES:
             bad("root_action", f"one of {ROOT_ACTION_RULES}")
+        if self.rollout_mode not in ROLLOUT_MODES:
+            bad("rollout_mode", f"one of {ROLLOUT_MODES}")
+        if self.action_proposal not in ACTION_PROPOSALS:
+            bad("action_proposal", f"one of {ACTION_PROPOSALS}")
+        if not isinstance(self.proposal_std, (int, float)) or not math.isfinite(self.proposal_std) \
+                or self.proposal_std <= 0:
+            bad("proposal_std", "a finite number > 0 (a fraction of u_max)")
+        if self.descent not in DESCENT_KERNELS:
+            bad("descent", f"one of {DESCENT_KERNELS}")
         if self.rollout_depth is not None and (not isinstance(self.rollout_depth, int) or self.rollout_depth < 0):
             bad("rollout_depth", "None or an integer >= 0")
 

@@ -1,31 +1,136 @@
-"""MCTS with UCT and double progressive widening over EKF beliefs, B trees advanced in lockstep."""
+"""MCTS with UCT and double progressive widening over EKF beliefs, B trees advanced in lockstep.
+
+The search is split the way mctx splits it: one mutable :class:`SearchTree` (flat tensor storage of B
+trees) carried through :meth:`MCTSDPW._descend` (selection and widening of a wave's W simulations, the
+in-flight rule of :class:`DPWConfig`), :meth:`MCTSDPW._expand` (G for the new children, validity and
+pessimistic values, roll-outs) and :meth:`MCTSDPW._backup` (discounted returns scattered along the paths).
+"""
 
 from __future__ import annotations
 
+import functools
 import math
 import time
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from ..belief import Belief
-from ..belief_mdp import BeliefMDP
+from ..belief import Belief, valid_moments
+from ..belief_mdp import BeliefMDP, sample_gaussian
 from ..filters.ekf import EKF
 from ..models.base import Model
-from ..random import RowRNG, _GOLD, _mix
+from ..random import RowRNG, _GOLD, _mix, _srl, _tag_key
 from .base import PlanResult
 from .dpw_config import DPWConfig
 from .rollout import PositionController
 from .tree import Tree
 
-__all__ = ["MCTSDPW"]
+__all__ = ["MCTSDPW", "SearchTree", "Wave", "numba_available"]
+
+_TAG_ROOT_ACTIONS, _TAG_CHILD, _TAG_EXPAND, _TAG_ACTIONS, _TAG_ROLLOUT, _TAG_ROOT_VALUE = 11, 12, 13, 14, 15, 16
 
 
-def _finite_rows(mean: Tensor, cov: Tensor) -> Tensor:
-    """(R,) True where a belief is finite (a diverged EKF belief is treated as terminal)."""
-    return torch.isfinite(mean).all(1) & torch.isfinite(cov).flatten(1).all(1)
+@functools.lru_cache(maxsize=None)
+def _numba_kernel():
+    try:
+        from ._descent_numba import descend_wave
+    except Exception:  # numba missing or broken: the torch path
+        return None
+    return descend_wave
 
-_TAG_ROOT_ACTIONS, _TAG_CHILD, _TAG_EXPAND, _TAG_ACTIONS, _TAG_ROLLOUT = 11, 12, 13, 14, 15
+
+def numba_available() -> bool:
+    """True when the numba descent kernel imports."""
+    return _numba_kernel() is not None
+
+
+@functools.lru_cache(maxsize=64)
+def _count_tables(n: int, ka: float, aa: float, ks: float, as_: float) -> tuple[tuple, tuple, tuple]:
+    """k_a N^alpha_a, k_s N^alpha_s and log N for N = 0..n (Python floats: one source for both kernels)."""
+    wa = tuple(ka * math.pow(i, aa) for i in range(n + 1))
+    ws = tuple(ks * math.pow(i, as_) for i in range(n + 1))
+    ln = tuple(math.log(i) if i > 0 else -math.inf for i in range(n + 1))
+    return wa, ws, ln
+
+
+def _uniform_tags(rng: RowRNG, tags: list[tuple[int, ...]], n: int, dtype) -> Tensor:
+    """(R, len(tags), n): ``rng.uniform(tag, n)`` for every tag at once (the same numbers)."""
+    tk = torch.tensor([_tag_key(t) for t in tags], dtype=torch.int64, device=rng.keys.device)
+    base = _mix(rng.keys.unsqueeze(1) + tk)  # (R, T)
+    idx = torch.arange(n, dtype=torch.int64, device=rng.keys.device) * _GOLD
+    return _srl(_mix(base.unsqueeze(2) + idx), 11).to(dtype) * (2.0 ** -53)
+
+
+@dataclass
+class SearchTree:
+    """Working storage of B search trees, flat over B * N1 nodes (N1 = n + 2; the last node of each tree is a
+    trash slot for masked writes). Mutated in place during one :meth:`MCTSDPW.plan` call; the exported,
+    frozen view is :class:`~torchbamdp.planners.tree.Tree`. Counts are float64 (exact below 2**53): they
+    index the widening tables and enter the UCB formula directly.
+    """
+
+    mean: Tensor         # (B*N1, S) belief mean of each node
+    cov: Tensor          # (B*N1, S, S) belief covariance
+    visits: Tensor       # (B*N1,) float64 N(b), in-flight visits included
+    depth: Tensor        # (B*N1,) int64 depth (root 0)
+    parent: Tensor       # (B*N1,) int64 parent node id within its tree (-1 root)
+    pslot: Tensor        # (B*N1,) int64 action slot of the incoming edge (-1 root)
+    reward: Tensor       # (B*N1,) reward R(mean(parent), a) of the incoming transition
+    terminal: Tensor     # (B*N1,) bool: a diverged belief (nothing below it)
+    tval: Tensor         # (B*N1,) value of the horizon below a terminal node (pessimistic), 0 otherwise
+    vsum: Tensor         # (B*N1,) roll-out value at creation + completed returns through the node
+    vcnt: Tensor         # (B*N1,) number of terms in vsum (node value V(b) = vsum / vcnt)
+    nact: Tensor         # (B*N1,) float64 unlocked actions
+    actions: Tensor      # (B*N1, Ka, U) candidate actions, drawn at creation
+    qsum: Tensor         # (B*N1, Ka) sum of completed returns
+    qmean: Tensor        # (B*N1, Ka) Q(b, a) = qsum / ndone (0 before any)
+    ndone: Tensor        # (B*N1, Ka) float64 completed returns
+    nsa: Tensor          # (B*N1, Ka) float64 N(b, a), in-flight visits included
+    nchild: Tensor       # (B*N1, Ka) int64 children generated, in flight included
+    nchild_done: Tensor  # (B*N1, Ka) int64 children whose belief is computed
+    edge_id: Tensor      # (B*N1, Ka) int64 row of the edge in child_tab (-1 before its first child)
+    child_tab: Tensor    # (B*N1, Ks) int64 children node ids per edge, row b * N1 + edge id
+    n_nodes: Tensor      # (B,) int64
+    n_edges: Tensor      # (B,) int64
+    base: Tensor         # (B,) int64 flat index of each root, b * N1
+    n1: int              # nodes per tree, trash included
+
+    @classmethod
+    def empty(cls, B: int, n_iter: int, S: int, U: int, Ka: int, Ks: int, *, dtype, device) -> "SearchTree":
+        N1 = n_iter + 2
+        R = B * N1
+        f = dict(dtype=dtype, device=device)
+        i = dict(dtype=torch.int64, device=device)
+        return cls(
+            mean=torch.zeros(R, S, **f), cov=torch.zeros(R, S, S, **f), visits=torch.zeros(R, **f),
+            depth=torch.zeros(R, **i), parent=torch.full((R,), -1, **i), pslot=torch.full((R,), -1, **i),
+            reward=torch.zeros(R, **f), terminal=torch.zeros(R, dtype=torch.bool, device=device),
+            tval=torch.zeros(R, **f), vsum=torch.zeros(R, **f), vcnt=torch.zeros(R, **f), nact=torch.zeros(R, **f),
+            actions=torch.zeros(R, Ka, U, **f), qsum=torch.zeros(R, Ka, **f), qmean=torch.zeros(R, Ka, **f),
+            ndone=torch.zeros(R, Ka, **f), nsa=torch.zeros(R, Ka, **f), nchild=torch.zeros(R, Ka, **i),
+            nchild_done=torch.zeros(R, Ka, **i), edge_id=torch.full((R, Ka), -1, **i),
+            child_tab=torch.zeros(R, Ks, **i), n_nodes=torch.ones(B, **i), n_edges=torch.zeros(B, **i),
+            base=torch.arange(B, **i) * N1, n1=N1)
+
+    @property
+    def trash(self) -> Tensor:
+        """(B,) flat index of each tree's trash node."""
+        return self.base + (self.n1 - 1)
+
+
+@dataclass(frozen=True)
+class Wave:
+    """The W descents of one wave in B trees (output of the selection, input of expansion and backup)."""
+
+    path_f: Tensor     # (B, W, D) int64 flat node per level (the tree's trash node past the path's end)
+    path_s: Tensor     # (B, W, D) int64 action slot per level
+    path_r: Tensor     # (B, W, D) reward of each transition taken to an existing child (+ gamma tval if terminal)
+    exp_level: Tensor  # (B, W) int64 level of the expanded edge, -1 for none (terminal, depth D, or void)
+    exp_f: Tensor      # (B, W) int64 flat node of the expanded edge
+    exp_slot: Tensor   # (B, W) int64 its action slot
+    new_f: Tensor      # (B, W) int64 flat id allocated for the new child (trash if none)
+    void: Tensor       # (B, W) bool: no selectable action was found (W > 1 only); nothing is backed up
 
 
 class MCTSDPW:
@@ -33,56 +138,91 @@ class MCTSDPW:
 
     One tree per belief row; all trees advance in lockstep as tensors, on the belief's device. A row's
     result depends only on its belief, the seed drawn from ``generator`` and its row id, never on the other
-    rows or on B. A fresh tree is built at every call (MCTS.jl's ``keep_tree`` cannot match continuous
-    beliefs).
+    rows or on B (except under ``time_budget_s``). A fresh tree is built at every call (MCTS.jl's
+    ``keep_tree`` cannot match continuous beliefs).
 
     Semantics (MCTS.jl ``DPWSolver``, exactly when ``simulations_in_flight == 1``). For each simulation,
     descend from the root with d = depth:
 
     1. At belief node b: if #actions(b) <= k_action * N(b)^alpha_action (N(b) before this visit, so the
-       first visit adds one), unlock the next action, drawn uniformly in [-u_max, u_max]^U.
+       first visit adds one), unlock the next candidate action (``action_proposal``).
     2. Choose argmax over unlocked actions of UCB = Q(b,a) + c sqrt(log N(b) / N(b,a)); when log N(b) <= 0
        and N(b,a) = 0 (or c = 0), UCB = Q(b,a); otherwise N(b,a) = 0 gives +inf. Ties go to the first.
        Q starts at 0.
     3. At (b, a): if it has no child or #children <= k_state * N(b,a)^alpha_state, generate a child with
        G (:class:`~torchbamdp.BeliefMDP`) and take q = r + gamma * V, V the discounted return of the roll-out
-       policy through G for the remaining depth d - 1 (``rollout_depth`` overrides); else revisit a child
-       drawn uniformly among the generated transitions, q = r + gamma * simulate(child, d - 1).
-       At d = 0 the value is 0.
+       policy from the child (``rollout_depth``, ``rollout_mode``); else revisit a child drawn uniformly
+       among the generated transitions, q = r + gamma * simulate(child, d - 1). At d = 0 the value is 0.
     4. Back up along the path: N(b) += 1, N(b,a) += 1, Q(b,a) = mean of the returns q backed up through it.
 
-    A belief that diverges inside G (non-finite EKF mean or covariance, e.g. a planar estimate with
-    mu_v / m so large that explicit Euler is unstable) is terminal, as MCTS.jl's ``isterminal``: its
-    transition's reward counts, nothing below it does.
+    With W > 1 simulations in flight, the batching rule of :class:`DPWConfig` (WU-UCT counts, parent-value
+    Q for edges with no completed return, in-flight children counted against the widening bound). Diverged
+    beliefs (:func:`~torchbamdp.belief.valid_moments` fails) are terminal with a pessimistic value
+    (:class:`DPWConfig`).
 
     The root action is argmax Q over the visited root actions (``root_action="most_visited"``: argmax N).
     MCTS.jl's argmax also sees unlocked actions never visited (Q = 0); with W = 1 every unlocked root action
     is visited at once unless rewards can be positive, so the two agree for the paper's (negative) rewards.
-    The discounted returns of a path are formed at once (a reverse discounted sum) and scattered.
 
     Args:
         model: the system the beliefs are over.
         config: :class:`DPWConfig`.
         filter: the EKF inside G (default ``EKF(model)``).
+        rollout_policy: the roll-out policy (default: ``PositionController(model, rollout_kp, rollout_kd)``);
+            anything with ``action(mean (R, S)) -> (R, U)``.
     """
 
-    def __init__(self, model: Model, config: DPWConfig | None = None, *, filter: EKF | None = None) -> None:
+    def __init__(self, model: Model, config: DPWConfig | None = None, *, filter: EKF | None = None,
+                 rollout_policy=None) -> None:
         self.model = model
         self.config = config or DPWConfig()
         self.mdp = BeliefMDP(model, filter)
-        self.rollout_policy = PositionController(model, self.config.rollout_kp, self.config.rollout_kd)
+        self.rollout_policy = rollout_policy if rollout_policy is not None else \
+            PositionController(model, self.config.rollout_kp, self.config.rollout_kd)
 
     def config_dict(self) -> dict:
         return {"class": type(self).__name__, **self.config.to_dict(),
                 "filter": self.mdp.filter.config_dict()}
 
-    # --------------------------------------------------------------------------------------------------
-    def _sample_actions(self, rng: RowRNG, tag: tuple[int, ...], ka: int, dtype) -> Tensor:
-        u = rng.uniform(tag, ka, self.model.u_dim, dtype=dtype)
-        return (2.0 * u - 1.0) * self.model.u_max
+    # ---------------------------------------------------------------------------------------------- helpers
+    def _propose(self, mean: Tensor, rng: RowRNG, tag: tuple[int, ...], ka: int) -> Tensor:
+        """Ka candidate actions (R, Ka, U) for nodes with belief means ``mean`` (R, S)."""
+        cfg, m = self.config, self.model
+        u = rng.uniform(tag, ka, m.u_dim, dtype=mean.dtype)
+        acts = (2.0 * u - 1.0) * m.u_max
+        if cfg.action_proposal == "uniform":
+            return acts
+        pol = self.rollout_policy.action(mean).detach()  # (R, U)
+        if cfg.action_proposal == "policy_gaussian":
+            z = rng.normal(tag + (1,), ka, m.u_dim, dtype=mean.dtype)
+            acts = torch.maximum(torch.minimum(pol.unsqueeze(1) + cfg.proposal_std * m.u_max * z, m.u_max),
+                                 -m.u_max)
+        acts = acts.clone()
+        acts[:, 0] = pol
+        return acts
+
+    def _worst_reward(self, mean: Tensor) -> Tensor:
+        """(R,) smallest reward over the 2^U corners of the action box at belief means ``mean`` (R, S)."""
+        m = self.model
+        U = m.u_dim
+        bits = torch.tensor([[(k >> j) & 1 for j in range(U)] for k in range(2 ** U)], dtype=mean.dtype,
+                            device=mean.device)
+        corners = (2.0 * bits - 1.0) * m.u_max  # (2^U, U)
+        R = mean.shape[0]
+        r = m.reward(mean.repeat_interleave(2 ** U, 0), corners.repeat(R, 1)).view(R, 2 ** U)
+        return r.amin(1)
+
+    def _pessimistic(self, mean: Tensor, steps: Tensor) -> Tensor:
+        """(R,) r_worst(mean) * (1 + gamma + ... + gamma^(steps - 1)): the value of a diverged horizon."""
+        g = self.config.discount
+        k = steps.to(mean.dtype)
+        geo = k if g == 1.0 else (1.0 - g ** k) / (1.0 - g)
+        return self._worst_reward(mean) * geo
 
     def _rollout(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int) -> Tensor:
         """Discounted return (R,) of the roll-out policy for ``steps`` (R,) steps from each belief."""
+        if self.config.rollout_mode == "state":
+            return self._rollout_state(mean, cov, steps, rng, wave)
         gamma = self.config.discount
         ret = torch.zeros(mean.shape[0], dtype=mean.dtype, device=mean.device)
         horizon = int(steps.max()) if steps.numel() else 0
@@ -91,13 +231,272 @@ class MCTSDPW:
         for t in range(horizon):
             u = self.rollout_policy.action(mean)
             nm, nc, r = self.mdp._generate(mean, cov, u, rng, (_TAG_ROLLOUT, wave, t))
-            ret = ret + torch.where((steps > t) & alive, disc * r, torch.zeros_like(r))
-            alive = alive & _finite_rows(nm, nc)
+            live = (steps > t) & alive
+            ret = ret + torch.where(live, disc * r, torch.zeros_like(r))
+            ok = valid_moments(nm, nc)
+            broke = live & ~ok & (steps > t + 1)
+            if bool(broke.any()):  # the rest of a diverged roll-out is valued pessimistically
+                ret = ret + torch.where(broke, disc * gamma * self._pessimistic(mean, steps - t - 1),
+                                        torch.zeros_like(r))
+            alive = alive & ok
             mean = torch.where(alive.unsqueeze(1), nm, mean)
             cov = torch.where(alive.view(-1, 1, 1), nc, cov)
             disc *= gamma
         return ret
 
+    def _rollout_state(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int) -> Tensor:
+        """``rollout_mode="state"``: one augmented state per row drawn from the belief, rolled forward with the
+        model's dynamics and process noise; policy and reward on that state."""
+        m, gamma = self.model, self.config.discount
+        s = m.clamp_params(sample_gaussian(mean, cov, rng, (_TAG_ROLLOUT, wave, -1)))
+        lq, _ = self.mdp._noise_factors()
+        ret = torch.zeros(mean.shape[0], dtype=mean.dtype, device=mean.device)
+        horizon = int(steps.max()) if steps.numel() else 0
+        disc = 1.0
+        alive = torch.ones_like(steps, dtype=torch.bool)
+        for t in range(horizon):
+            u = self.rollout_policy.action(s)
+            r = m.reward(s, u)
+            live = (steps > t) & alive
+            ret = ret + torch.where(live, disc * r, torch.zeros_like(r))
+            sn = m.clamp_params(m.dynamics(s, u) + rng.normal((_TAG_ROLLOUT, wave, t), m.s_dim, dtype=s.dtype)
+                                @ lq.T)
+            ok = torch.isfinite(sn).all(1)
+            broke = live & ~ok & (steps > t + 1)
+            if bool(broke.any()):
+                ret = ret + torch.where(broke, disc * gamma * self._pessimistic(s, steps - t - 1),
+                                        torch.zeros_like(r))
+            alive = alive & ok
+            s = torch.where(alive.unsqueeze(1), sn, s)
+            disc *= gamma
+        return ret
+
+    def _kernel(self, device: torch.device):
+        d = self.config.descent
+        if d == "torch" or (d == "auto" and device.type != "cpu"):
+            return None
+        k = _numba_kernel()
+        if k is None and d == "numba":
+            raise ValueError("DPWConfig.descent: 'numba' needs the numba package (pip install numba)")
+        if k is not None and device.type != "cpu":
+            raise ValueError(f"DPWConfig.descent: 'numba' needs CPU tensors, got device {device}")
+        return k
+
+    # ---------------------------------------------------------------------------------------------- search
+    def _descend(self, tree: SearchTree, pick: Tensor, tables: tuple[Tensor, Tensor, Tensor],
+                 root_unreturned: Tensor, in_flight: bool) -> Wave:
+        """Selection and widening of one wave: w descents per tree, one after another, new children allocated
+        (their beliefs are computed by :meth:`_expand`). pick: (B, w, D) uniform draws for the child choice."""
+        kernel = self._kernel(tree.mean.device)
+        if kernel is not None:
+            return self._descend_numba(kernel, tree, pick, tables, root_unreturned, in_flight)
+        return self._descend_torch(tree, pick, tables, root_unreturned, in_flight)
+
+    def _descend_numba(self, kernel, tree: SearchTree, pick: Tensor, tables, root_unreturned: Tensor,
+                       in_flight: bool) -> Wave:
+        cfg = self.config
+        B, w, D = pick.shape
+        i64 = torch.int64
+        out = dict(path_f=torch.empty(B, w, D, dtype=i64), path_s=torch.empty(B, w, D, dtype=i64),
+                   path_r=torch.empty(B, w, D, dtype=pick.dtype), exp_level=torch.empty(B, w, dtype=i64),
+                   exp_f=torch.empty(B, w, dtype=i64), exp_slot=torch.empty(B, w, dtype=i64),
+                   new_f=torch.empty(B, w, dtype=i64), void=torch.empty(B, w, dtype=torch.bool))
+        t = tree
+        Ka, Ks = t.nsa.shape[1], t.child_tab.shape[1]
+        kernel(t.visits.numpy(), t.nact.numpy(), t.qmean.numpy(), t.nsa.numpy(), t.ndone.numpy(), t.vsum.numpy(),
+               t.vcnt.numpy(), t.nchild.numpy(), t.nchild_done.numpy(), t.edge_id.numpy(), t.child_tab.numpy(),
+               t.terminal.numpy(), t.reward.numpy(), t.tval.numpy(), t.parent.numpy(), t.pslot.numpy(),
+               t.depth.numpy(), t.n_nodes.numpy(), t.n_edges.numpy(), pick.numpy(), tables[0].numpy(),
+               tables[1].numpy(), tables[2].numpy(), t.n1, Ka, Ks, float(cfg.exploration), float(cfg.discount),
+               in_flight, out["path_f"].numpy(), out["path_s"].numpy(), out["path_r"].numpy(),
+               out["exp_level"].numpy(), out["exp_f"].numpy(), out["exp_slot"].numpy(), out["new_f"].numpy(),
+               out["void"].numpy(), root_unreturned.numpy())
+        return Wave(**out)
+
+    def _descend_torch(self, tree: SearchTree, pick: Tensor, tables, root_unreturned: Tensor,
+                       in_flight: bool) -> Wave:
+        """The reference: the same descents as tensor operations over the B trees, one level at a time."""
+        cfg = self.config
+        t = tree
+        B, w, D = pick.shape
+        dev, dt = t.mean.device, t.mean.dtype
+        i64 = torch.int64
+        Ka, Ks = t.nsa.shape[1], t.child_tab.shape[1]
+        widen_a, widen_s, log_n = tables
+        c, gamma = cfg.exploration, cfg.discount
+        base, trash_f = t.base, t.trash
+        trash = t.n1 - 1
+        slots = torch.arange(Ka, dtype=i64, device=dev)
+        neg_inf = torch.tensor(-math.inf, dtype=dt, device=dev)
+        rows = torch.arange(B, device=dev)
+        recs = []
+        for j in range(w):
+            node = torch.zeros(B, dtype=i64, device=dev)
+            active = torch.ones(B, dtype=torch.bool, device=dev)
+            path_f = trash_f.unsqueeze(1).repeat(1, D)
+            path_s = torch.zeros(B, D, dtype=i64, device=dev)
+            path_r = torch.zeros(B, D, dtype=dt, device=dev)
+            exp_level = torch.full((B,), -1, dtype=i64, device=dev)
+            exp_f = trash_f.clone()
+            exp_slot = torch.zeros(B, dtype=i64, device=dev)
+            dead = torch.zeros(B, dtype=torch.bool, device=dev)
+            for level in range(D):
+                active = active & ~t.terminal[base + node]
+                if not bool(active.any()):
+                    break
+                f = torch.where(active, base + node, trash_f)
+                nb = t.visits[f]
+                nbi = nb.long()
+                na = t.nact[f]
+                na = na + (active & (na < Ka) & (na <= widen_a[nbi]))
+                t.nact[f] = na
+                qrow = t.qmean[f]
+                nrow = t.nsa[f]
+                usable = slots < na.unsqueeze(1)
+                if in_flight:
+                    ncr, ncdr = t.nchild[f], t.nchild_done[f]
+                    blocked = (ncr > 0) & (ncdr == 0) & ~((ncr < Ks) & (ncr <= widen_s[nrow.long()]))
+                    usable = usable & ~blocked
+                    vhat = t.vsum[f] / t.vcnt[f].clamp_min(1.0)
+                    qrow = torch.where((t.ndone[f] == 0) & (nrow > 0), vhat.unsqueeze(1), qrow)
+                ltn = log_n[nbi].unsqueeze(1)
+                plain = ((nrow == 0) & (ltn <= 0)) if c > 0 else torch.ones_like(nrow, dtype=torch.bool)
+                ucb = torch.where(plain, qrow, qrow + c * torch.sqrt(ltn / nrow))
+                ucb = torch.where(usable, ucb, neg_inf)
+                a = torch.argmax(ucb, dim=1)
+                if in_flight:
+                    stuck = active & ~usable.any(1)
+                    dead = dead | stuck
+                    active = active & ~stuck
+                    f = torch.where(active, f, trash_f)
+                path_f[:, level] = torch.where(active, f, trash_f)
+                path_s[:, level] = a
+                n_a = nrow.gather(1, a.unsqueeze(1)).squeeze(1)
+                nc = t.nchild[f, a]
+                ncd = t.nchild_done[f, a]
+                if level == 0:
+                    fresh = active & (t.ndone[f, a] == 0)
+                    root_unreturned[rows, a] += fresh.to(dt)
+                widen = (nc == 0) | ((nc < Ks) & (nc <= widen_s[n_a.long()]))
+                expand = active & widen
+                t.visits[f] += active
+                t.nsa[f, a] += active
+                exp_level = torch.where(expand, level, exp_level)
+                exp_f = torch.where(expand, f, exp_f)
+                exp_slot = torch.where(expand, a, exp_slot)
+                go = active & ~expand
+                ncd1 = ncd.clamp_min(1)
+                jj = torch.minimum((pick[:, j, level] * ncd1).long(), ncd1 - 1)
+                child = t.child_tab[base + t.edge_id[f, a].clamp_min(0), jj]
+                path_r[:, level] = torch.where(go, t.reward[base + child] + gamma * t.tval[base + child],
+                                               torch.zeros((), dtype=dt, device=dev))
+                node = torch.where(go, child, node)
+                active = go
+            if bool(dead.any()):  # void: take back the in-flight visits, back up nothing
+                vf = torch.where(dead.unsqueeze(1), path_f, trash_f.unsqueeze(1)).reshape(-1)
+                vs = path_s.reshape(-1)
+                minus = -dead.unsqueeze(1).expand(B, D).reshape(-1).to(dt)  # -1 on the void paths only
+                t.visits.index_put_((vf,), minus, accumulate=True)
+                t.nsa.index_put_((vf, vs), minus, accumulate=True)
+                path_f = torch.where(dead.unsqueeze(1), trash_f.unsqueeze(1), path_f)
+                exp_level = torch.where(dead, -1, exp_level)
+            # allocate the new children
+            has_exp = exp_level >= 0
+            new_id = torch.where(has_exp, t.n_nodes, trash)
+            t.n_nodes += has_exp.long()
+            new_f = base + new_id
+            t.parent[new_f] = exp_f - base
+            t.pslot[new_f] = exp_slot
+            t.depth[new_f] = exp_level + 1
+            eid = t.edge_id[exp_f, exp_slot]
+            need = has_exp & (eid < 0)
+            eid = torch.where(need, t.n_edges, eid)
+            t.n_edges += need.long()
+            t.edge_id[exp_f, exp_slot] = torch.where(has_exp, eid, t.edge_id[exp_f, exp_slot])
+            col = t.nchild[exp_f, exp_slot].clamp(max=Ks - 1)
+            erow = torch.where(has_exp, base + eid, trash_f)
+            t.child_tab[erow, col] = torch.where(has_exp, new_id, t.child_tab[erow, col])
+            t.nchild[exp_f, exp_slot] += has_exp.long()
+            recs.append((path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, dead))
+        st = [torch.stack(x, dim=1) for x in zip(*recs)]
+        return Wave(*st)
+
+    def _expand(self, tree: SearchTree, wave: Wave, rng_w: RowRNG, wave_no: int) -> Tensor:
+        """Beliefs, rewards, candidate actions and values of the wave's new children: one batched G over the
+        expanding rows, validity by :func:`valid_moments` (diverged children terminal, pessimistic value),
+        one batched roll-out. Returns the leaf returns (B, w): r + gamma * V at the expanded level (0 where
+        no child was made)."""
+        cfg, t = self.config, tree
+        B, w = wave.exp_level.shape
+        D = cfg.depth
+        gamma = cfg.discount
+        has = (wave.exp_level >= 0).reshape(-1)
+        leaf = torch.zeros(B * w, dtype=t.mean.dtype, device=t.mean.device)
+        idx = has.nonzero().squeeze(1)
+        if idx.numel() == 0:
+            return leaf.view(B, w)
+        ef = wave.exp_f.reshape(-1)[idx]
+        es = wave.exp_slot.reshape(-1)[idx]
+        nf = wave.new_f.reshape(-1)[idx]
+        el = wave.exp_level.reshape(-1)[idx]
+        rng = RowRNG(rng_w.keys.view(B, -1)[:, :w].reshape(-1)[idx])
+        u = t.actions[ef, es]
+        pm, pc = t.mean[ef], t.cov[ef]
+        m1, c1, r1 = self.mdp._generate(pm, pc, u, rng, (_TAG_EXPAND, wave_no))
+        ok = valid_moments(m1, c1)
+        left = D - el - 1  # tree depth left below the child
+        m1 = torch.where(ok.unsqueeze(1), m1, pm)
+        c1 = torch.where(ok.view(-1, 1, 1), c1, pc)
+        t.mean[nf], t.cov[nf], t.reward[nf] = m1, c1, r1
+        t.actions[nf] = self._propose(m1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
+        steps = left if cfg.rollout_depth is None else torch.full_like(left, cfg.rollout_depth)
+        bad = ~ok
+        pess = torch.zeros_like(r1)
+        if bool(bad.any()):
+            pess = torch.where(bad, self._pessimistic(pm, steps), pess)
+            t.terminal[nf] = bad
+            t.tval[nf] = pess
+        steps = torch.where(ok, steps, torch.zeros_like(steps))
+        v = self._rollout(m1, c1, steps, rng, wave_no)
+        v = torch.where(ok, v, pess)
+        t.vsum[nf] = v
+        t.vcnt[nf] = 1.0
+        t.nchild_done.index_put_((ef, es), torch.ones_like(ef), accumulate=True)
+        leaf[idx] = r1 + gamma * v
+        return leaf.view(B, w)
+
+    def _backup(self, tree: SearchTree, wave: Wave, leaf_q: Tensor, in_flight: bool) -> None:
+        """Discounted returns of every path, q_l = sum_{k >= l} gamma^(k-l) r'_k with the leaf return at the
+        expanded level, scattered into Q and the node values; void descents back up nothing."""
+        t = tree
+        B, w, D = wave.path_r.shape
+        used = int((wave.path_f != t.trash.view(B, 1, 1)).sum(2).max()) if B * w else 0  # deepest level used
+        if used <= 0:
+            return
+        dt = t.mean.dtype
+        lev = torch.arange(used, dtype=dt, device=leaf_q.device)
+        g = self.config.discount
+        disc = torch.where(lev.unsqueeze(1) >= lev.unsqueeze(0), g ** (lev.unsqueeze(1) - lev.unsqueeze(0)),
+                           torch.zeros((), dtype=dt, device=leaf_q.device))  # [k, l] = gamma^(k-l), k >= l
+        R = B * w
+        pr = wave.path_r[:, :, :used].reshape(R, used).clone()
+        el = wave.exp_level.reshape(R)
+        hx = el >= 0
+        rows = torch.arange(R, device=leaf_q.device)
+        lvl = el.clamp_min(0)
+        pr[rows, lvl] = torch.where(hx, leaf_q.reshape(R), pr[rows, lvl])
+        q = pr @ disc  # (R, used)
+        pf = wave.path_f[:, :, :used].reshape(-1)
+        ps = wave.path_s[:, :, :used].reshape(-1)
+        qf = q.reshape(-1)
+        t.qsum.index_put_((pf, ps), qf, accumulate=True)
+        t.ndone.index_put_((pf, ps), torch.ones_like(qf), accumulate=True)
+        t.qmean[pf, ps] = t.qsum[pf, ps] / t.ndone[pf, ps].clamp_min(1)
+        if in_flight:
+            t.vsum.index_put_((pf,), qf, accumulate=True)
+            t.vcnt.index_put_((pf,), torch.ones_like(qf), accumulate=True)
+
+    # ---------------------------------------------------------------------------------------------- plan
     def plan(self, belief: Belief, *, generator: torch.Generator | None = None, row_ids: Tensor | None = None,
              return_tree: bool = False) -> PlanResult:
         """Plan one action per belief row.
@@ -112,7 +511,8 @@ class MCTSDPW:
             :class:`PlanResult` with ``action`` (B, U), ``value`` (B,) = Q of that action, and ``info``:
             ``root_actions`` (B, Ka, U), ``root_q`` (B, Ka) and ``root_n`` (B, Ka) (NaN / 0 for locked slots),
             ``tree_size`` (B,), ``max_depth`` (B,), ``iterations`` (int), ``void_simulations`` (B,),
-            ``plan_time_s`` (float).
+            ``root_unreturned`` (B, waves, Ka): descents of each wave to each root action that had no
+            completed return when chosen, ``plan_time_s`` (float).
         """
         t_start = time.perf_counter()
         cfg, m = self.config, self.model
@@ -123,213 +523,82 @@ class MCTSDPW:
         B, S, U = belief.batch_size, m.s_dim, m.u_dim
         n_iter, D = cfg.n_iterations, cfg.depth
         W = min(cfg.simulations_in_flight, n_iter)
+        in_flight = W > 1
         Ka, Ks = cfg.action_slots, cfg.child_slots
-        N1 = n_iter + 2  # node ids 0..n_iter, plus one trash slot for masked writes
-        trash = N1 - 1
-        i64 = torch.int64
         rng = RowRNG.from_generator(generator, B, row_ids=row_ids, device=dev)
-        wid = torch.arange(W, dtype=i64, device=dev)
+        wid = torch.arange(W, dtype=torch.int64, device=dev)
         rng_w = RowRNG(_mix(rng.keys.unsqueeze(1) + (wid + 1) * _GOLD).reshape(-1))  # (B*W,) streams
-        base = torch.arange(B, dtype=i64, device=dev) * N1  # (B,)
-        trash_f = base + trash
+        tables = tuple(torch.tensor(x, dtype=dt, device=dev) for x in _count_tables(
+            n_iter, float(cfg.k_action), float(cfg.alpha_action), float(cfg.k_state), float(cfg.alpha_state)))
 
-        # ---- tree storage, flat over (B * N1) ----
-        mean = torch.zeros(B * N1, S, dtype=dt, device=dev)
-        cov = torch.zeros(B * N1, S, S, dtype=dt, device=dev)
-        # counts are kept as floats (exact below 2**53): they enter the widening and UCB formulas directly
-        visits = torch.zeros(B * N1, dtype=dt, device=dev)
-        depth = torch.zeros(B * N1, dtype=i64, device=dev)
-        parent = torch.full((B * N1,), -1, dtype=i64, device=dev)
-        pslot = torch.full((B * N1,), -1, dtype=i64, device=dev)
-        reward = torch.zeros(B * N1, dtype=dt, device=dev)
-        nact = torch.zeros(B * N1, dtype=dt, device=dev)
-        terminal = torch.zeros(B * N1, dtype=torch.bool, device=dev)
-        actions = torch.zeros(B * N1, Ka, U, dtype=dt, device=dev)
-        qsum = torch.zeros(B * N1, Ka, dtype=dt, device=dev)
-        ndone = torch.zeros(B * N1, Ka, dtype=dt, device=dev)
-        qmean = torch.zeros(B * N1, Ka, dtype=dt, device=dev)  # qsum / ndone, refreshed at each backup
-        nsa = torch.zeros(B * N1, Ka, dtype=dt, device=dev)
-        nchild = torch.zeros(B * N1, Ka, dtype=i64, device=dev)
-        nchild_done = torch.zeros(B * N1, Ka, dtype=i64, device=dev)
-        edge_id = torch.full((B * N1, Ka), -1, dtype=i64, device=dev)
-        child_tab = torch.zeros(B * N1, Ks, dtype=i64, device=dev)  # row = b * N1 + edge id
-        n_nodes = torch.ones(B, dtype=i64, device=dev)
-        n_edges = torch.zeros(B, dtype=i64, device=dev)
+        tree = SearchTree.empty(B, n_iter, S, U, Ka, Ks, dtype=dt, device=dev)
+        base = tree.base
+        tree.mean[base] = belief.mean
+        tree.cov[base] = belief.cov
+        tree.actions[base] = self._propose(belief.mean, rng, (_TAG_ROOT_ACTIONS,), Ka)
+        if in_flight:  # the root's own value estimate v0, the prior of its in-flight-only edges
+            tree.vsum[base] = self._rollout(belief.mean, belief.cov, torch.full((B,), D if cfg.rollout_depth is None
+                                            else cfg.rollout_depth, dtype=torch.int64, device=dev), rng,
+                                            -1 - _TAG_ROOT_VALUE)
+            tree.vcnt[base] = 1.0
 
-        mean[base] = belief.mean
-        cov[base] = belief.cov
-        actions[base] = self._sample_actions(rng, (_TAG_ROOT_ACTIONS,), Ka, dt)
-
-        slots = torch.arange(Ka, dtype=i64, device=dev)
-        c, ka_, aa, ks_, as_ = cfg.exploration, cfg.k_action, cfg.alpha_action, cfg.k_state, cfg.alpha_state
-        gamma = cfg.discount
-        lev = torch.arange(D, dtype=dt, device=dev)
-        disc_mat = torch.where(lev.unsqueeze(1) >= lev.unsqueeze(0), gamma ** (lev.unsqueeze(1) - lev.unsqueeze(0)),
-                               torch.zeros((), dtype=dt, device=dev))  # [k, l] = gamma^(k-l), k >= l
-        neg_inf = torch.tensor(-math.inf, dtype=dt, device=dev)
-        one = torch.ones((), dtype=dt, device=dev)
-        zero_r = torch.zeros((), dtype=dt, device=dev)
-
-        it = 0
-        wave = 0
-        void = torch.zeros(B, dtype=i64, device=dev)
+        it = wave_no = 0
+        void = torch.zeros(B, dtype=torch.int64, device=dev)
+        unreturned = []
         while it < n_iter:
-            if cfg.time_budget_s is not None and wave > 0 and time.perf_counter() - t_start > cfg.time_budget_s:
+            if cfg.time_budget_s is not None and wave_no > 0 and time.perf_counter() - t_start > cfg.time_budget_s:
                 break
-            w_now = min(W, n_iter - it)
-            rec = []  # per simulation: (path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, has_exp)
-            for j in range(w_now):
-                sim = it + j
-                node = torch.zeros(B, dtype=i64, device=dev)
-                active = torch.ones(B, dtype=torch.bool, device=dev)
-                path_f = trash_f.unsqueeze(1).repeat(1, D)
-                path_s = torch.zeros(B, D, dtype=i64, device=dev)
-                path_r = torch.zeros(B, D, dtype=dt, device=dev)
-                exp_level = torch.full((B,), -1, dtype=i64, device=dev)
-                exp_f = trash_f.clone()
-                exp_slot = torch.zeros(B, dtype=i64, device=dev)
-                dead = torch.zeros(B, dtype=torch.bool, device=dev)
-                pick = rng.uniform((_TAG_CHILD, sim), D, dtype=dt)  # (B, D): which existing child, per level
-                for level in range(D):
-                    active = active & ~terminal[base + node]
-                    if not bool(active.any()):
-                        break
-                    f = torch.where(active, base + node, trash_f)
-                    nb = visits[f]
-                    na = nact[f]
-                    na = na + (active & (na < Ka) & (na <= ka_ * nb ** aa))
-                    nact[f] = na
-                    qrow = qmean[f]
-                    nrow = nsa[f]
-                    ltn = torch.log(nb).unsqueeze(1)
-                    plain = ((nrow == 0) & (ltn <= 0)) if c > 0 else torch.ones_like(nrow, dtype=torch.bool)
-                    ucb = torch.where(plain, qrow, qrow + c * torch.sqrt(ltn / nrow))
-                    usable = slots < na.unsqueeze(1)
-                    if W > 1:  # an edge whose children are all in flight and that has no room is blocked
-                        usable = usable & ~((nchild[f] >= Ks) & (nchild_done[f] == 0))
-                    ucb = torch.where(usable, ucb, neg_inf)
-                    a = torch.argmax(ucb, dim=1)
-                    path_f[:, level] = f
-                    path_s[:, level] = a
-                    n_a = nrow.gather(1, a.unsqueeze(1)).squeeze(1)
-                    nc = nchild[f, a]
-                    ncd = nchild_done[f, a]
-                    room = nc < Ks
-                    widen_s = (nc == 0) | (room & (nc <= ks_ * n_a ** as_)) | (room & (ncd == 0))
-                    expand = active & widen_s
-                    visits[f] += active
-                    nsa[f, a] += active
-                    exp_level = torch.where(expand, level, exp_level)
-                    exp_f = torch.where(expand, f, exp_f)
-                    exp_slot = torch.where(expand, a, exp_slot)
-                    go = active & ~expand & (ncd > 0)
-                    dead = dead | (active & ~expand & (ncd == 0))  # W > 1 only: every child still in flight
-                    ncd1 = ncd.clamp_min(1)
-                    jj = torch.minimum((pick[:, level] * ncd1).long(), ncd1 - 1)
-                    child = child_tab[base + edge_id[f, a].clamp_min(0), jj]
-                    path_r[:, level] = torch.where(go, reward[base + child], zero_r)
-                    node = torch.where(go, child, node)
-                    active = go
-                if bool(dead.any()):
-                    # A void simulation: it reached an edge whose children are all still in flight and that has
-                    # no room for another. Take back its in-flight visits and back up nothing (backing up 0
-                    # would bias Q upwards, rewards being negative). An action it unlocked on the way stays
-                    # unlocked: a later descent of the same wave may already have used a slot after it.
-                    vf = torch.where(dead.unsqueeze(1), path_f, trash_f.unsqueeze(1)).reshape(-1)
-                    vs = path_s.reshape(-1)
-                    minus = torch.full(vf.shape, -1.0, dtype=dt, device=dev)
-                    visits.index_put_((vf,), minus, accumulate=True)
-                    nsa.index_put_((vf, vs), minus, accumulate=True)
-                    path_f = torch.where(dead.unsqueeze(1), trash_f.unsqueeze(1), path_f)
-                    void += dead.long()
-                # allocate the new children (their beliefs are computed at the end of the wave)
-                has_exp = exp_level >= 0
-                new_id = torch.where(has_exp, n_nodes, trash)
-                n_nodes = n_nodes + has_exp.long()
-                new_f = base + new_id
-                parent[new_f] = exp_f - base
-                pslot[new_f] = exp_slot
-                depth[new_f] = exp_level + 1
-                eid = edge_id[exp_f, exp_slot]
-                need = has_exp & (eid < 0)
-                eid = torch.where(need, n_edges, eid)
-                n_edges = n_edges + need.long()
-                edge_id[exp_f, exp_slot] = torch.where(has_exp, eid, edge_id[exp_f, exp_slot])
-                col = nchild[exp_f, exp_slot].clamp(max=Ks - 1)
-                erow = torch.where(has_exp, base + eid, base + trash)
-                child_tab[erow, col] = torch.where(has_exp, new_id, child_tab[erow, col])
-                nchild[exp_f, exp_slot] += has_exp.long()
-                rec.append((path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, has_exp))
+            w = min(W, n_iter - it)
+            pick = _uniform_tags(rng, [(_TAG_CHILD, it + j) for j in range(w)], D, dt)  # (B, w, D)
+            root_un = torch.zeros(B, Ka, dtype=dt, device=dev)
+            wave = self._descend(tree, pick, tables, root_un, in_flight)
+            leaf_q = self._expand(tree, wave, rng_w, wave_no)
+            self._backup(tree, wave, leaf_q, in_flight)
+            void += wave.void.sum(1)
+            unreturned.append(root_un)
+            it += w
+            wave_no += 1
+        return self._result(tree, belief, it, void, torch.stack(unreturned, 1), t_start, return_tree)
 
-            # ---- the wave's expansions and roll-outs, batched over (B, w_now) ----
-            stack = [torch.stack(x, dim=1) for x in zip(*rec)]
-            path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, has_exp = stack
-            R = B * w_now
-            rng_r = rng_w if w_now == W else RowRNG(rng_w.keys.view(B, W)[:, :w_now].reshape(-1))
-            ef, es, nf = exp_f.reshape(R), exp_slot.reshape(R), new_f.reshape(R)
-            hx = has_exp.reshape(R)
-            el = exp_level.reshape(R)
-            u = actions[ef, es]
-            pm, pc = mean[ef], cov[ef]
-            m1, c1, r1 = self.mdp._generate(pm, pc, u, rng_r, (_TAG_EXPAND, wave))
-            ok = _finite_rows(m1, c1)
-            terminal[nf] = hx & ~ok  # a diverged belief is terminal: value 0 below it
-            m1 = torch.where(ok.unsqueeze(1), m1, pm)
-            c1 = torch.where(ok.view(-1, 1, 1), c1, pc)
-            mean[nf] = m1
-            cov[nf] = c1
-            reward[nf] = r1
-            actions[nf] = self._sample_actions(rng_r, (_TAG_ACTIONS, wave), Ka, dt)
-            remaining = D - el - 1
-            if cfg.rollout_depth is not None:
-                remaining = remaining.clamp(max=cfg.rollout_depth)
-            remaining = torch.where(hx & ok, remaining, torch.zeros_like(remaining))
-            v = self._rollout(m1, c1, remaining, rng_r, wave)
-            leaf_q = torch.where(hx, r1 + gamma * v, torch.zeros_like(v))
-            pr = path_r.reshape(R, D).clone()
-            rows = torch.arange(R, device=dev)
-            lvl = el.clamp_min(0)
-            pr[rows, lvl] = torch.where(hx, leaf_q, pr[rows, lvl])
-            q = pr @ disc_mat  # (R, D): q_l = sum_{k >= l} gamma^(k-l) r'_k
-            pf, ps = path_f.reshape(-1), path_s.reshape(-1)
-            qsum.index_put_((pf, ps), q.reshape(-1), accumulate=True)
-            ndone.index_put_((pf, ps), one.expand(pf.shape[0]), accumulate=True)
-            qmean[pf, ps] = qsum[pf, ps] / ndone[pf, ps].clamp_min(1)
-            nchild_done.index_put_((ef, es), hx.long(), accumulate=True)
-            it += w_now
-            wave += 1
-
-        # ---- root decision ----
-        r_f = base
-        rq = qmean[r_f]
-        rn = ndone[r_f].long()
-        unlocked = slots < nact[r_f].unsqueeze(1)
+    def _result(self, tree: SearchTree, belief: Belief, it: int, void: Tensor, unreturned: Tensor, t_start: float,
+                return_tree: bool) -> PlanResult:
+        cfg, t = self.config, tree
+        B, U = belief.batch_size, self.model.u_dim
+        dt, dev = belief.dtype, belief.device
+        N1, Ka = t.n1, t.nsa.shape[1]
+        r_f = t.base
+        slots = torch.arange(Ka, device=dev)
+        rq = t.qmean[r_f]
+        rn = t.ndone[r_f].long()
+        unlocked = slots < t.nact[r_f].unsqueeze(1)
         visited = unlocked & (rn > 0)
         score = rq if cfg.root_action == "max_q" else rn.to(dt)
-        best = torch.argmax(torch.where(visited, score, neg_inf), dim=1)
-        act = actions[r_f].gather(1, best.view(B, 1, 1).expand(B, 1, U)).squeeze(1)
+        best = torch.argmax(torch.where(visited, score, torch.tensor(-math.inf, dtype=dt, device=dev)), dim=1)
+        act = t.actions[r_f].gather(1, best.view(B, 1, 1).expand(B, 1, U)).squeeze(1)
         value = rq.gather(1, best.unsqueeze(1)).squeeze(1)
-        node_ok = torch.arange(N1, device=dev).unsqueeze(0) < n_nodes.unsqueeze(1)
-        max_depth = torch.where(node_ok, depth.view(B, N1), torch.zeros((), dtype=i64, device=dev)).amax(1)
+        node_ok = torch.arange(N1, device=dev).unsqueeze(0) < t.n_nodes.unsqueeze(1)
+        max_depth = torch.where(node_ok, t.depth.view(B, N1), torch.zeros((), dtype=torch.int64, device=dev)).amax(1)
         info = {
-            "root_actions": actions[r_f],
+            "root_actions": t.actions[r_f],
             "root_q": torch.where(unlocked, rq, torch.full_like(rq, math.nan)),
             "root_n": torch.where(unlocked, rn, torch.zeros_like(rn)),
-            "tree_size": n_nodes.clone(),
+            "tree_size": t.n_nodes.clone(),
             "max_depth": max_depth,
             "iterations": it,
             "void_simulations": void,
+            "root_unreturned": unreturned,
             "plan_time_s": time.perf_counter() - t_start,
         }
         if return_tree:
             keep = slice(0, N1 - 1)
 
-            def v2(t, *tail):
-                return t.view(B, N1, *tail)[:, keep]
+            def v2(x, *tail):
+                return x.view(B, N1, *tail)[:, keep]
 
             info["tree"] = Tree(
-                mean=v2(mean, S), cov=v2(cov, S, S), visits=v2(visits).long(), depth=v2(depth),
-                parent=v2(parent), parent_slot=v2(pslot), reward=v2(reward), n_actions=v2(nact).long(),
-                actions=v2(actions, Ka, U), q=v2(qmean, Ka), edge_visits=v2(ndone, Ka).long(),
-                n_children=v2(nchild, Ka), size=n_nodes.clone())
+                mean=v2(t.mean, belief.dim), cov=v2(t.cov, belief.dim, belief.dim), visits=v2(t.visits).long(),
+                depth=v2(t.depth), parent=v2(t.parent), parent_slot=v2(t.pslot), reward=v2(t.reward),
+                n_actions=v2(t.nact).long(), actions=v2(t.actions, Ka, U), q=v2(t.qmean, Ka),
+                edge_visits=v2(t.ndone, Ka).long(), n_children=v2(t.nchild, Ka), size=t.n_nodes.clone(),
+                terminal=v2(t.terminal), terminal_value=v2(t.tval))
         return PlanResult(act, value, info)

@@ -28,6 +28,8 @@ class Tree:
         edge_visits: Tensor  # (B, N, Ka) N(b, a)
         n_children: Tensor   # (B, N, Ka) children generated for (b, a)
         size: Tensor         # (B,) number of nodes
+        terminal: Tensor     # (B, N) True for a diverged belief (nothing below it)
+        terminal_value: Tensor  # (B, N) pessimistic value of the horizon below a terminal node, else 0
     """
 
     mean: Tensor
@@ -43,6 +45,8 @@ class Tree:
     edge_visits: Tensor
     n_children: Tensor
     size: Tensor
+    terminal: Tensor
+    terminal_value: Tensor
 
     @property
     def batch_size(self) -> int:
@@ -51,7 +55,7 @@ class Tree:
     def export(self, row: int = 0) -> dict:
         """Tree ``row`` as plain Python data: ``{"nodes": [...], "edges": [...]}``.
 
-        Each node: id, parent, parent_slot, depth, visits, reward, mean, cov. Each edge: node, slot, action,
+        Each node: id, parent, parent_slot, depth, visits, reward, terminal, terminal_value, mean, cov. Each edge: node, slot, action,
         q, visits, children (node ids). Only the nodes that exist and the unlocked actions are listed.
         """
         n = int(self.size[row])
@@ -60,7 +64,8 @@ class Tree:
             nodes.append({
                 "id": i, "parent": int(self.parent[row, i]), "parent_slot": int(self.parent_slot[row, i]),
                 "depth": int(self.depth[row, i]), "visits": int(self.visits[row, i]),
-                "reward": float(self.reward[row, i]), "mean": self.mean[row, i].tolist(),
+                "reward": float(self.reward[row, i]), "terminal": bool(self.terminal[row, i]),
+                "terminal_value": float(self.terminal_value[row, i]), "mean": self.mean[row, i].tolist(),
                 "cov": self.cov[row, i].tolist(),
             })
         children: dict[tuple[int, int], list[int]] = {}
