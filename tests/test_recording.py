@@ -137,7 +137,15 @@ def test_sigterm_in_the_cli_marks_the_run_interrupted(tmp_path):
     deadline = time.time() + 120
     while time.time() < deadline and not list(tmp_path.rglob("*.mcap")):
         time.sleep(0.2)
-    time.sleep(3.0)
+
+    def stepped():  # wait on a condition (a first step on disk in every file), not on a fixed sleep
+        try:
+            return all(read_run(f).steps >= 1 for f in tmp_path.rglob("*.mcap"))
+        except Exception:
+            return False
+
+    while time.time() < deadline and not stepped():
+        time.sleep(0.2)
     p.send_signal(signal.SIGTERM)
     err = p.communicate(timeout=120)[1]
     assert p.returncode == 130, err
