@@ -3,6 +3,8 @@
     cd /work/main && python scripts/bench_planner.py | tee /tmp/bench_planner.txt   # full run (<= ~13 min, 1 thread)
     python scripts/bench_planner.py --quick                                        # fewer repeats, tighter skips
     python scripts/bench_planner.py --one 1d:2000:100:30                           # one configuration (a child)
+    python scripts/bench_planner.py --one 1d:2000:100:30:torch:state               # ... descent kernel, roll-out mode
+    python scripts/bench_planner.py --compile-times                                # numba kernel cold/warm load
     python scripts/bench_planner.py --seq 1d:200                                   # one sequential numpy config
     python scripts/bench_planner.py --split                                        # wave split only
 
@@ -22,6 +24,12 @@ is sequential ms per tree-step / batched ms per tree-step for every row of that 
 ``--split`` instruments one plan call (wrapping ``planner.mdp._generate`` and ``planner._rollout`` on the
 instance, library untouched) and reports how a wave's time splits between the W sequential descents (plus
 bookkeeping) and the batched expansion G and roll-out on B*W rows.
+
+Every row also reports its shares of the plan call: descents (``MCTSDPW._descend``, numba or torch), roll-out
+(``MCTSDPW._rollout``), expansion (``MCTSDPW._expand`` less its roll-out: G for the new children, validity,
+proposals) and the rest (backup, bookkeeping), from one instrumented call after the timed ones. ``--compile-times``
+measures the numba descent kernel's first use in a fresh process with an empty cache (cold: compile and write
+the cache) and again with that cache (warm: load).
 """
 
 from __future__ import annotations
@@ -45,10 +53,13 @@ ROOT = HERE.parent
 
 PRESETS = {"1d": ("double-integrator", "paper_1d"), "planar": ("planar-manipulation", "paper_planar")}
 
-# (preset, n, W): W=1 is the exact semantics; the parallel settings of the brief.
-CONFIGS = [("1d", 2000, 100), ("1d", 200, 25), ("planar", 100, 25),
-           ("1d", 200, 1), ("planar", 100, 1), ("1d", 2000, 1)]
-BATCHES = (1, 30, 256)
+# (preset, n, W, B, descent, rollout_mode): W=1 is the exact semantics; W = n // 20 the default batched mode.
+CONFIGS = [("1d", 2000, 100, 30, "numba", "belief"), ("1d", 2000, 100, 30, "torch", "belief"),
+           ("1d", 2000, 100, 1, "numba", "belief"), ("1d", 2000, 100, 256, "numba", "belief"),
+           ("1d", 2000, 100, 30, "numba", "state"), ("1d", 200, 1, 30, "numba", "belief"),
+           ("1d", 200, 1, 30, "torch", "belief"), ("planar", 100, 5, 30, "numba", "belief"),
+           ("planar", 100, 5, 30, "numba", "state"), ("planar", 100, 5, 1, "numba", "belief"),
+           ("planar", 100, 1, 30, "numba", "belief")]
 SEQ = [("1d", 200), ("1d", 2000), ("planar", 100)]
 
 
@@ -62,7 +73,7 @@ def _torch():
     return torch
 
 
-def _planner(preset: str, n: int, W: int, B: int):
+def _planner(preset: str, n: int, W: int, B: int, descent: str = "auto", mode: str = "belief"):
     torch = _torch()
     import torchbamdp
     from torchbamdp.planners.dpw_config import DPWConfig
@@ -71,8 +82,8 @@ def _planner(preset: str, n: int, W: int, B: int):
     sc = torchbamdp.default_scenario(scen_name)
     model = sc.make_model()
     belief = sc.initial_belief(B)
-    cfg = getattr(DPWConfig, ctor)(n_iterations=n, simulations_in_flight=W)
-    return torch, MCTSDPW(model, cfg), belief, MCTSDPW, DPWConfig, model, ctor
+    cfg = getattr(DPWConfig, ctor)(n_iterations=n, simulations_in_flight=W, descent=descent, rollout_mode=mode)
+    return torch, MCTSDPW(model, cfg), belief, MCTSDPW, DPWConfig, model, cfg
 
 
 def _repeats(est_s: float, quick: bool) -> tuple[int, int]:
@@ -85,14 +96,17 @@ def _repeats(est_s: float, quick: bool) -> tuple[int, int]:
 
 
 def run_one(spec: str, quick: bool, max_call_s: float) -> dict:
-    preset, n, W, B = spec.split(":")
+    parts = spec.split(":")
+    preset, n, W, B = parts[:4]
+    descent = parts[4] if len(parts) > 4 else "auto"
+    mode = parts[5] if len(parts) > 5 else "belief"
     n, W, B = int(n), int(W), int(B)
-    torch, planner, belief, MCTSDPW, DPWConfig, model, ctor = _planner(preset, n, W, B)
+    torch, planner, belief, MCTSDPW, DPWConfig, model, cfg = _planner(preset, n, W, B, descent, mode)
     base_rss = _rss_mib()
-    out = dict(preset=preset, n=n, W=W, B=B)
+    out = dict(preset=preset, n=n, W=W, B=B, descent=descent, mode=mode)
     # calibration: a few waves at the same B and W (also warms the kernels up)
     n_cal = min(n, max(2 * W, 20))
-    cal = MCTSDPW(model, getattr(DPWConfig, ctor)(n_iterations=n_cal, simulations_in_flight=W))
+    cal = MCTSDPW(model, cfg.replace(n_iterations=n_cal))
     cal.plan(belief, generator=torch.Generator().manual_seed(999))  # first-call overheads
     t = time.perf_counter()
     cal.plan(belief, generator=torch.Generator().manual_seed(998))
@@ -114,6 +128,48 @@ def run_one(spec: str, quick: bool, max_call_s: float) -> dict:
     out.update(call_ms=1e3 * med, tree_ms=1e3 * med / B, warm=warm, reps=reps,
                peak_mib=_rss_mib() - base_rss, base_mib=base_rss,
                tree_size=float(res.info["tree_size"].double().mean()))
+    if est < 60:
+        out.update(_shares(planner, belief, torch))
+    return out
+
+
+def _shares(planner, belief, torch) -> dict:
+    """One instrumented call: shares of descents, roll-out, expansion (less its roll-out) and the rest."""
+    acc = {"descend": 0.0, "expand": 0.0, "rollout": 0.0}
+    orig = {k: getattr(planner, "_" + k) for k in acc}
+
+    def wrap(k):
+        def f(*a, **kw):
+            t = time.perf_counter()
+            r = orig[k](*a, **kw)
+            acc[k] += time.perf_counter() - t
+            return r
+        return f
+
+    for k in acc:
+        setattr(planner, "_" + k, wrap(k))
+    t = time.perf_counter()
+    planner.plan(belief, generator=torch.Generator().manual_seed(77))
+    total = time.perf_counter() - t
+    for k in acc:
+        delattr(planner, "_" + k)
+    rollout = acc["rollout"]
+    expand = acc["expand"] - min(rollout, acc["expand"])  # roll-outs run inside _expand (and once for the root)
+    return dict(share_descend=acc["descend"] / total, share_rollout=rollout / total, share_expand=expand / total,
+                share_rest=max(0.0, 1 - (acc["descend"] + acc["expand"] + max(0.0, rollout - acc["expand"])) / total))
+
+
+def run_compile_times() -> dict:
+    """The numba kernel's first use in fresh processes: an empty cache (cold), then the same cache (warm)."""
+    import tempfile
+    code = ("import time, torch, torchbamdp; t = time.perf_counter(); "
+            "from torchbamdp.planners._descent_numba import warm_up; warm_up(); print(time.perf_counter() - t)")
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, NUMBA_CACHE_DIR=d, PYTHONPATH=str(ROOT))
+        for k in ("cold", "warm"):
+            p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
+            out[k + "_s"] = float(p.stdout.strip().splitlines()[-1]) if p.returncode == 0 else None
     return out
 
 
@@ -241,6 +297,7 @@ def main(argv=None) -> int:
     ap.add_argument("--one", help="preset:n:W:B, run in this process and print a RESULT line")
     ap.add_argument("--seq", help="preset:n, sequential numpy, print a RESULT line")
     ap.add_argument("--split", action="store_true", help="only the wave-split instrumentation")
+    ap.add_argument("--compile-times", action="store_true", help="numba kernel cold / warm first use")
     ap.add_argument("--quick", action="store_true", help="at most 1 timed call (+1 warm-up under 10 s)")
     ap.add_argument("--max-call-s", type=float, default=150.0, help="skip a configuration estimated above this")
     ap.add_argument("--budget-s", type=float, default=720.0, help="skip what would end past this total wall time")
@@ -250,6 +307,9 @@ def main(argv=None) -> int:
         return 0
     if args.seq:
         print("RESULT " + json.dumps(run_seq(args.seq, args.quick, args.max_call_s)), flush=True)
+        return 0
+    if args.compile_times:
+        print(json.dumps(run_compile_times()))
         return 0
     if args.split:
         torch = _torch()
@@ -277,15 +337,18 @@ def main(argv=None) -> int:
         seq[(preset, n)] = r
         print(f"  seq {preset} n={n}: {r}  [{time.perf_counter() - t0:.0f} s]", flush=True)
 
+    comp = run_compile_times()
+    print(f"  numba descent kernel, first use in a fresh process: cold (empty cache) {comp['cold_s']} s, "
+          f"warm (cached) {comp['warm_s']} s", flush=True)
     rows = []
-    for preset, n, W in CONFIGS:
-        for B in BATCHES:
-            if left() < 20:
-                r = {"skipped": "skipped: total budget spent"}
-            else:
-                r = _child(["--one", f"{preset}:{n}:{W}:{B}"] + flags, timeout=max(20.0, min(left(), 500.0)))
-            rows.append(((preset, n, W, B), r))
-            print(f"  {preset} n={n} W={W} B={B}: {r}  [{time.perf_counter() - t0:.0f} s]", flush=True)
+    for preset, n, W, B, descent, mode in CONFIGS:
+        if left() < 20:
+            r = {"skipped": "skipped: total budget spent"}
+        else:
+            r = _child(["--one", f"{preset}:{n}:{W}:{B}:{descent}:{mode}"] + flags,
+                       timeout=max(20.0, min(left(), 500.0)))
+        rows.append(((preset, n, W, B, descent, mode), r))
+        print(f"  {preset} n={n} W={W} B={B} {descent} {mode}: {r}  [{time.perf_counter() - t0:.0f} s]", flush=True)
 
     split_lines = []
     if left() > 60:
@@ -294,22 +357,23 @@ def main(argv=None) -> int:
         split_lines = p.stdout.strip().splitlines() or [f"split failed: {p.stderr.strip()[-300:]}"]
 
     print()
-    print("| model/preset | n | W | B | ms per tree-step (median) | total ms per call | timed calls (+warm-up) "
-          "| peak MiB | seq numpy ms per tree-step (B=1) | speed-up seq/batched per tree-step |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    order = sorted(rows, key=lambda x: ({"1d": 0, "planar": 1}[x[0][0]], -x[0][1] if x[0][0] == "1d" else 0,
-                                        x[0][2], x[0][3]))
-    for (preset, n, W, B), r in order:
+    print("| preset | n | W | B | descent | roll-out | ms per tree-step (median) | total ms per call "
+          "| timed calls (+warm-up) | peak MiB | shares descents / roll-out / expansion / rest "
+          "| seq numpy ms per tree (B=1) | speed-up seq/batched |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (preset, n, W, B, descent, mode), r in rows:
         s = seq.get((preset, n), {})
         s_ms = s.get("call_ms")
-        s_txt = (_fmt(s_ms, ".1f") if s_ms is not None else s.get("skipped", "—")) if B == 1 else ""
-        name = f"{PRESETS[preset][0]} ({preset})"
+        s_txt = _fmt(s_ms, ".1f") if s_ms is not None else s.get("skipped", "—")
+        head = f"| {preset} | {n} | {W} | {B} | {descent} | {mode} |"
         if "skipped" in r:
-            print(f"| {name} | {n} | {W} | {B} | {r['skipped']} | — | — | — | {s_txt} | — |")
+            print(f"{head} {r['skipped']} | — | — | — | — | {s_txt} | — |")
             continue
         ratio = f"{s_ms / r['tree_ms']:.1f}x" if s_ms is not None else "—"
-        print(f"| {name} | {n} | {W} | {B} | {r['tree_ms']:.2f} | {r['call_ms']:.0f} | {r['reps']} (+{r['warm']}) "
-              f"| {r['peak_mib']:.0f} | {s_txt} | {ratio} |")
+        sh = ("{:.0f} / {:.0f} / {:.0f} / {:.0f} %".format(*(100 * r[k] for k in (
+            "share_descend", "share_rollout", "share_expand", "share_rest"))) if "share_descend" in r else "—")
+        print(f"{head} {r['tree_ms']:.2f} | {r['call_ms']:.0f} | {r['reps']} (+{r['warm']}) "
+              f"| {r['peak_mib']:.0f} | {sh} | {s_txt} | {ratio} |")
     print()
     print("sequential numpy (scripts/sequential_dpw.py, B=1): " + "; ".join(
         f"{p} n={n}: " + (f"{v['call_ms']:.0f} ms per call ({v['reps']} timed, +{v['warm']} warm-up)"

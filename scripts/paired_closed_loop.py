@@ -1,0 +1,102 @@
+"""Paired closed-loop comparisons of MCTS-DPW variants on the 1D model (the same true masses and noise for all).
+
+    python scripts/paired_closed_loop.py --variants w1 default --iterations 200 --trials 10 --steps 50
+    python scripts/paired_closed_loop.py --variants default policy_first policy_gaussian rollout --trials 10 --steps 50
+    python scripts/paired_closed_loop.py --variants default state --trials 10 --steps 50
+
+Variants (all on DPWConfig.paper_1d(n_iterations=--iterations)): ``default`` (W = n // 20, uniform proposals,
+belief roll-out), ``w1`` (W = 1, MCTS.jl's exact order), ``policy_first``, ``policy_gaussian`` (action proposals,
+default W), ``state`` (state-space roll-out, default W), ``rollout`` (the roll-out position controller alone).
+Prints each variant's mean total reward +- standard error, the paired difference of every variant to the first
+(mean +- SE of the differences, a two-sided t-test p-value when scipy is installed), and the root visit
+distribution of each MCTS variant at the initial belief (sorted N(b0, a) and their actions) for one seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import torch
+
+import torchbamdp as tb
+from torchbamdp.planners import DPWConfig, MCTSDPW, PositionController
+
+VARIANTS = ("default", "w1", "policy_first", "policy_gaussian", "state", "rollout")
+
+
+def make(variant: str, model, n: int, kp: float, kd: float, std: float):
+    w = max(1, n // 20)
+    cfg = DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=w, rollout_kp=kp, rollout_kd=kd,
+                             proposal_std=std)
+    if variant == "rollout":
+        return PositionController(model, kp, kd)
+    if variant == "w1":
+        cfg = cfg.replace(simulations_in_flight=1)
+    elif variant in ("policy_first", "policy_gaussian"):
+        cfg = cfg.replace(action_proposal=variant)
+    elif variant == "state":
+        cfg = cfg.replace(rollout_mode="state")
+    elif variant != "default":
+        raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+    return MCTSDPW(model, cfg)
+
+
+def _p_value(d: torch.Tensor) -> str:
+    try:
+        from scipy import stats
+    except ImportError:
+        return ""
+    if float(d.std()) == 0.0:
+        return ""
+    return f", p = {stats.ttest_1samp(d.numpy(), 0.0).pvalue:.3g}"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--variants", nargs="+", default=["w1", "default"], choices=VARIANTS)
+    ap.add_argument("--iterations", type=int, default=2000)
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--noise", type=float, default=1.0, help="process noise sigma")
+    ap.add_argument("--kp", type=float, default=4.0)
+    ap.add_argument("--kd", type=float, default=0.0)
+    ap.add_argument("--proposal-std", type=float, default=0.1)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    sc = tb.default_scenario().replace(process_noise_std=args.noise)
+    model = sc.make_model()
+    print(f"1D, sigma = {args.noise}, n = {args.iterations}, {args.trials} trials x {args.steps} steps, seed "
+          f"{args.seed}, roll-out gains kp = {args.kp}, kd = {args.kd}", flush=True)
+    totals, dists = {}, {}
+    for v in args.variants:
+        planner = make(v, model, args.iterations, args.kp, args.kd, args.proposal_std)
+        t0 = time.perf_counter()
+        tr = tb.simulate(sc, planner, trials=args.trials, steps=args.steps, record=False,
+                         generator=torch.Generator().manual_seed(args.seed))
+        totals[v] = tr.total_reward
+        print(f"{v:>16}: {tr.mean_total_reward:10.1f} +- {tr.sem_total_reward:6.1f}   "
+              f"({tr.ms_per_step:.1f} ms per tree-step, {time.perf_counter() - t0:.0f} s)", flush=True)
+        if isinstance(planner, MCTSDPW):
+            res = planner.plan(sc.initial_belief(1), generator=torch.Generator().manual_seed(args.seed))
+            n = res.info["root_n"][0]
+            order = torch.argsort(n, descending=True)
+            k = int((n > 0).sum())
+            dists[v] = [(int(n[i]), float(res.info["root_actions"][0, i, 0])) for i in order[:k]]
+    ref = args.variants[0]
+    print()
+    for v in args.variants[1:]:
+        d = totals[v] - totals[ref]
+        wins = int((d > 0).sum())
+        print(f"paired difference {v} - {ref}: {float(d.mean()):+.1f} +- {float(d.std() / math.sqrt(d.numel())):.1f}"
+              f" ({wins} of {d.numel()} trials better{_p_value(d)})")
+    print()
+    print("root visit distribution at the initial belief (N(b0, a) @ a, most visited first):")
+    for v, dist in dists.items():
+        print(f"  {v:>16}: " + ", ".join(f"{c}@{a:+.0f}" for c, a in dist[:15]) + (" ..." if len(dist) > 15 else ""))
+
+
+if __name__ == "__main__":
+    main()
