@@ -37,7 +37,11 @@ class Scenario:
             constant). 1e-3, i.e. variance 1e-6.
         measurement_noise_std: observation noise of the true system (0 in the paper; the filter floors its
             R at ``EKFConfig.min_measurement_var``).
-        model_options: extra model keywords (``b_form`` for the 1D model, ``torque_form`` for the planar one).
+        model_options: extra model keywords (``b_form`` for the 1D model, ``torque_form`` for the planar one,
+            ``param_form`` (``"mass"`` or ``"inverse"``) for both). ``param_mean``, ``param_std`` and
+            ``param_drift_std`` stay physical; the model maps them to its coordinates.
+        filter: the filter of every belief update of a run, closed loop and planner (G) alike: ``"ekf"``,
+            ``"iekf"`` or ``"ukf"`` with its default config (:meth:`make_filter`).
     """
 
     model: str = "double-integrator"
@@ -51,8 +55,13 @@ class Scenario:
     param_drift_std: float = 1e-3
     measurement_noise_std: float = 0.0
     model_options: Mapping[str, Any] = field(default_factory=dict)
+    filter: str = "ekf"
 
     def __post_init__(self) -> None:
+        from .filters import FILTERS
+
+        if self.filter not in FILTERS:
+            raise ValueError(f"scenario.filter: expected one of {tuple(FILTERS)}, got {self.filter!r}")
         if self.model not in MODELS:
             raise ValueError(f"scenario.model: expected one of {sorted(MODELS)}, got {self.model!r}")
         for name in ("process_noise_std", "param_drift_std", "measurement_noise_std"):
@@ -86,26 +95,44 @@ class Scenario:
     def make_model(self, *, dtype: torch.dtype = torch.float64, for_filter: bool = True) -> Model:
         """The model the filter and planners use (``for_filter``) or the true system (no drift, exact R)."""
         cls = MODELS[self.model]
-        return cls(process_noise_std=self.process_noise_std, measurement_noise_std=self.measurement_noise_std,
-                   param_drift_std=self.param_drift_std if for_filter else 0.0, reward=self.reward, dtype=dtype,
-                   **dict(self.model_options))
+        model = cls(process_noise_std=self.process_noise_std, measurement_noise_std=self.measurement_noise_std,
+                    param_drift_std=self.param_drift_std if for_filter else 0.0, reward=self.reward, dtype=dtype,
+                    **dict(self.model_options))
+        if for_filter and model.param_form != "mass":  # the physical drift in the model's coordinates
+            with torch.no_grad():
+                model.param_drift_std.copy_(model.drift_from_physical(
+                    model.param_drift_std, torch.tensor(self.param_mean, dtype=dtype)))
+        return model
+
+    def make_filter(self, model: Model | None = None, **config):
+        """The scenario's filter (``self.filter``) for ``model`` (default ``self.make_model()``); keywords
+        override fields of its config."""
+        from .filters import make_filter
+
+        return make_filter(self.filter, model if model is not None else self.make_model(), **config)
 
     def initial_belief(self, batch: int, *, dtype: torch.dtype = torch.float64,
                        device: torch.device | str | None = None) -> Belief:
-        """b_0: mean (x0, param_mean), covariance diag(0, param_std^2), repeated ``batch`` times."""
-        mean = torch.tensor(self.x0 + self.param_mean, dtype=dtype, device=device)
-        var = torch.tensor((0.0,) * len(self.x0) + tuple(s * s for s in self.param_std), dtype=dtype, device=device)
+        """b_0: mean (x0, param_mean), covariance diag(0, param_std^2), repeated ``batch`` times (an inverse
+        parameter form maps the prior: ``Model.prior_moments``)."""
+        pm = torch.tensor(self.param_mean, dtype=torch.float64)
+        pv = torch.tensor(self.param_std, dtype=torch.float64) ** 2
+        if self.model_options.get("param_form", "mass") != "mass":
+            pm, pv = self.make_model().prior_moments(pm, pv.sqrt())
+        mean = torch.cat([torch.tensor(self.x0, dtype=torch.float64), pm]).to(dtype=dtype, device=device)
+        var = torch.cat([torch.zeros(len(self.x0), dtype=torch.float64), pv]).to(dtype=dtype, device=device)
         return Belief(mean.expand(batch, -1).clone(), torch.diag_embed(var.expand(batch, -1)).clone())
 
     def sample_true_state(self, batch: int, *, generator: torch.Generator | RowRNG, model: Model | None = None,
                           dtype: torch.dtype = torch.float64) -> torch.Tensor:
-        """True augmented states s_0 (B, S): x0 and parameters drawn from the prior, held at the bounds."""
+        """True augmented states s_0 (B, S): x0 and physical parameters drawn from the prior, held at the
+        bounds, in the model's coordinates (``Model.params_from_physical``)."""
         model = model or self.make_model(dtype=dtype)
         rng = generator if isinstance(generator, RowRNG) else RowRNG.from_generator(generator, batch)
         z = rng.normal((7,), len(self.param_mean), dtype=dtype)
         p = torch.tensor(self.param_mean, dtype=dtype) + torch.tensor(self.param_std, dtype=dtype) * z
         x = torch.tensor(self.x0, dtype=dtype).expand(batch, -1)
-        return model.clamp_params(torch.cat([x, p], -1))
+        return torch.cat([x, model.params_from_physical(p)], -1)
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -37,7 +37,11 @@ class Model(nn.Module, abc.ABC):
       from autograd, so models never write derivatives by hand.
     * ``process_noise_cov()`` (S, S) is diag(process noise variance on x, parameter drift variance on p);
       ``measurement_noise_cov()`` (Z, Z) is diag(measurement noise variance).
-    * ``param_lower`` (P,) holds lower bounds (-inf where unbounded); ``u_max`` (U,) the action box.
+    * ``param_lower``/``param_upper`` (P,) hold bounds (-inf/+inf where unbounded); ``u_max`` (U,) the action box.
+    * ``param_form`` names the parameter coordinates (``"mass"``: the physical parameters; ``"inverse"``:
+      1/m and 1/J where the dynamics are linear in them); ``params_from_physical``, ``physical_params``,
+      ``prior_moments`` and ``drift_from_physical`` map between the physical parameters and the model's
+      (the identity for models without forms).
     * ``reward(s, u)`` is the L1 or L2 reward of Sec. IV-D on a state (or belief) mean, (B,).
     * ``position_index``/``velocity_index`` (one per action) say which state each action moves; the
       position roll-out controller of the paper uses them.
@@ -54,12 +58,14 @@ class Model(nn.Module, abc.ABC):
     action_names: ClassVar[tuple[str, ...]] = ()
     observation_names: ClassVar[tuple[str, ...]] = ()
     constant_observation_jacobian: ClassVar[bool] = False
+    param_form: str = "direct"
 
     # buffers (declared for type checkers)
     process_noise_std: Tensor  # (X,)
     measurement_noise_std: Tensor  # (Z,)
     param_drift_std: Tensor  # (P,)
     param_lower: Tensor  # (P,)
+    param_upper: Tensor  # (P,)
     u_max: Tensor  # (U,)
     state_reward_weights: Tensor  # (X,)
     action_reward_weights: Tensor  # (U,)
@@ -69,7 +75,7 @@ class Model(nn.Module, abc.ABC):
                  velocity_index: Sequence[int], reward: str = "l1", dtype: torch.dtype = torch.float64,
                  state_names: Sequence[str] | None = None, param_names: Sequence[str] | None = None,
                  action_names: Sequence[str] | None = None, observation_names: Sequence[str] | None = None,
-                 ) -> None:
+                 param_upper=math.inf) -> None:
         super().__init__()
         if state_names is not None:
             self.state_names = tuple(state_names)
@@ -91,6 +97,10 @@ class Model(nn.Module, abc.ABC):
                              _as_vector("measurement_noise_std", measurement_noise_std, Z, dtype))
         self.register_buffer("param_drift_std", _as_vector("param_drift_std", param_drift_std, P, dtype))
         self.register_buffer("param_lower", _as_vector("param_lower", param_lower, P, dtype, nonneg=False))
+        self.register_buffer("param_upper", _as_vector("param_upper", param_upper, P, dtype, nonneg=False))
+        if bool((self.param_upper < self.param_lower).any()):
+            raise ValueError(f"param_upper: expected >= param_lower {self.param_lower.tolist()}, "
+                             f"got {self.param_upper.tolist()}")
         self.register_buffer("u_max", _as_vector("u_max", u_max, U, dtype))
         if bool((self.u_max <= 0).any()):
             raise ValueError(f"u_max: expected positive numbers, got {self.u_max.tolist()}")
@@ -124,6 +134,11 @@ class Model(nn.Module, abc.ABC):
     @property
     def z_dim(self) -> int:
         return len(self.observation_names)
+
+    @property
+    def physical_param_names(self) -> tuple[str, ...]:
+        """Names of the physical parameters that :meth:`physical_params` reports (``param_names`` here)."""
+        return self.param_names
 
     @property
     def augmented_names(self) -> tuple[str, ...]:
@@ -172,9 +187,36 @@ class Model(nn.Module, abc.ABC):
         return s[..., : self.x_dim], s[..., self.x_dim:]
 
     def clamp_params(self, s: Tensor) -> Tensor:
-        """Hold the parameter block of s (B, S) at its lower bounds."""
+        """Hold the parameter block of s (B, S) inside its bounds."""
         x, p = self.split(s)
-        return torch.cat([x, torch.maximum(p, self.param_lower)], dim=-1)
+        return torch.cat([x, torch.minimum(torch.maximum(p, self.param_lower), self.param_upper)], dim=-1)
+
+    # ----- physical parameters <-> the model's coordinates (identity here; see ``param_form``) ----------
+    def params_from_physical(self, p: Tensor) -> Tensor:
+        """Physical parameters (..., P), e.g. true masses, -> the model's parameter coordinates, held inside
+        the bounds (the physical bounds map to the model's)."""
+        return torch.minimum(torch.maximum(p, self.param_lower), self.param_upper)
+
+    def physical_params(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor]:
+        """The physical parameters' mean and std (B, P) reported for a belief mean (B, S), cov (B, S, S).
+
+        Identity coordinates: the parameter block of the mean and its marginal stds. Inverse forms map by
+        the first-order (delta-method) transform documented on the model.
+        """
+        x = self.x_dim
+        return mean[..., x:], torch.diagonal(cov, dim1=-2, dim2=-1)[..., x:].clamp_min(0).sqrt()
+
+    def prior_moments(self, mean: Tensor, std: Tensor) -> tuple[Tensor, Tensor]:
+        """The initial belief's parameter mean (P,) and variance (P,) for a physical prior N(mean, std^2) (P,).
+
+        Identity coordinates: (mean, std^2) unchanged (the filter's prior is the stated Gaussian).
+        """
+        return mean, std * std
+
+    def drift_from_physical(self, drift_std: Tensor, at: Tensor) -> Tensor:
+        """Parameter drift std (P,) in the model's coordinates for a physical drift std (P,) near the
+        physical parameters ``at`` (P,) (the prior mean); the identity here."""
+        return drift_std
 
     def reward(self, s: Tensor, u: Tensor) -> Tensor:
         """Reward R(s, u) of Sec. IV-D, (B,); s is (B, S) or (B, X), u is (B, U).
@@ -201,6 +243,8 @@ class Model(nn.Module, abc.ABC):
             "measurement_noise_std": self.measurement_noise_std.tolist(),
             "param_drift_std": self.param_drift_std.tolist(),
             "param_lower": self.param_lower.tolist(),
+            "param_upper": self.param_upper.tolist(),
+            "param_form": self.param_form,
             "u_max": self.u_max.tolist(),
             "state_reward_weights": self.state_reward_weights.tolist(),
             "action_reward_weights": self.action_reward_weights.tolist(),

@@ -8,13 +8,14 @@ import torch
 from torch import Tensor
 
 from .base import Model
+from .param_forms import InverseParams
 
 __all__ = ["PlanarManipulation"]
 
 TORQUE_FORMS = ("physical", "paper")
 
 
-class PlanarManipulation(Model):
+class PlanarManipulation(InverseParams, Model):
     """The box of Sec. V-B, pushed at a point r (body frame) from its centre of mass.
 
     State x = (p_x, p_y, theta, v_x, v_y, omega) of the centre of mass in the world frame; unknown
@@ -35,6 +36,10 @@ class PlanarManipulation(Model):
       (in the closed loop: the propagated state and the action just applied).
     * Lower bound 1.0 on m, mu_v and J (Table I); r is unbounded.
 
+    ``param_form="inverse"`` estimates (1/m, mu_v, 1/J, r_x, r_y) (parameters ``inv_m``, ``inv_J`` with
+    bounds [0, 1/param_lower]): a = (F - mu_v v) inv_m, alpha = (T + r_w x F) inv_J. Mappings of prior,
+    bounds, drift and reporting: :mod:`torchbamdp.models.param_forms`.
+
     Args:
         process_noise_std: sigma of Q = sigma^2 I on the 6 states. Default 0.1.
         measurement_noise_std: observation noise std (9 values or one); 0 in the paper.
@@ -42,26 +47,33 @@ class PlanarManipulation(Model):
         reward: ``"l1"`` or ``"l2"``; R_pos = -1 on (p_x, p_y, theta), R_vel = -1, R_u = -0.1.
         torque_form: ``"physical"`` (default) or ``"paper"``.
         dt: 0.1 s. u_max: 100 on each of F_x, F_y, T. param_lower: lower bound of m, mu_v, J (1.0).
+        param_form: ``"mass"`` (default, the paper) or ``"inverse"``.
     """
 
     state_names = ("p_x", "p_y", "theta", "v_x", "v_y", "omega")
     param_names = ("m", "mu_v", "J", "r_x", "r_y")
     action_names = ("F_x", "F_y", "T")
     observation_names = ("p_x", "p_y", "theta", "v_x", "v_y", "omega", "a_x", "a_y", "alpha")
+    param_form = "mass"
+    _physical_names = ("m", "mu_v", "J", "r_x", "r_y")
+    _inverted = (0, 2)
 
     def __init__(self, *, process_noise_std=0.1, measurement_noise_std=0.0, param_drift_std=1e-3,
                  reward: str = "l1", torque_form: str = "physical", dt: float = 0.1, u_max=100.0,
-                 param_lower: float = 1.0, dtype: torch.dtype = torch.float64) -> None:
+                 param_lower: float = 1.0, param_form: str = "mass", dtype: torch.dtype = torch.float64) -> None:
         if torque_form not in TORQUE_FORMS:
             raise ValueError(f"torque_form: expected one of {TORQUE_FORMS}, got {torque_form!r}")
+        self._check_form(param_form)
         self.torque_form = torque_form
+        self.param_form = param_form
         inf = math.inf
+        lower, upper = self._form_bounds([param_lower, param_lower, param_lower, -inf, -inf])
         super().__init__(dt=dt, process_noise_std=process_noise_std, measurement_noise_std=measurement_noise_std,
-                         param_drift_std=param_drift_std,
-                         param_lower=[param_lower, param_lower, param_lower, -inf, -inf], u_max=u_max,
+                         param_drift_std=param_drift_std, param_lower=lower, param_upper=upper, u_max=u_max,
                          state_reward_weights=[-1.0, -1.0, -1.0, -1.0, -1.0, -1.0],
                          action_reward_weights=[-0.1, -0.1, -0.1], position_index=[0, 1, 2],
-                         velocity_index=[3, 4, 5], reward=reward, dtype=dtype)
+                         velocity_index=[3, 4, 5], reward=reward, dtype=dtype,
+                         param_names=("inv_m", "mu_v", "inv_J", "r_x", "r_y") if param_form == "inverse" else None)
 
     def _terms(self, s: Tensor, u: Tensor):
         th, vx, vy = s[:, 2], s[:, 3], s[:, 4]
@@ -71,9 +83,14 @@ class PlanarManipulation(Model):
         rwx = c * rx - sn * ry
         rwy = sn * rx + c * ry
         lever = rwx * fy - rwy * fx if self.torque_form == "physical" else rwx * fy + rwy * fx
-        alpha = (T + lever) / J
-        ax = (fx - mu * vx) / m
-        ay = (fy - mu * vy) / m
+        if self.param_form == "inverse":  # m, J hold 1/m, 1/J
+            alpha = (T + lever) * J
+            ax = (fx - mu * vx) * m
+            ay = (fy - mu * vy) * m
+        else:
+            alpha = (T + lever) / J
+            ax = (fx - mu * vx) / m
+            ay = (fy - mu * vy) / m
         return rwx, rwy, ax, ay, alpha
 
     def dynamics(self, s: Tensor, u: Tensor) -> Tensor:
@@ -95,4 +112,4 @@ class PlanarManipulation(Model):
         ], dim=-1)
 
     def extra_config(self) -> dict:
-        return {"torque_form": self.torque_form}
+        return {"torque_form": self.torque_form, "param_form": self.param_form}

@@ -1,0 +1,168 @@
+"""The unscented Kalman filter with Merwe's scaled sigma points, batched and differentiable."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..models.base import Model
+from .gaussian import FilterConfig, GaussianFilter, innovation, sym
+
+__all__ = ["UKF", "UKFConfig", "merwe_weights", "sigma_points"]
+
+
+@dataclass(frozen=True)
+class UKFConfig(FilterConfig):
+    """Settings of :class:`UKF`: Merwe's scaled sigma points (van der Merwe 2004), lambda = alpha^2 (n + kappa) - n.
+
+    The 2n + 1 points are m and m +- sqrt(n + lambda) L_i (L_i the columns of the Cholesky factor of P),
+    with weights Wm_0 = lambda / (n + lambda), Wc_0 = Wm_0 + 1 - alpha^2 + beta, Wm_i = Wc_i = 1 / (2 (n + lambda)).
+
+    Attributes:
+        alpha: spread of the points, alpha sqrt(n + kappa) standard deviations from the mean (default 1.0:
+            sqrt(n) std, the points sample the nonlinearity across the prior, e.g. 1/m over the mass
+            prior; small alpha (1e-3) puts them close to the mean, where the UKF behaves like a
+            derivative-free EKF with a second-order mean correction, and makes Wm_0 and Wc_0 large and negative).
+        beta: prior knowledge of the distribution's kurtosis in Wc_0; 2 is optimal for a Gaussian (default).
+        kappa: secondary scaling (default 0); n + kappa > 0 is required.
+        bound_mode, min_measurement_var, validate: as for every filter (``FilterConfig``). Besides the
+            bound handling of the updated mean, the dynamics and observation are evaluated at sigma points
+            whose bounded parameters are held inside their bounds (as the true system and G hold theirs);
+            the parameter entries of the propagated points keep their unclamped values.
+    """
+
+    alpha: float = 1.0
+    beta: float = 2.0
+    kappa: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("alpha", "beta", "kappa"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"UKFConfig.{name}: expected a finite number, got {v!r}")
+        if self.alpha <= 0:
+            raise ValueError(f"UKFConfig.alpha: expected a number > 0, got {self.alpha!r}")
+
+
+def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[float, list[float], list[float]]:
+    """(c = n + lambda, Wm (2n+1,), Wc (2n+1,)) of Merwe's scaled sigma points."""
+    lam = alpha * alpha * (n + kappa) - n
+    c = n + lam
+    if not c > 0:
+        raise ValueError(f"UKFConfig: n + lambda = alpha^2 (n + kappa) must be > 0, got {c} for n = {n}")
+    w = 0.5 / c
+    wm = [lam / c] + [w] * (2 * n)
+    wc = [lam / c + 1 - alpha * alpha + beta] + [w] * (2 * n)
+    return c, wm, wc
+
+
+def _sqrt_psd(cov: Tensor) -> Tensor:
+    """(B, n, n) PSD -> a lower factor L, L L^T = cov: Cholesky; rows that fail (singular, e.g. a state
+    known exactly) retry with a jitter of 1e-12 times their largest variance, then an eigenvalue square root."""
+    L, info = torch.linalg.cholesky_ex(cov)
+    bad = info != 0
+    if not bool(bad.any()):
+        return L
+    n = cov.shape[-1]
+    eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
+    scale = torch.diagonal(cov, dim1=-2, dim2=-1).amax(-1).clamp_min(1e-300)
+    L2, info2 = torch.linalg.cholesky_ex(cov + (1e-12 * scale)[:, None, None] * eye)
+    L = torch.where(bad.view(-1, 1, 1), L2, L)
+    bad = bad & (info2 != 0)
+    if bool(bad.any()):
+        w, v = torch.linalg.eigh(sym(cov))
+        L = torch.where(bad.view(-1, 1, 1), v * w.clamp_min(0).sqrt().unsqueeze(-2), L)
+    return L
+
+
+def sigma_points(mean: Tensor, cov: Tensor, c: float) -> Tensor:
+    """(B, 2n+1, n) points mean, mean + sqrt(c) L_i, mean - sqrt(c) L_i (L_i the columns of chol(cov))."""
+    d = math.sqrt(c) * _sqrt_psd(cov).transpose(-1, -2)  # (B, n, n): row i = sqrt(c) L_i
+    m = mean.unsqueeze(1)
+    return torch.cat([m, m + d, m - d], dim=1)
+
+
+class UKF(GaussianFilter):
+    """Unscented Kalman filter over s = (x, p) for a :class:`~torchbamdp.models.Model`, B beliefs at once.
+
+    Time update: sigma points of N(m, P) through the dynamics, m' = sum Wm_k f(X_k),
+    P' = sum Wc_k (f(X_k) - m')(f(X_k) - m')^T + Q. Measurement update: sigma points of the belief handed
+    in (the predicted one in ``step``) through the observation, z = sum Wm_k h(X_k),
+    S = sum Wc_k (h(X_k) - z)(...)^T + R, C = sum Wc_k (X_k - m)(h(X_k) - z)^T, K = C S^-1,
+    m' = m + K (o - z), P' = P - K S K^T (symmetrised).
+
+    Sigma-point convention: the update draws fresh sigma points from the belief it is given, because the
+    :class:`~torchbamdp.filters.Filter` protocol passes only a Gaussian between ``predict`` and
+    ``update``. (filterpy's ``UnscentedKalmanFilter.update`` instead reuses the propagated points of its
+    last ``predict``, which carry no Q; the two agree for linear dynamics or Q = 0.) Needs no Jacobian, so
+    models that are not differentiable everywhere work too; differentiable like the EKF (gradcheck).
+
+    Args:
+        model: the system.
+        config: :class:`UKFConfig`.
+    """
+
+    config_class = UKFConfig
+
+    def __init__(self, model: Model, config: UKFConfig | None = None) -> None:
+        super().__init__(model, config)
+        cfg = self.config
+        n = model.s_dim
+        c, wm, wc = merwe_weights(n, cfg.alpha, cfg.beta, cfg.kappa)
+        self._c = c
+        self._wm_list, self._wc_list = wm, wc
+        self._w_cache: dict = {}
+
+    def weights(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """(Wm (2S+1,), Wc (2S+1,)) as tensors of ``like``'s dtype and device."""
+        key = (like.dtype, like.device)
+        w = self._w_cache.get(key)
+        if w is None:
+            w = self._w_cache[key] = (torch.tensor(self._wm_list, dtype=like.dtype, device=like.device),
+                                      torch.tensor(self._wc_list, dtype=like.dtype, device=like.device))
+        return w
+
+    def _through(self, fn, pts: Tensor, u: Tensor, keep_params: bool) -> Tensor:
+        """fn at every sigma point (B, K, S) with the action of its row: (B, K, out)."""
+        b, k, s = pts.shape
+        flat = pts.reshape(b * k, s)
+        arg = self.clamp_state(flat) if self._bounded else flat
+        out = fn(arg, u.repeat_interleave(k, 0))
+        if keep_params and self._bounded:  # the parameters themselves are carried unclamped
+            x = self.model.x_dim
+            out = torch.cat([out[:, :x], flat[:, x:]], dim=-1)
+        return out.reshape(b, k, -1)
+
+    def _predict(self, mean: Tensor, cov: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        wm, wc = self.weights(mean)
+        pts = sigma_points(mean, cov, self._c)
+        y = self._through(self.model.dynamics, pts, u, keep_params=True)  # (B, K, S)
+        m = torch.einsum("k,bks->bs", wm, y)
+        d = y - m.unsqueeze(1)
+        P = torch.einsum("k,bki,bkj->bij", wc, d, d) + self._noise()[0]
+        return m, sym(P)
+
+    def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
+        wm, wc = self.weights(mean)
+        R = self._noise()[1]
+        pts = sigma_points(mean, cov, self._c)
+        zs = self._through(self.model.observe, pts, u, keep_params=False)  # (B, K, Z)
+        z = torch.einsum("k,bkz->bz", wm, zs)
+        dz = zs - z.unsqueeze(1)
+        dx = pts - mean.unsqueeze(1)
+        S = sym(torch.einsum("k,bki,bkj->bij", wc, dz, dz) + R)  # (B, Z, Z)
+        C = torch.einsum("k,bki,bkj->bij", wc, dx, dz)  # (B, S, Z)
+        Kt, _ = torch.linalg.solve_ex(S, C.transpose(-1, -2))  # (B, Z, S)
+        K = Kt.transpose(-1, -2)
+        y = o - z
+        new_mean = mean + (K @ y.unsqueeze(-1)).squeeze(-1)
+        new_cov = sym(cov - K @ S @ Kt)
+        new_mean = self.apply_bounds(new_mean, new_cov)
+        return new_mean, new_cov, (_innov(y, S) if innovation else None)
+
+
+_innov = innovation
