@@ -30,7 +30,7 @@ class UKFConfig(FilterConfig):
         kappa: secondary scaling (default 0); n + kappa > 0 is required.
         bound_mode, min_measurement_var, validate: as for every filter (``FilterConfig``). Besides the
             bound handling of the updated mean, the dynamics and observation are evaluated at sigma points
-            whose bounded parameters are held inside their bounds (as the true system and G hold theirs);
+            whose bounded parameters are held inside their bounds (unless ``bound_mode="none"``) (as the true system and G hold theirs);
             the parameter entries of the propagated points keep their unclamped values.
     """
 
@@ -130,9 +130,10 @@ class UKF(GaussianFilter):
         """fn at every sigma point (B, K, S) with the action of its row: (B, K, out)."""
         b, k, s = pts.shape
         flat = pts.reshape(b * k, s)
-        arg = self.clamp_state(flat) if self._bounded else flat
+        bounded = bool(self._bounded) and self.config.bound_mode != "none"
+        arg = self.clamp_state(flat) if bounded else flat
         out = fn(arg, u.repeat_interleave(k, 0))
-        if keep_params and self._bounded:  # the parameters themselves are carried unclamped
+        if keep_params and bounded:  # the parameters themselves are carried unclamped
             x = self.model.x_dim
             out = torch.cat([out[:, :x], flat[:, x:]], dim=-1)
         return out.reshape(b, k, -1)
