@@ -21,3 +21,8 @@ def make_filter(name: str, model, **config) -> GaussianFilter:
         raise ValueError(f"filter: expected one of {tuple(FILTERS)}, got {name!r}")
     cls = FILTERS[name]
     return cls(model, cls.config_class(**config))
+
+
+from .consistency import consistency, summarize  # noqa: E402  (needs make_filter's names above)
+
+__all__ += ["consistency", "summarize"]

@@ -1,0 +1,171 @@
+"""Filter consistency in closed loop: per-step NEES of the parameters and NIS of the innovations against
+their chi-square bounds (Bar-Shalom, Li and Kirubarajan, Estimation with Applications to Tracking, 5.4)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..random import RowRNG
+from ..shapes import valid_gaussian_rows
+from .gaussian import GaussianFilter, nis_threshold
+
+__all__ = ["consistency", "summarize", "closed_loop_filter_step"]
+
+_TAG_PROCESS, _TAG_MEAS = 21, 22  # the closed loop's tags (simulation.py): the same noise for one seed
+
+
+def closed_loop_filter_step(filt: GaussianFilter, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor):
+    """One closed-loop belief update that trusts its filter: predict, update, and fall back to the predicted
+    belief in rows whose update is not a valid Gaussian (non-finite or not PSD).
+
+    Returns:
+        mean (B, S), cov (B, S, S): the new belief; valid (B,): the update was kept; nis (B,): its NIS
+        (NaN where S was not positive definite).
+    """
+    pm, pc = filt._predict(mean, cov, u)
+    nm, nc, inn = filt._update(pm, pc, u, o, innovation=True)
+    ok = valid_gaussian_rows(nm, nc)
+    if not bool(ok.all()):
+        nm = torch.where(ok.unsqueeze(1), nm, pm)
+        nc = torch.where(ok.view(-1, 1, 1), nc, pc)
+    return nm, nc, ok, inn.nis
+
+
+def _nees(err: Tensor, cov: Tensor) -> Tensor:
+    """(B,) err^T cov^-1 err, NaN where cov is not positive definite."""
+    L, info = torch.linalg.cholesky_ex(cov)
+    w = torch.linalg.solve_triangular(L, err.unsqueeze(-1), upper=False).squeeze(-1)
+    out = (w * w).sum(-1)
+    return torch.where(info == 0, out, torch.full_like(out, math.nan))
+
+
+def consistency(scenario, filter: GaussianFilter | str | None = None, *, trials: int = 2000,
+                steps: int | None = None, policy: Any = None, seed: int = 0):
+    """Run ``trials`` closed-loop trials of ``scenario`` and measure the filter's consistency at every step.
+
+    The true parameters are drawn from the scenario's prior (held at the bounds), the true system is the
+    scenario's (no drift, its measurement noise), and the loop is the one of
+    :func:`~torchbamdp.simulate` (``order="propagate-first"``, a failed update falls back to the predicted
+    belief) under ``policy``.
+
+    Args:
+        scenario: a :class:`~torchbamdp.Scenario`.
+        filter: a filter built on ``scenario.make_model()``, a name (``"ekf"``, ``"iekf"``, ``"ukf"``), or
+            None for the scenario's own (:meth:`~torchbamdp.Scenario.make_filter`).
+        trials: B, rows run side by side.
+        steps: T (default ``scenario.steps``).
+        policy: a :class:`~torchbamdp.planners.Planner` (``plan(belief, ...)``) or a callable mapping the belief
+            mean (B, S) to actions (B, U); default the paper's roll-out position controller (K_p 4 in 1D, 8
+            planar).
+        seed: seed of the environment (true parameters and noise; the same draws as ``simulate`` with
+            ``generator=torch.Generator().manual_seed(seed)``).
+
+    Returns:
+        A pandas DataFrame, one row per step t = 1..T, after the t-th update: ``nees_mean``, ``nees_median``
+        of the parameter NEES (dof P, the filter's own parameter coordinates), ``nees_lo``/``nees_hi`` the
+        two-sided 95% chi-square bounds of the mean NEES of B rows (chi2(B P) / B), ``nees_out`` the share of
+        rows whose NEES is outside the 95% interval of chi2(P) (NaN counts as outside), ``err3`` the share of
+        parameter errors beyond 3 standard deviations, and the same for the NIS of the update (dof Z:
+        ``nis_mean``, ``nis_lo``, ``nis_hi``, ``nis_out``), ``invalid`` the number of updates that gave no
+        valid Gaussian and ``nis_flag`` the number with NIS above the chi-square 99.9% point (what
+        ``simulate`` flags in ``update_ok``). ``df.attrs`` holds the filter config and the scenario.
+    """
+    import pandas as pd
+    from scipy.stats import chi2
+
+    from ..planners.rollout import PositionController
+
+    model = scenario.make_model()
+    truth = scenario.make_model(for_filter=False)
+    if filter is None:
+        filt = scenario.make_filter(model)
+    elif isinstance(filter, str):
+        filt = scenario.replace(filter=filter).make_filter(model)
+    else:
+        filt = filter
+        model = filt.model
+    if policy is None:
+        policy = PositionController(model, 8.0 if model.u_dim > 1 else 4.0)
+    B = int(trials)
+    T = scenario.steps if steps is None else int(steps)
+    if B < 1 or T < 1:
+        raise ValueError(f"trials, steps: expected integers >= 1, got {trials!r}, {steps!r}")
+    gen = torch.Generator().manual_seed(seed)
+    env = RowRNG.from_generator(gen, B, row_ids=torch.arange(B))
+    pgen = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=gen)))
+    s = scenario.sample_true_state(B, generator=env, model=model)
+    b = scenario.initial_belief(B)
+    mean, cov = b.mean, b.cov
+    X, P, Z = model.x_dim, model.p_dim, model.z_dim
+    lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
+    rstd = truth.measurement_noise_std
+    nees_b = chi2.ppf([0.025, 0.975], P)
+    nis_b = chi2.ppf([0.025, 0.975], Z)
+    mean_b = chi2.ppf([0.025, 0.975], B * P) / B
+    nis_mb = chi2.ppf([0.025, 0.975], B * Z) / B
+    flag = nis_threshold(Z)
+    rows = []
+    from ..belief import Belief
+
+    ids = torch.arange(B)
+
+    def act(mean: Tensor, cov: Tensor) -> Tensor:
+        if hasattr(policy, "plan"):
+            return policy.plan(Belief(mean, cov), generator=pgen, row_ids=ids).action
+        return policy(mean)
+
+    for t in range(T):
+        with torch.no_grad():
+            u = act(mean, cov)
+            noise = torch.zeros_like(s)
+            noise[:, :X] = lq * env.normal((_TAG_PROCESS, t), X, dtype=s.dtype)
+            s = truth.dynamics(s, u) + noise
+            o = truth.observe(s, u)
+            if bool((rstd > 0).any()):
+                o = o + rstd * env.normal((_TAG_MEAS, t), Z, dtype=s.dtype)
+            mean, cov, ok, nis = closed_loop_filter_step(filt, mean, cov, u, o)
+            err = s[:, X:] - mean[:, X:]
+            pp = cov[:, X:, X:]
+            nees = _nees(err, pp)
+            std = torch.diagonal(pp, dim1=-2, dim2=-1).clamp_min(0).sqrt()
+            z = (err.abs() / std)
+            err3 = float(((z > 3) | ~torch.isfinite(z)).double().mean())
+        ne = nees.numpy()
+        ni = nis.numpy()
+        rows.append({
+            "t": t + 1,
+            "nees_mean": float(pd.Series(ne).mean()), "nees_median": float(pd.Series(ne).median()),
+            "nees_lo": float(mean_b[0]), "nees_hi": float(mean_b[1]),
+            "nees_out": float(((ne < nees_b[0]) | (ne > nees_b[1]) | ~(ne == ne)).mean()),
+            "err3": err3,
+            "nis_mean": float(pd.Series(ni).mean()), "nis_lo": float(nis_mb[0]), "nis_hi": float(nis_mb[1]),
+            "nis_out": float(((ni < nis_b[0]) | (ni > nis_b[1]) | ~(ni == ni)).mean()),
+            "invalid": int((~ok).sum()), "nis_flag": int(((ni > flag) | ~(ni == ni)).sum()),
+        })
+    df = pd.DataFrame(rows)
+    df.attrs.update({"filter": filt.config_dict(), "scenario": scenario.to_dict(), "trials": B,
+                     "nees_dof": P, "nis_dof": Z})
+    return df
+
+
+def summarize(df, at=(1, 10, 50, 100)):
+    """One dict of the headline numbers of a :func:`consistency` table at the steps ``at`` (those <= T):
+    mean NEES and share outside its 95% interval, share beyond 3 std, mean NIS, and invalid / flagged counts
+    over the whole run."""
+    out = {}
+    for t in at:
+        r = df[df.t == t]
+        if r.empty:
+            continue
+        r = r.iloc[0]
+        out[f"nees@{t}"] = r.nees_mean
+        out[f"out@{t}"] = r.nees_out
+        out[f"3sd@{t}"] = r.err3
+    out["nis_mean"] = float(df.nis_mean.mean())
+    out["invalid"] = int(df.invalid.sum())
+    out["nis_flag"] = int(df.nis_flag.sum())
+    return out
