@@ -282,3 +282,37 @@ def test_inverse_prior_true_parameters_and_reporting(gen):
     pm, ps = model.physical_params(mean, cov)
     assert pm.item() == pytest.approx(4.0) and ps.item() == pytest.approx(0.1 / 0.25**2)
     assert model.physical_param_names == ("m",) and model.param_names == ("inv_m",)
+
+
+# ----- the closed loop trusts its filter ----------------------------------------------------------------
+def test_closed_loop_flags_nis_outliers_and_one_filter_reaches_the_planner(tmp_path):
+    from torchbamdp.experiments import make_planner
+    from torchbamdp.planners import PositionController
+    from torchbamdp.recording import load_runs, read_run
+
+    sc = tb.default_scenario().replace(filter="ukf", model_options={"param_form": "inverse"})
+    model = sc.make_model()
+    flt = sc.make_filter(model)
+    assert isinstance(flt, UKF) and flt.model is model
+    mcts = make_planner("mcts", model, iterations=8, filter=flt)
+    assert mcts.mdp.filter is flt
+    tr = tb.simulate(sc, mcts, trials=2, steps=3, filter=flt, record=tmp_path / "a")
+    assert tr.config["filter"]["class"] == "UKF" and tr.config["planner"]["filter"]["class"] == "UKF"
+    with pytest.raises(ValueError, match="planner: its belief MDP filters with"):
+        tb.simulate(sc, make_planner("mcts", model, iterations=8), trials=1, steps=1, record=False)
+    # logs report the physical mass (1/theta) next to the filter's theta
+    log = read_run(tr.log_paths[0])
+    m, sd = model.physical_params(torch.tensor(log.means[-1:]), torch.tensor(log.covs[-1:]))
+    assert log.physical["names"] == ["m"] and log.physical["mean"][-1, 0] == pytest.approx(m.item())
+    assert log.physical["true"][0, 0] == pytest.approx(1.0 / log.states[0, 2])
+    # a filter that believes the sensor is 100x better than it is: every innovation is an outlier, flagged
+    # in update_ok and counted per trial, but the updates are kept (the belief is not the prediction)
+    noisy = sc.replace(measurement_noise_std=1.0, filter="ekf")
+    liar = EKF(noisy.replace(measurement_noise_std=0.01).make_model())
+    tr = tb.simulate(noisy, PositionController(model), trials=3, steps=4, filter=liar, record=tmp_path / "b")
+    assert not bool(tr.update_ok.any())
+    pred = liar.predict(Belief(tr.means[:, 0], tr.covs[:, 0]), tr.actions[:, 0])
+    assert not torch.allclose(pred.mean, tr.means[:, 1])
+    runs = load_runs(tmp_path / "b")
+    assert runs.update_failures.tolist() == [4, 4, 4]
+    assert load_runs(tmp_path / "a").update_failures.max() <= 1

@@ -203,22 +203,27 @@ def test_log_analysis_notebook_runs(tmp_path, monkeypatch):
 
 
 def test_a_diverged_filter_update_does_not_crash_the_run(tmp_path):
-    # An EKF whose update returns NaN for trial 1 at every step: the run goes on, keeps that trial's belief,
-    # and says so in the Trajectory and the log.
+    # An EKF whose update returns NaN for trial 1 at every step: the run goes on from that trial's predicted
+    # belief (the true state moves on, so does the belief), and says so in the Trajectory and the log.
     from torchbamdp.filters import EKF
 
     class Flaky(EKF):
-        def step(self, belief, u, o):
-            nb = super().step(belief, u, o)
-            mean = nb.mean.clone()
-            mean[1] = float("nan")
-            return tb.Belief(mean, nb.cov)
+        def _update(self, mean, cov, u, o, *, innovation=False):
+            m, c, inn = super()._update(mean, cov, u, o, innovation=innovation)
+            m = m.clone()
+            m[1] = float("nan")
+            return m, c, inn
 
-    sc = tb.default_scenario()
+    sc = tb.default_scenario().replace(model_options={"param_form": "inverse"})  # consistent: no NIS outliers
     model = sc.make_model()
     tr = tb.simulate(sc, PositionController(model), trials=3, steps=4, filter=Flaky(model), record=tmp_path / "r")
     assert tr.update_ok[1].tolist() == [False] * 4 and bool(tr.update_ok[[0, 2]].all())
-    assert torch.equal(tr.means[1, 4], tr.means[1, 0]) and bool(torch.isfinite(tr.means).all())
+    assert bool(torch.isfinite(tr.means).all())
+    ekf = EKF(model)
+    for t in range(4):  # trial 1 follows its predictions
+        pb = ekf.predict(tb.Belief(tr.means[1:2, t], tr.covs[1:2, t]), tr.actions[1:2, t])
+        torch.testing.assert_close(tr.means[1:2, t + 1], pb.mean, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(tr.covs[1:2, t + 1], pb.cov, rtol=1e-12, atol=1e-12)
     assert read_run(tr.log_paths[1]).update_ok.tolist() == [False] * 4
     assert read_run(tr.log_paths[0]).update_ok.all()
 

@@ -16,34 +16,36 @@ class _UsageError(Exception):
 
 
 def _demo(args: argparse.Namespace) -> int:
-    """The EKF tracking the unknown mass of the 1D system under a proportional controller."""
-    from .filters import EKF
+    """The scenario's filter tracking the unknown mass of the 1D system under a proportional controller."""
     from .scenarios import default_scenario
 
     torch.set_num_threads(1)
     sc = default_scenario().replace(process_noise_std=args.process_noise)
     model, truth_model = sc.make_model(), sc.make_model(for_filter=False)
-    ekf = EKF(model)
+    ekf = sc.make_filter(model)
     gen = torch.Generator().manual_seed(args.seed)
     b = sc.initial_belief(args.trials)
     s = sc.sample_true_state(args.trials, generator=gen, model=model)
     noise = torch.Generator().manual_seed(args.seed + 1)
     print(f"1D double integrator, {args.trials} trials, process noise {args.process_noise}, "
           f"prior mass 5 +- {sc.param_std[0]:.2f}")
-    print("true masses: " + " ".join(f"{v:.2f}" for v in s[:, 2].tolist()))
+    true_m = model.physical_params(s, torch.zeros(args.trials, 3, 3, dtype=s.dtype))[0][:, 0]
+    print(f"filter {type(ekf).__name__} on {model.param_names[0]} (param_form {model.param_form!r}); masses "
+          f"reported as {model.physical_param_names[0]} (Model.physical_params)")
+    print("true masses: " + " ".join(f"{v:.2f}" for v in true_m.tolist()))
     print(f"{'step':>4}  " + "  ".join(f"{'m_hat +- std':>15}" for _ in range(args.trials)))
     for t in range(args.steps + 1):
         if t % max(1, args.steps // 10) == 0:
-            std = b.std()[:, 2]
-            print(f"{t:>4}  " + "  ".join(f"{m:7.3f} +- {sd:5.3f}" for m, sd in zip(b.mean[:, 2].tolist(),
-                                                                                     std.tolist())))
+            pm, ps = model.physical_params(b.mean, b.cov)
+            print(f"{t:>4}  " + "  ".join(f"{m:7.3f} +- {sd:5.3f}" for m, sd in zip(pm[:, 0].tolist(),
+                                                                                     ps[:, 0].tolist())))
         if t == args.steps:
             break
         u = (-4.0 * b.mean[:, 1:2]).clamp(-300, 300)
         s = truth_model.dynamics(s, u)
         s[:, :2] += sc.process_noise_std * torch.randn(args.trials, 2, generator=noise, dtype=s.dtype)
         b = ekf.step(b, u, truth_model.observe(s, u))
-    err = (b.mean[:, 2] - s[:, 2]).abs()
+    err = (model.physical_params(b.mean, b.cov)[0][:, 0] - true_m).abs()
     print(f"final |m_hat - m|: mean {err.mean():.4f}, max {err.max():.4f}")
     return 0
 
@@ -64,8 +66,13 @@ def _run(args: argparse.Namespace) -> int:
         sc = sc.replace(process_noise_std=args.process_noise)
     if args.param_std is not None:
         sc = sc.with_mass_std(args.param_std)
+    if args.filter is not None:
+        sc = sc.replace(filter=args.filter)
+    if args.param_form is not None:
+        sc = sc.replace(model_options={**dict(sc.model_options), "param_form": args.param_form})
     model = sc.make_model()
-    planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight)
+    flt = sc.make_filter(model)
+    planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight, filter=flt)
 
     def progress(t: int, rec: dict) -> None:
         if not args.json:
@@ -80,7 +87,7 @@ def _run(args: argparse.Namespace) -> int:
 
         root = Path(args.out) if args.out else default_runs_dir()
         record = root / run_folder_name(args.model, args.planner, seed=args.seed)
-    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=args.planner,
+    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=args.planner, filter=flt,
                   generator=torch.Generator().manual_seed(args.seed), on_step=progress, record=record)
     if not args.json:
         sys.stderr.write("\n")
@@ -111,7 +118,8 @@ def _sweep(args: argparse.Namespace) -> int:
         raise _UsageError(str(e)) from None
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed,
                      out=Path(args.out) if args.out else None, in_flight=args.in_flight,
-                     record=not args.no_record, progress=lambda msg: sys.stderr.write(msg + "\n"))
+                     record=not args.no_record, progress=lambda msg: sys.stderr.write(msg + "\n"),
+                     filter=args.filter, param_form=args.param_form)
     print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
     for r in rows:
         print(f"{r['swept']:<18} {r['x']:>10.4g} {r['planner']:<14} {r['mean_total_reward']:>18.1f} "
@@ -208,6 +216,13 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def _filter_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--filter", choices=("ekf", "iekf", "ukf"), default=None,
+                   help="filter of every belief update, closed loop and planner (default: the scenario's)")
+    p.add_argument("--param-form", choices=("mass", "inverse"), default=None,
+                   help="parameter coordinates of the filter: m or 1/m (and J or 1/J) (default: the scenario's)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="torchbamdp", description="Simultaneous active parameter estimation and control "
                                                "(Bayes-adaptive MDP, EKF + MCTS-DPW / MPC).")
@@ -242,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default=None, help="folder under which the run's MCAP folder is written "
                                                 "(default $TORCHBAMDP_RUNS_DIR or ./runs)")
     r.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    _filter_options(r)
     r.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     r.set_defaults(func=_run)
 
@@ -256,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", default=None, help="folder for the result table <sweep>.csv and the sweep's MCAP "
                                                 "folder (default: the table is not written, logs go to ./runs)")
     w.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    _filter_options(w)
     w.set_defaults(func=_sweep)
 
     i = sub.add_parser("inspect", help="topics, counts, duration, configuration and outcome of MCAP logs")

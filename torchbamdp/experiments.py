@@ -25,19 +25,21 @@ PLANNERS = ("mcts", "mpc", "rollout")
 
 
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
-                 **dpw_changes) -> Any:
+                 filter: Any = None, **dpw_changes) -> Any:
     """A planner by name for ``model``, with the paper's preset for the model (Table I).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
     ``in_flight`` sets ``simulations_in_flight`` (default: max(1, n // 20), the batched mode; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
+    ``filter``: the filter of the planner's belief MDP G (MCTS; default ``EKF(model)``); pass the run's
+    filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
     """
     planar = model.u_dim > 1
     if name == "mcts":
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = iterations or cfg.n_iterations
         w = in_flight if in_flight is not None else max(1, n // 20)
-        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes))
+        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes), filter=filter)
     if name == "mpc":
         return MPC(model, MPCConfig(fallback_gain=8.0 if planar else 4.0))
     if name == "rollout":
@@ -125,8 +127,12 @@ def load_sweep(name_or_file: str) -> Sweep:
 
 def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = None, seed: int = 0,
               out: Path | None = None, in_flight: int | None = None, record: bool | Path = True,
-              progress: Callable[[str], None] | None = None) -> list[dict]:
+              progress: Callable[[str], None] | None = None, filter: str | None = None,
+              param_form: str | None = None) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
+
+    ``filter`` (``"ekf"``, ``"iekf"``, ``"ukf"``) and ``param_form`` (``"mass"``, ``"inverse"``) override the
+    cases' scenarios; the scenario's filter makes every belief update (closed loop and the planner's G).
 
     With ``record`` (default) every run is logged to MCAP under one folder per sweep (``out`` or
     ``default_runs_dir()``): ``<sweep folder>/<case index>_<swept>=<x>_<planner>/trial_NNN.mcap``.
@@ -140,16 +146,21 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         folder = root / run_folder_name(f"sweep-{sweep.name}", "all", seed=seed)
     for ci, case in enumerate(sweep.cases):
         sc = case.scenario
+        if filter is not None:
+            sc = sc.replace(filter=filter)
+        if param_form is not None:
+            sc = sc.replace(model_options={**dict(sc.model_options), "param_form": param_form})
         model = sc.make_model()
+        flt = sc.make_filter(model)
         for pname in sweep.planners:
             for n in (sweep.iterations if pname == "mcts" else (None,)):
-                planner = make_planner(pname, model, iterations=n, in_flight=in_flight)
+                planner = make_planner(pname, model, iterations=n, in_flight=in_flight, filter=flt)
                 label = pname if pname != "mcts" else f"mcts n={planner.config.n_iterations}"
                 if progress:
                     progress(f"{sweep.name}: {case.swept}={case.x:g} {label}")
                 tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
                 rec = False if folder is None else folder / tag
-                tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=steps or sc.steps,
+                tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=steps or sc.steps, filter=flt,
                                           generator=torch.Generator().manual_seed(seed), record=rec, seed=seed,
                                           planner_name=label,
                                           extra_config={"sweep": {"name": sweep.name, "swept": case.swept,

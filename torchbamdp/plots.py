@@ -102,10 +102,15 @@ def plot_profiles(logs: Iterable, out_dir: str | Path, *, name: str = "profile")
         axes[0].plot(t, log.states[:, pos], label=label)
         axes[1].plot(t, log.states[:, vel])
         axes[2].step(t[:-1], log.actions[:, 0], where="post")
-        line, = axes[3].plot(t, log.means[:, par])
-        axes[3].axhline(log.states[0, par], color=line.get_color(), ls=":", lw=0.8)
-        sd = [math.sqrt(max(c[par, par], 0.0)) for c in log.covs]
-        axes[3].fill_between(t, log.means[:, par] - sd, log.means[:, par] + sd, color=line.get_color(), alpha=0.15)
+        if log.physical:  # the physical mass whatever the filter's coordinates (param_form)
+            pm, sd, truth = log.physical["mean"][:, 0], log.physical["std"][:, 0], log.physical["true"][0, 0]
+            tp = t[1:]
+        else:
+            pm, truth, tp = log.means[:, par], log.states[0, par], t
+            sd = [math.sqrt(max(c[par, par], 0.0)) for c in log.covs]
+        line, = axes[3].plot(tp, pm)
+        axes[3].axhline(truth, color=line.get_color(), ls=":", lw=0.8)
+        axes[3].fill_between(tp, pm - sd, pm + sd, color=line.get_color(), alpha=0.15)
     axes[0].set_ylabel("position")
     axes[1].set_ylabel("velocity")
     axes[2].set_ylabel("force")

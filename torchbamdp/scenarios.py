@@ -99,9 +99,8 @@ class Scenario:
                     param_drift_std=self.param_drift_std if for_filter else 0.0, reward=self.reward, dtype=dtype,
                     **dict(self.model_options))
         if for_filter and model.param_form != "mass":  # the physical drift in the model's coordinates
-            with torch.no_grad():
-                model.param_drift_std.copy_(model.drift_from_physical(
-                    model.param_drift_std, torch.tensor(self.param_mean, dtype=dtype)))
+            model.param_drift_std = model.drift_from_physical(
+                model.param_drift_std.clone(), torch.tensor(self.param_mean, dtype=dtype))
         return model
 
     def make_filter(self, model: Model | None = None, **config):

@@ -12,11 +12,11 @@ import torch
 from torch import Tensor
 
 from .belief import Belief
-from .filters.ekf import EKF
+from .filters.consistency import closed_loop_filter_step
+from .filters.gaussian import GaussianFilter, nis_threshold
 from .planners.base import Planner
 from .random import RowRNG
 from .scenarios import Scenario
-from .shapes import valid_gaussian_rows
 
 __all__ = ["simulate", "Trajectory", "ORDERS"]
 
@@ -40,8 +40,10 @@ class Trajectory:
         planner_info: per-step planner ``info`` dicts (length T)
         config: the settings of the run (scenario, model, planner, filter, order)
         log_paths: the MCAP files written (one per trial; empty when not recording)
-        update_ok: Tensor     # (B, T) False where the EKF update gave a non-finite or non-PSD belief; the
-            trial then keeps its previous belief for that step instead of crashing the run
+        update_ok: Tensor     # (B, T) False where the filter's update gave a non-finite or non-PSD belief (the
+            trial then continues from the predicted belief instead of crashing the run) or where its
+            innovation was far outside its covariance (NIS above the chi-square 99.9% point; the update is
+            kept)
     """
 
     states: Tensor
@@ -55,7 +57,7 @@ class Trajectory:
     planner_info: list = field(default_factory=list)
     config: dict = field(default_factory=dict)
     log_paths: list = field(default_factory=list)
-    update_ok: Tensor | None = None  # (B, T) False where the EKF update diverged and the belief was kept
+    update_ok: Tensor | None = None  # (B, T) False: update failed (predicted belief kept) or NIS outlier
 
     @property
     def total_reward(self) -> Tensor:
@@ -80,7 +82,7 @@ class Trajectory:
 
 def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None, steps: int | None = None,
              generator: torch.Generator | None = None, planner_generator: torch.Generator | None = None,
-             trial_ids: Tensor | None = None, order: str = "propagate-first", filter: EKF | None = None,
+             trial_ids: Tensor | None = None, order: str = "propagate-first", filter: GaussianFilter | None = None,
              on_step: Callable[[int, dict[str, Any]], None] | None = None, record: bool | str | Path = True,
              seed: int | None = None, planner_name: str | None = None, extra_config: dict | None = None
              ) -> Trajectory:
@@ -104,7 +106,10 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
         trial_ids: (B,) ids of the trials' random streams (default ``arange(B)``): trial j run alone with
             ``trial_ids=[j]`` equals trial j of a batch.
         order: ``"propagate-first"`` or ``"paper"``.
-        filter: the EKF of the closed loop (default ``EKF(scenario.make_model())``).
+        filter: the filter of the closed loop (default ``scenario.make_filter(scenario.make_model())``, the
+            scenario's ``filter``). A planner with a belief MDP (``planner.mdp.filter``) must use the same
+            filter class and config (build it with ``make_planner(..., filter=scenario.make_filter(model))``),
+            else ValueError: one filter for every belief update of the run.
         on_step: called as ``on_step(t, record)`` after each step (progress bars, logging); ``record`` holds
             the step's tensors.
         record: MCAP recording (:mod:`torchbamdp.recording`), on by default: ``True`` writes a new folder
@@ -129,7 +134,13 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
         generator = torch.Generator().manual_seed(0)
     model = scenario.make_model()
     truth = scenario.make_model(for_filter=False)
-    ekf = filter if filter is not None else EKF(model)
+    ekf = filter if filter is not None else scenario.make_filter(model)
+    inner = getattr(getattr(planner, "mdp", None), "filter", None)
+    if inner is not None and inner.config_dict() != ekf.config_dict():
+        raise ValueError(f"planner: its belief MDP filters with {inner.config_dict()}, the closed loop with "
+                         f"{ekf.config_dict()}; build the planner with the run's filter "
+                         f"(make_planner(..., filter=scenario.make_filter(model)))")
+    nis_max = nis_threshold(model.z_dim)
     env = RowRNG.from_generator(generator, B, row_ids=trial_ids)
     if planner_generator is None:
         planner_generator = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=generator)))
@@ -174,13 +185,11 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                 o = truth.observe(s, u)
             if bool((rstd > 0).any()):
                 o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
-            nb = ekf.step(b, u, o)
-            ok = valid_gaussian_rows(nb.mean, nb.cov)
-            if not bool(ok.all()):  # a diverged update (non-finite or not PSD): keep that trial's previous
-                # belief, and say so, rather than hand the planner a broken belief
-                nb = Belief(torch.where(ok.unsqueeze(1), nb.mean, b.mean),
-                            torch.where(ok.view(-1, 1, 1), nb.cov, b.cov))
-            b = nb
+            # a failed update (non-finite or not PSD) continues from the predicted belief, never hands the
+            # planner a broken one; update_ok also flags an innovation far outside its covariance
+            nm, nc, valid, nis = closed_loop_filter_step(ekf, b.mean, b.cov, u, o)
+            ok = valid & (nis <= nis_max)
+            b = Belief(nm, nc)
             update_ok.append(ok)
             states.append(s)
             means.append(b.mean)
@@ -188,7 +197,10 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
             acts.append(u)
             obs.append(o)
             infos.append(res.info)
-            rec = {"state": s, "belief": b, "update_ok": ok, "action": u, "observation": o,
+            pm_, ps_ = model.physical_params(b.mean, b.cov)
+            phys = {"names": list(model.physical_param_names), "mean": pm_.tolist(), "std": ps_.tolist(),
+                    "true": model.physical_params(s, torch.zeros_like(b.cov))[0].tolist()}
+            rec = {"state": s, "belief": b, "update_ok": ok, "action": u, "observation": o, "physical": phys,
                    "reward": rews[-1],
                    "belief_reward": brews[-1], "plan_time_s": times[-1], "info": res.info, "value": res.value,
                    "planner_name": pname, "step_wall_s": time.perf_counter() - t_step}

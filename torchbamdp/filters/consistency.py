@@ -20,7 +20,8 @@ _TAG_PROCESS, _TAG_MEAS = 21, 22  # the closed loop's tags (simulation.py): the 
 
 def closed_loop_filter_step(filt: GaussianFilter, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor):
     """One closed-loop belief update that trusts its filter: predict, update, and fall back to the predicted
-    belief in rows whose update is not a valid Gaussian (non-finite or not PSD).
+    belief in rows whose update is not a valid Gaussian (non-finite or not PSD), or to the belief handed in
+    where the prediction is not valid either.
 
     Returns:
         mean (B, S), cov (B, S, S): the new belief; valid (B,): the update was kept; nis (B,): its NIS
@@ -30,8 +31,9 @@ def closed_loop_filter_step(filt: GaussianFilter, mean: Tensor, cov: Tensor, u: 
     nm, nc, inn = filt._update(pm, pc, u, o, innovation=True)
     ok = valid_gaussian_rows(nm, nc)
     if not bool(ok.all()):
-        nm = torch.where(ok.unsqueeze(1), nm, pm)
-        nc = torch.where(ok.view(-1, 1, 1), nc, pc)
+        pok = (valid_gaussian_rows(pm, pc) | ok).unsqueeze(1)  # a broken prediction too: keep the old belief
+        nm = torch.where(ok.unsqueeze(1), nm, torch.where(pok, pm, mean))
+        nc = torch.where(ok.view(-1, 1, 1), nc, torch.where(pok.unsqueeze(2), pc, cov))
     return nm, nc, ok, inn.nis
 
 

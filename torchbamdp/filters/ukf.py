@@ -73,9 +73,18 @@ def _sqrt_psd(cov: Tensor) -> Tensor:
     L2, info2 = torch.linalg.cholesky_ex(cov + (1e-12 * scale)[:, None, None] * eye)
     L = torch.where(bad.view(-1, 1, 1), L2, L)
     bad = bad & (info2 != 0)
-    if bool(bad.any()):
-        w, v = torch.linalg.eigh(sym(cov))
-        L = torch.where(bad.view(-1, 1, 1), v * w.clamp_min(0).sqrt().unsqueeze(-2), L)
+    if bool(bad.any()):  # only the rows still failing; a non-finite (diverged) row gets NaN points
+        rows = bad.nonzero().squeeze(1)
+        sub = sym(cov[rows])
+        fin = torch.isfinite(sub).flatten(1).all(1)
+        sub = torch.where(fin.view(-1, 1, 1), sub, eye)
+        try:
+            w, v = torch.linalg.eigh(sub)
+            root = v * w.clamp_min(0).sqrt().unsqueeze(-2)
+        except RuntimeError:  # eigh did not converge (a wildly ill-conditioned row)
+            root = torch.full_like(sub, math.nan)
+        root = torch.where(fin.view(-1, 1, 1), root, torch.full_like(root, math.nan))
+        L = L.index_put((rows,), root)
     return L
 
 

@@ -9,7 +9,8 @@ Mappings for an inverted parameter theta = 1/q with physical lower bound q >= lb
 * bounds: 0 <= theta <= 1/lb (q -> infinity at theta = 0);
 * true parameters: theta = 1 / max(q, lb) (the true q is held at its bound as in the mass form);
 * prior: the exact mean and variance of 1 / max(q, lb) for q ~ N(mean, std^2) (numerical integration), so
-  the initial belief has the moments of the true parameters it will meet;
+  the initial belief has the moments of the true parameters it will meet; in this form the other bounded
+  parameters (the planar mu_v) likewise get the moments of max(q, lb);
 * drift: std_theta = std_q / mean_q^2 (first order at the prior mean);
 * reporting (logs, ``read_run``, plots, CLI): q_hat = 1/theta_hat, std_q = std_theta / theta_hat^2 (the
   first-order, delta-method transform of N(theta_hat, std_theta^2)); infinite where theta_hat <= 0.
@@ -27,20 +28,22 @@ __all__ = ["PARAM_FORMS", "InverseParams"]
 PARAM_FORMS = ("mass", "inverse")
 
 
-def inverse_moments(mean: float, std: float, lb: float) -> tuple[float, float]:
-    """E and Var of 1 / max(q, lb) for q ~ N(mean, std^2), lb > 0."""
+def clipped_moments(mean: float, std: float, lb: float, *, inverse: bool) -> tuple[float, float]:
+    """E and Var of g(max(q, lb)) for q ~ N(mean, std^2), g(q) = 1/q (``inverse``, lb > 0) or q."""
+    g = (lambda q: 1.0 / q) if inverse else (lambda q: q)
     if std == 0:
-        v = 1.0 / max(mean, lb)
-        return v, 0.0
+        return g(max(mean, lb)), 0.0
     from scipy import integrate
     from scipy.stats import norm
 
     p_lb = float(norm.cdf((lb - mean) / std))
     hi = max(mean + 12 * std, lb + 1.0)
+
     def moment(k):
-        f = lambda q: (1.0 / q) ** k * norm.pdf(q, mean, std)
-        val, _ = integrate.quad(f, lb, hi, limit=200, points=[max(lb, mean)] if mean > lb else None)
-        return p_lb * (1.0 / lb) ** k + val
+        val, _ = integrate.quad(lambda q: g(q) ** k * norm.pdf(q, mean, std), lb, hi, limit=200,
+                                points=[mean] if mean > lb else None)
+        return p_lb * g(lb) ** k + val
+
     m1, m2 = moment(1), moment(2)
     return m1, max(m2 - m1 * m1, 0.0)
 
@@ -102,10 +105,13 @@ class InverseParams:
 
     def prior_moments(self, mean: Tensor, std: Tensor) -> tuple[Tensor, Tensor]:
         mean, var = mean.clone(), std * std
+        if self.param_form != "inverse":
+            return mean, var
         lo = self.physical_param_lower()
-        for i in self._inv_idx():
-            m1, v = inverse_moments(float(mean[i]), float(std[i]), float(lo[i]))
-            mean[i], var[i] = m1, v
+        for i in range(len(mean)):
+            if math.isfinite(float(lo[i])):  # every bounded parameter: the moments of the truth's prior
+                mean[i], var[i] = clipped_moments(float(mean[i]), float(std[i]), float(lo[i]),
+                                                  inverse=i in self._inverted)
         return mean, var
 
     def drift_from_physical(self, drift_std: Tensor, at: Tensor) -> Tensor:

@@ -33,7 +33,8 @@ class RunLog:
         rewards: np.ndarray       # (T,)
         belief_rewards: np.ndarray  # (T,)
         plan_time_s: np.ndarray   # (T,) planning time per trial (the batch's time / B)
-        update_ok: np.ndarray     # (T,) bool, False where the EKF update diverged (the belief was kept)
+        update_ok: np.ndarray     # (T,) bool, False where the update failed (the predicted belief was kept) or
+            its innovation was an outlier (NIS above the chi-square 99.9% point)
         planner: list of per-step planner statistics dicts
         timing: list of per-step timing dicts as written (``plan_s`` for the batch, ``step_wall_s``)
         config: the run configuration (scenario, model, planner, filter, ...)
@@ -41,6 +42,9 @@ class RunLog:
         outcome: status, steps, total_reward; ``{"status": "unfinished"}`` for a file cut short
         complete: False when the file has no summary (the writer was killed) or is unfinished
         path: the file
+        physical: the physical parameters (``Model.physical_params``; under ``param_form="inverse"`` the state
+            holds 1/m): {"names": [...], "mean": (T, P), "std": (T, P), "true": (T, P)} after each step, or
+            None for logs written without them
     """
 
     states: np.ndarray
@@ -59,6 +63,7 @@ class RunLog:
     outcome: dict = field(default_factory=dict)
     complete: bool = True
     path: str = ""
+    physical: dict | None = None
 
     @property
     def steps(self) -> int:
@@ -87,6 +92,10 @@ class RunLog:
             d[f"true.{n}"] = self.states[1:, j]
             d[f"mean.{n}"] = self.means[1:, j]
             d[f"std.{n}"] = std[:, j]
+        if self.physical:
+            for j, n in enumerate(self.physical["names"]):
+                for k in ("true", "mean", "std"):
+                    d[f"physical_{k}.{n}"] = self.physical[k][:, j]
         return pd.DataFrame(d)
 
 
@@ -154,6 +163,16 @@ def _arr(x) -> np.ndarray:
     return np.array([[math.nan if v is None else v for v in row] for row in x], dtype=np.float64)
 
 
+def _physical(per_topic, steps) -> dict | None:
+    bel = [per_topic["/belief"][s].get("physical") for s in steps]
+    tru = [per_topic["/true_state"][s].get("physical") for s in steps]
+    if not steps or any(b is None for b in bel) or any(t is None for t in tru):
+        return None
+    names = bel[0]["names"]
+    return {"names": names, "mean": _arr([b["mean"] for b in bel]), "std": _arr([b["std"] for b in bel]),
+            "true": _arr([[t[n] for n in names] for t in tru])}
+
+
 def read_run(path: str | Path, *, dataframe: bool = False):
     """Read one trial's file into a :class:`RunLog` (or, with ``dataframe=True``, a pandas DataFrame).
 
@@ -192,7 +211,8 @@ def read_run(path: str | Path, *, dataframe: bool = False):
         update_ok=np.array([per_topic["/belief"][s].get("update_ok", True) for s in steps], dtype=bool),
         planner=[per_topic["/planner"][s] for s in steps],
         timing=[{k: v for k, v in per_topic["/timing"][s].items() if k not in ("step", "time_s")} for s in steps],
-        config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path))
+        config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path),
+        physical=_physical(per_topic, steps))
     return log.to_dataframe() if dataframe else log
 
 
@@ -285,6 +305,8 @@ def load_runs(paths_or_glob: str | Path | Iterable[str | Path]):
         row["status"] = out.get("status", "unfinished") if complete or "outcome" in meta else "unfinished"
         row["steps"] = out.get("steps")
         row["total_reward"] = out.get("total_reward")
+        uf = out.get("update_failures")  # steps whose update failed or was an NIS outlier (update_ok False)
+        row["update_failures"] = int(uf) if uf is not None else None
         rows.append(row)
     return pd.DataFrame(rows)
 

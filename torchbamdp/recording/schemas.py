@@ -21,12 +21,19 @@ def _obj(title: str, desc: str, props: dict) -> dict:
 SCHEMAS = {
     "torchbamdp.TrueState": _obj("torchbamdp.TrueState", "true augmented state s_t (after the step's action)", {
         "values": _num_array, "names": {"type": "array", "items": {"type": "string"}},
-        "named": {"type": "object", "additionalProperties": {"type": ["number", "null"]}}}),
+        "named": {"type": "object", "additionalProperties": {"type": ["number", "null"]}},
+        "physical": {"type": "object", "description": "the true physical parameters by name",
+                     "additionalProperties": {"type": ["number", "null"]}}}),
     "torchbamdp.Belief": _obj("torchbamdp.Belief", "EKF belief b_t: mean, covariance (flat, row-major), diagonal", {
         "mean": _num_array, "cov": _num_array, "cov_dim": {"type": "integer"}, "cov_diagonal": _num_array,
         "std": _num_array, "names": {"type": "array", "items": {"type": "string"}},
-        "update_ok": {"type": "boolean", "description": "false: the EKF update diverged, the belief was kept"},
-        "named_mean": {"type": "object", "additionalProperties": {"type": ["number", "null"]}}}),
+        "update_ok": {"type": "boolean", "description": "false: the update failed (the predicted belief was "
+                      "kept) or its innovation was an outlier (NIS above the chi-square 99.9% point)"},
+        "named_mean": {"type": "object", "additionalProperties": {"type": ["number", "null"]}},
+        "physical": {"type": "object", "description": "the physical parameters' mean and std "
+                     "(Model.physical_params; differs from the state's entries under param_form='inverse')",
+                     "properties": {"names": {"type": "array", "items": {"type": "string"}}, "mean": _num_array,
+                                    "std": _num_array}}}),
     "torchbamdp.Action": _obj("torchbamdp.Action", "action u_t applied at step t", {
         "values": _num_array, "named": {"type": "object", "additionalProperties": {"type": ["number", "null"]}}}),
     "torchbamdp.Observation": _obj("torchbamdp.Observation", "observation o_t of the propagated state", {

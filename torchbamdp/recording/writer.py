@@ -125,6 +125,7 @@ class TrialWriter:
         self.dt = float(dt)
         self.steps = 0
         self.cumulative = 0.0
+        self.update_failures = 0
         self._closed = False
 
     def _add(self, topic: str, t_ns: int, msg: dict) -> None:
@@ -141,11 +142,15 @@ class TrialWriter:
         d = len(mean)
         diag = [cov[i * d + i] for i in range(d)]
         self.cumulative += rec["reward"]
-        self._add("/true_state", t_ns, {**head, "values": s, "names": sn, "named": dict(zip(sn, s))})
+        self.update_failures += not rec.get("update_ok", True)
+        phys = rec.get("physical")  # {"names", "mean", "std", "true"} of the physical parameters
+        self._add("/true_state", t_ns, {**head, "values": s, "names": sn, "named": dict(zip(sn, s)),
+                                        **({"physical": dict(zip(phys["names"], phys["true"]))} if phys else {})})
         self._add("/belief", t_ns, {**head, "mean": mean, "cov": cov, "cov_dim": d, "cov_diagonal": diag,
                                     "std": [math.sqrt(max(v, 0.0)) if math.isfinite(v) else None for v in diag],
                                     "names": sn, "named_mean": dict(zip(sn, mean)),
-                                    "update_ok": bool(rec.get("update_ok", True))})
+                                    "update_ok": bool(rec.get("update_ok", True)),
+                                    **({"physical": {k: phys[k] for k in ("names", "mean", "std")}} if phys else {})})
         self._add("/action", t_ns, {**head, "values": rec["action"], "named": dict(zip(an, rec["action"]))})
         self._add("/observation", t_ns, {**head, "values": rec["observation"],
                                          "named": dict(zip(on, rec["observation"]))})
@@ -184,6 +189,7 @@ class TrialWriter:
         self._closed = True
         try:
             self._w.add_metadata("outcome", {"status": status, "steps": str(self.steps),
+                                             "update_failures": str(self.update_failures),
                                              "total_reward": to_json(self.cumulative if total_reward is None
                                                                      else total_reward).decode()})
             self._w.finish()
@@ -244,12 +250,15 @@ class RunRecorder:
         B = len(self.writers)
         ok = rec["update_ok"].tolist() if "update_ok" in rec else [True] * B
         stats = _planner_stats(info, B, rec.get("planner_name", ""), rec.get("value"))
+        phys = rec.get("physical")
+        phys = [{"names": phys["names"], **{k: phys[k][i] for k in ("mean", "std", "true")}} for i in range(B)] \
+            if phys else [None] * B
         timing = {"plan_s": rec["plan_time_s"], "plan_s_per_trial": rec["plan_time_s"] / B,
                   "step_wall_s": rec.get("step_wall_s", rec["plan_time_s"])}
         for i, w in enumerate(self.writers):
             w.write_step(t, {"state": states[i], "mean": means[i], "cov": covs[i], "action": acts[i],
                              "observation": obs[i], "reward": rew[i], "belief_reward": brew[i],
-                             "planner": stats[i], "timing": timing, "update_ok": ok[i]})
+                             "planner": stats[i], "timing": timing, "update_ok": ok[i], "physical": phys[i]})
 
     def close(self, status: str) -> None:
         """Close every trial file with ``status``, even if closing one of them fails (that error is raised
