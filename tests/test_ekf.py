@@ -226,7 +226,8 @@ def test_bad_ekf_config():
 
 
 def test_scenario_prior_and_truth(gen):
-    sc = tb.default_scenario()
+    assert tb.default_scenario().model_options["param_form"] == "inverse"
+    sc = tb.Scenario()  # the paper's mass form
     b = sc.initial_belief(3)
     assert b.mean[0].tolist() == [0.0, 10.0, 5.0]
     assert b.cov[0].diagonal().tolist() == pytest.approx([0.0, 0.0, 10.0])

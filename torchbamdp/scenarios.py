@@ -140,9 +140,14 @@ class Scenario:
 
 
 def default_scenario(model: str = "double-integrator") -> Scenario:
-    """The default 1D scenario of the core issue, or the planar one (docs/scenarios.md)."""
+    """The default 1D scenario of the core issue, or the planar one (docs/scenarios.md), each with the filter
+    and parameter form chosen from the consistency table (docs/results.md, "Filter consistency").
+
+    1D: the EKF on theta = 1/m (``param_form="inverse"``): the share of |error| > 3 std stays at 0.25%
+    (the EKF on m: 12-24%), at the EKF's speed. ``Scenario()`` itself is the paper's literal setting (EKF on m).
+    """
     if model == "double-integrator":
-        return Scenario()
+        return Scenario(model_options={"param_form": "inverse"}, filter="ekf")
     if model == "planar-manipulation":
         return Scenario(model="planar-manipulation", param_mean=(5.0, 2.0, 2.0, 0.5, 0.5),
                         param_std=(math.sqrt(10.0), math.sqrt(10.0), math.sqrt(10.0), 0.5, 0.5),

@@ -10,6 +10,7 @@ from torch import Tensor
 from ..models.base import Model
 from .gaussian import BOUND_MODES, FilterConfig, GaussianFilter, Innovation, innovation, sym
 from .jacobian import value_and_jacobian
+from .smallmat import cholesky, mm, solve_lower, solve_upper_t
 
 __all__ = ["EKF", "EKFConfig", "Innovation", "BOUND_MODES"]
 
@@ -49,7 +50,7 @@ class EKF(GaussianFilter):
         m = self.model
         graph = self._needs_graph(mean, cov, u)
         fm, F = value_and_jacobian(m.dynamics, mean, u, m.s_dim, create_graph=graph)
-        cov = sym(F @ cov @ F.transpose(-1, -2) + self._noise()[0])
+        cov = sym(mm(mm(F, cov), F.transpose(-1, -2)) + self._noise()[0])
         return fm, cov
 
     def _obs_jacobian(self, mean: Tensor, u: Tensor, graph: bool) -> tuple[Tensor, Tensor]:
@@ -64,32 +65,34 @@ class EKF(GaussianFilter):
             return m.observe(mean, u), H.expand(mean.shape[0], -1, -1)
         return value_and_jacobian(m.observe, mean, u, m.z_dim, create_graph=graph)
 
-    def _gain(self, cov: Tensor, H: Tensor, R: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(K (B, S, Z), K^T, S (B, Z, Z)) for the linearisation H (B, Z, S) at covariance cov (B, S, S)."""
-        PHt = cov @ H.transpose(-1, -2)  # (B, S, Z)
-        S = sym(H @ PHt + R)  # (B, Z, Z)
-        Kt, _ = torch.linalg.solve_ex(S, PHt.transpose(-1, -2))  # (B, Z, S): K^T = S^-1 H P; a singular row
-        # (a diverged belief) gives non-finite values in that row only, never an exception for the batch
-        return Kt.transpose(-1, -2), Kt, S
+    def _gain(self, cov: Tensor, H: Tensor, R: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """(K (B, S, Z), K^T, S (B, Z, Z), L, ok) for the linearisation H (B, Z, S) at covariance cov (B, S, S);
+        L L^T = S (Cholesky), ok (B,) False where S is not positive definite (that row's K is NaN, never an
+        exception for the batch)."""
+        PHt = mm(cov, H.transpose(-1, -2))  # (B, S, Z)
+        S = sym(mm(H, PHt) + R)  # (B, Z, Z)
+        L, ok = cholesky(S)
+        Kt = solve_upper_t(L, solve_lower(L, PHt.transpose(-1, -2)))  # (B, Z, S): K^T = S^-1 H P
+        return Kt.transpose(-1, -2), Kt, S, L, ok
 
     def _joseph(self, cov: Tensor, K: Tensor, Kt: Tensor, H: Tensor) -> Tensor:
         """(I - KH) P (I - KH)^T + K R K^T, symmetrised."""
         _, R, rdiag, _, _ = self._noise()
         eye = torch.eye(cov.shape[1], dtype=cov.dtype, device=cov.device)
-        IKH = eye - K @ H
-        KRKt = (K * rdiag) @ Kt if rdiag is not None else K @ R @ Kt
-        return sym(IKH @ cov @ IKH.transpose(-1, -2) + KRKt)
+        IKH = eye - mm(K, H)
+        KRKt = mm(K * rdiag, Kt) if rdiag is not None else mm(mm(K, R), Kt)
+        return sym(mm(mm(IKH, cov), IKH.transpose(-1, -2)) + KRKt)
 
     def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
         graph = self._needs_graph(mean, cov, u, o)
         hm, H = self._obs_jacobian(mean, u, graph)
         R = self._noise()[1]
         y = o - hm  # (B, Z)
-        K, Kt, S = self._gain(cov, H, R)
-        new_mean = mean + (K @ y.unsqueeze(-1)).squeeze(-1)
+        K, Kt, S, L, ok = self._gain(cov, H, R)
+        new_mean = mean + mm(K, y.unsqueeze(-1)).squeeze(-1)
         new_cov = self._joseph(cov, K, Kt, H)
         new_mean = self.apply_bounds(new_mean, new_cov)
-        return new_mean, new_cov, (_innovation(y, S) if innovation else None)
+        return new_mean, new_cov, (_innovation(y, S, L, ok) if innovation else None)
 
 
 _innovation = innovation

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from ..belief import Belief
 from ..models.base import Model
 from ..shapes import check_finite, check_symmetric_psd, check_tensor
+from . import smallmat
 
 __all__ = ["GaussianFilter", "FilterConfig", "Innovation", "BOUND_MODES", "nis_threshold"]
 
@@ -85,14 +86,16 @@ def sym(a: Tensor) -> Tensor:
     return 0.5 * (a + a.transpose(-1, -2))
 
 
-def innovation(y: Tensor, S: Tensor) -> Innovation:
-    """The :class:`Innovation` of residuals y (B, Z) with covariances S (B, Z, Z), never raising."""
-    L, info = torch.linalg.cholesky_ex(S)  # a row whose S is not PD gets NaN below
-    w = torch.linalg.solve_triangular(L, y.unsqueeze(-1), upper=False).squeeze(-1)
+def innovation(y: Tensor, S: Tensor, L: Tensor | None = None, ok: Tensor | None = None) -> Innovation:
+    """The :class:`Innovation` of residuals y (B, Z) with covariances S (B, Z, Z), never raising; ``L``, ``ok``:
+    a Cholesky factor of S already computed (:func:`~torchbamdp.filters.smallmat.cholesky`)."""
+    if L is None:
+        L, ok = smallmat.cholesky(S)  # a row whose S is not PD gets NaN below
+    w = smallmat.solve_lower(L, y.unsqueeze(-1)).squeeze(-1)
     nis = (w * w).sum(-1)
     logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
     ll = -0.5 * (nis + logdet + y.shape[1] * math.log(2 * math.pi))
-    bad = info != 0
+    bad = ~ok
     nan = torch.full_like(ll, math.nan)
     return Innovation(y, S, torch.where(bad, nan, ll), torch.where(bad, nan, nis))
 
@@ -105,8 +108,8 @@ def _psd_fast(cov: Tensor, atol: float) -> bool:
     if bool(((cov - cov.transpose(-1, -2)).abs().amax(dim=(-1, -2)) > atol * scale).any()):
         return False
     eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
-    _, info = torch.linalg.cholesky_ex(cov + (0.5 * atol * scale)[:, None, None] * eye)
-    return not bool((info != 0).any())
+    _, ok = smallmat.cholesky(cov + (0.5 * atol * scale)[:, None, None] * eye)
+    return bool(ok.all())
 
 
 class GaussianFilter(nn.Module):

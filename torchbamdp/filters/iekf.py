@@ -10,6 +10,7 @@ from torch import Tensor
 from ..models.base import Model
 from .ekf import EKF, EKFConfig
 from .gaussian import innovation
+from .smallmat import mm
 
 __all__ = ["IteratedEKF", "IEKFConfig"]
 
@@ -73,11 +74,11 @@ class IteratedEKF(EKF):
         K = Kt = H = inn = None
         for i in range(cfg.iterations):
             hx, Hi = self._obs_jacobian(x, u, graph)
-            Ki, Kti, Si = self._gain(cov, Hi, R)
+            Ki, Kti, Si, Li, oki = self._gain(cov, Hi, R)
             if i == 0:
-                inn = innovation and _innov(o - hx, Si)
-            r = o - hx - (Hi @ (mean - x).unsqueeze(-1)).squeeze(-1)
-            xn = mean + (Ki @ r.unsqueeze(-1)).squeeze(-1)
+                inn = innovation and _innov(o - hx, Si, Li, oki)
+            r = o - hx - mm(Hi, (mean - x).unsqueeze(-1)).squeeze(-1)
+            xn = mean + mm(Ki, r.unsqueeze(-1)).squeeze(-1)
             if i == 0:
                 K, Kt, H = Ki, Kti, Hi
             else:  # rows already converged keep their last step

@@ -10,6 +10,7 @@ from torch import Tensor
 
 from ..models.base import Model
 from .gaussian import FilterConfig, GaussianFilter, innovation, sym
+from .smallmat import cholesky, solve_lower, solve_upper_t
 
 __all__ = ["UKF", "UKFConfig", "merwe_weights", "sigma_points"]
 
@@ -63,16 +64,16 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[floa
 def _sqrt_psd(cov: Tensor) -> Tensor:
     """(B, n, n) PSD -> a lower factor L, L L^T = cov: Cholesky; rows that fail (singular, e.g. a state
     known exactly) retry with a jitter of 1e-12 times their largest variance, then an eigenvalue square root."""
-    L, info = torch.linalg.cholesky_ex(cov)
-    bad = info != 0
+    L, ok = cholesky(cov)
+    bad = ~ok
     if not bool(bad.any()):
         return L
     n = cov.shape[-1]
     eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
     scale = torch.diagonal(cov, dim1=-2, dim2=-1).amax(-1).clamp_min(1e-300)
-    L2, info2 = torch.linalg.cholesky_ex(cov + (1e-12 * scale)[:, None, None] * eye)
+    L2, ok2 = cholesky(cov + (1e-12 * scale)[:, None, None] * eye)
     L = torch.where(bad.view(-1, 1, 1), L2, L)
-    bad = bad & (info2 != 0)
+    bad = bad & ~ok2
     if bool(bad.any()):  # only the rows still failing; a non-finite (diverged) row gets NaN points
         rows = bad.nonzero().squeeze(1)
         sub = sym(cov[rows])
@@ -140,6 +141,11 @@ class UKF(GaussianFilter):
         b, k, s = pts.shape
         flat = pts.reshape(b * k, s)
         bounded = bool(self._bounded) and self.config.bound_mode != "none"
+        if bounded:  # clamp only when some point is outside (cheap test on the bounded columns)
+            _, _, _, lb, ub = self._noise()
+            idx = self._bounded
+            sub = flat[:, idx]
+            bounded = bool(((sub < lb[idx]) | (sub > ub[idx])).any())
         arg = self.clamp_state(flat) if bounded else flat
         out = fn(arg, u.repeat_interleave(k, 0))
         if keep_params and bounded:  # the parameters themselves are carried unclamped
@@ -151,9 +157,9 @@ class UKF(GaussianFilter):
         wm, wc = self.weights(mean)
         pts = sigma_points(mean, cov, self._c)
         y = self._through(self.model.dynamics, pts, u, keep_params=True)  # (B, K, S)
-        m = torch.einsum("k,bks->bs", wm, y)
+        m = (wm.view(1, -1, 1) * y).sum(1)
         d = y - m.unsqueeze(1)
-        P = torch.einsum("k,bki,bkj->bij", wc, d, d) + self._noise()[0]
+        P = (d * wc.view(1, -1, 1)).transpose(1, 2) @ d + self._noise()[0]
         return m, sym(P)
 
     def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
@@ -161,18 +167,21 @@ class UKF(GaussianFilter):
         R = self._noise()[1]
         pts = sigma_points(mean, cov, self._c)
         zs = self._through(self.model.observe, pts, u, keep_params=False)  # (B, K, Z)
-        z = torch.einsum("k,bkz->bz", wm, zs)
+        z = (wm.view(1, -1, 1) * zs).sum(1)
         dz = zs - z.unsqueeze(1)
         dx = pts - mean.unsqueeze(1)
-        S = sym(torch.einsum("k,bki,bkj->bij", wc, dz, dz) + R)  # (B, Z, Z)
-        C = torch.einsum("k,bki,bkj->bij", wc, dx, dz)  # (B, S, Z)
-        Kt, _ = torch.linalg.solve_ex(S, C.transpose(-1, -2))  # (B, Z, S)
+        dzw = (dz * wc.view(1, -1, 1)).transpose(1, 2)  # (B, Z, K)
+        S = sym(dzw @ dz + R)  # (B, Z, Z)
+        Ct = dzw @ dx  # (B, Z, S): C^T
+        L, ok = cholesky(S)  # a row whose S is not PD gets NaN, never an exception for the batch
+        W = solve_lower(L, Ct)  # (B, Z, S); K S K^T = C S^-1 C^T = W^T W
+        Kt = solve_upper_t(L, W)  # (B, Z, S): K^T = S^-1 C^T
         K = Kt.transpose(-1, -2)
         y = o - z
         new_mean = mean + (K @ y.unsqueeze(-1)).squeeze(-1)
-        new_cov = sym(cov - K @ S @ Kt)
+        new_cov = sym(cov - W.transpose(-1, -2) @ W)
         new_mean = self.apply_bounds(new_mean, new_cov)
-        return new_mean, new_cov, (_innov(y, S) if innovation else None)
+        return new_mean, new_cov, (_innov(y, S, L, ok) if innovation else None)
 
 
 _innov = innovation
