@@ -316,3 +316,20 @@ def test_closed_loop_flags_nis_outliers_and_one_filter_reaches_the_planner(tmp_p
     runs = load_runs(tmp_path / "b")
     assert runs.update_failures.tolist() == [4, 4, 4]
     assert load_runs(tmp_path / "a").update_failures.max() <= 1
+
+
+def test_small_matrix_kernels_equal_torch_at_large_batch(gen):
+    from torchbamdp.filters import smallmat
+
+    for n in (1, 2, 3, 4):
+        a = torch.randn(512, n, n, generator=gen, dtype=f64)
+        S = a @ a.transpose(1, 2) + 0.1 * torch.eye(n, dtype=f64)
+        S[7] = -S[7]  # not positive definite
+        b = torch.randn(512, n, 3, generator=gen, dtype=f64)
+        L, ok = smallmat.cholesky(S)
+        Lt, info = torch.linalg.cholesky_ex(S)
+        assert ok.tolist() == (info == 0).tolist() and not ok[7] and bool(torch.isnan(L[7]).any())
+        good = ok.nonzero().squeeze(1)
+        torch.testing.assert_close(L[good], Lt[good], rtol=1e-12, atol=1e-12)
+        x = smallmat.solve_upper_t(L[good], smallmat.solve_lower(L[good], b[good]))
+        torch.testing.assert_close(x, torch.linalg.solve(S[good], b[good]), rtol=1e-9, atol=1e-9)
