@@ -272,7 +272,7 @@ def test_inverse_prior_true_parameters_and_reporting(gen):
     assert b0.cov[0, 2, 2].item() == pytest.approx(float(theta.var()), rel=0.02)
     # the same generator gives the mass form's masses, inverted
     g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
-    sm = tb.default_scenario().sample_true_state(50, generator=g1)
+    sm = tb.Scenario().sample_true_state(50, generator=g1)  # the mass form
     si = sc.sample_true_state(50, generator=g2, model=model)
     torch.testing.assert_close(si[:, 2], 1.0 / sm[:, 2])
     # drift mapped at the prior mean, reporting by the delta method
