@@ -5,7 +5,8 @@ from .check import check_planner
 from .dpw_config import DPWConfig
 from .mcts_dpw import MCTSDPW
 from .mpc import MPC, MPCConfig
+from .belief_feedback import BeliefFeedbackPolicy
 from .rollout import PositionController
 from .tree import Tree
 
-__all__ = ["Planner", "PlanResult", "DPWConfig", "MCTSDPW", "MPC", "MPCConfig", "PositionController", "Tree", "check_planner"]
+__all__ = ["Planner", "PlanResult", "DPWConfig", "MCTSDPW", "MPC", "MPCConfig", "PositionController", "BeliefFeedbackPolicy", "Tree", "check_planner"]

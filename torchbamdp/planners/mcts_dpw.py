@@ -64,17 +64,26 @@ class MCTSDPW:
         model: the system the beliefs are over.
         config: :class:`DPWConfig`.
         filter: the EKF inside G (default ``EKF(model)``).
+        rollout_policy: the roll-out policy, anything with ``action(mean (R, S), cov (R, S, S)) -> (R, U)``
+            and ``config_dict()`` (a tuned :class:`PositionController` or
+            :class:`~torchbamdp.planners.BeliefFeedbackPolicy`); default: ``PositionController`` with the
+            config's ``rollout_kp``/``rollout_kd``.
     """
 
-    def __init__(self, model: Model, config: DPWConfig | None = None, *, filter: EKF | None = None) -> None:
+    def __init__(self, model: Model, config: DPWConfig | None = None, *, filter: EKF | None = None,
+                 rollout_policy=None) -> None:
         self.model = model
         self.config = config or DPWConfig()
         self.mdp = BeliefMDP(model, filter)
-        self.rollout_policy = PositionController(model, self.config.rollout_kp, self.config.rollout_kd)
+        self._custom_rollout = rollout_policy is not None
+        self.rollout_policy = rollout_policy if rollout_policy is not None else \
+            PositionController(model, self.config.rollout_kp, self.config.rollout_kd)
 
     def config_dict(self) -> dict:
-        return {"class": type(self).__name__, **self.config.to_dict(),
-                "filter": self.mdp.filter.config_dict()}
+        out = {"class": type(self).__name__, **self.config.to_dict(), "filter": self.mdp.filter.config_dict()}
+        if self._custom_rollout:
+            out["rollout_policy"] = self.rollout_policy.config_dict()
+        return out
 
     # --------------------------------------------------------------------------------------------------
     def _sample_actions(self, rng: RowRNG, tag: tuple[int, ...], ka: int, dtype) -> Tensor:
@@ -89,7 +98,8 @@ class MCTSDPW:
         disc = 1.0
         alive = torch.ones_like(steps, dtype=torch.bool)
         for t in range(horizon):
-            u = self.rollout_policy.action(mean)
+            with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
+                u = self.rollout_policy.action(mean, cov)
             nm, nc, r = self.mdp._generate(mean, cov, u, rng, (_TAG_ROLLOUT, wave, t))
             ret = ret + torch.where((steps > t) & alive, disc * r, torch.zeros_like(r))
             alive = alive & _finite_rows(nm, nc)
