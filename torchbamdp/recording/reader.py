@@ -11,7 +11,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .schemas import TOPICS
+from .schemas import TOPICS, TUNING_TOPIC
 
 __all__ = ["RunLog", "LogError", "read_run", "load_runs", "find_logs", "recover", "inspect_log"]
 
@@ -41,6 +41,8 @@ class RunLog:
         outcome: status, steps, total_reward; ``{"status": "unfinished"}`` for a file cut short
         complete: False when the file has no summary (the writer was killed) or is unfinished
         path: the file
+        tuning: the ``/tuning`` messages of a tuning log (:func:`torchbamdp.tuning.tune`), one dict per optimiser
+            step; empty for closed-loop runs (a tuning log has no closed-loop steps)
     """
 
     states: np.ndarray
@@ -59,6 +61,7 @@ class RunLog:
     outcome: dict = field(default_factory=dict)
     complete: bool = True
     path: str = ""
+    tuning: list = field(default_factory=list)
 
     @property
     def steps(self) -> int:
@@ -135,7 +138,7 @@ def _stream(path: Path):
 
 def _collect(path: Path) -> tuple[dict, dict[str, dict[int, dict]], bool]:
     meta: dict[str, dict] = {}
-    per_topic: dict[str, dict[int, dict]] = {t: {} for t in TOPICS}
+    per_topic: dict[str, dict[int, dict]] = {t: {} for t in (*TOPICS, TUNING_TOPIC)}
     footer = False
     for kind, rec in _stream(path):
         if kind == "metadata":
@@ -167,6 +170,8 @@ def read_run(path: str | Path, *, dataframe: bool = False):
     meta, per_topic, footer = _collect(path)
     if "config" not in meta or "run" not in meta:
         raise LogError(f"{path}: not a torchbamdp log (no config/run metadata)")
+    tuning_msgs = per_topic.pop(TUNING_TOPIC)
+    tuning = [tuning_msgs[k] for k in sorted(tuning_msgs)]
     steps = sorted(set.intersection(*(set(v) for v in per_topic.values())))
     steps = [s for i, s in enumerate(steps) if s == i]  # the complete prefix 0..T-1
     run = meta["run"]
@@ -177,7 +182,7 @@ def read_run(path: str | Path, *, dataframe: bool = False):
 
     states = _arr([run.get("initial_state", [math.nan] * S)] + col("/true_state", "values"))
     means = _arr([run.get("initial_mean", [math.nan] * S)] + col("/belief", "mean"))
-    covs = _arr([run.get("initial_cov", [math.nan] * S * S)] + col("/belief", "cov")).reshape(-1, S, S)
+    covs = _arr([run.get("initial_cov", [math.nan] * S * S)] + col("/belief", "cov")).reshape(-1, S, S) if S else np.zeros((1, 0, 0))
     U = len(meta["config"].get("model", {}).get("action_names", [])) or 1
     Z = len(meta["config"].get("model", {}).get("observation_names", [])) or 1
     outcome = meta.get("outcome", {"status": "unfinished", "steps": len(steps)})
@@ -192,7 +197,8 @@ def read_run(path: str | Path, *, dataframe: bool = False):
         update_ok=np.array([per_topic["/belief"][s].get("update_ok", True) for s in steps], dtype=bool),
         planner=[per_topic["/planner"][s] for s in steps],
         timing=[{k: v for k, v in per_topic["/timing"][s].items() if k not in ("step", "time_s")} for s in steps],
-        config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path))
+        config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path),
+        tuning=tuning)
     return log.to_dataframe() if dataframe else log
 
 

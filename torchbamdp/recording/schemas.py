@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-__all__ = ["TOPICS", "SCHEMAS", "FOXGLOVE_SCHEMAS", "schema_bytes", "FORMAT_VERSION"]
+__all__ = ["TOPICS", "SCHEMAS", "FOXGLOVE_SCHEMAS", "schema_bytes", "FORMAT_VERSION", "TUNING_TOPIC", "TUNING_SCHEMA"]
 
 FORMAT_VERSION = "1"
 
@@ -54,6 +54,23 @@ TOPICS = {
     "/planner": "torchbamdp.PlannerStats",
     "/timing": "torchbamdp.Timing",
 }
+
+# Tuning logs (torchbamdp.tuning.tune): one /tuning message per optimiser step, in a file of its own.
+TUNING_TOPIC = "/tuning"
+TUNING_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "torchbamdp.TuningStep",
+    "description": "one optimiser step of gradient-based tuning", "type": "object", "required": ["step", "time_s"],
+    "properties": {
+        "step": {"type": "integer", "description": "optimiser step"},
+        "time_s": {"type": "number", "description": "log time: step + 1 seconds"},
+        "loss": {"type": ["number", "null"], "description": "minus the mean discounted return on this step's draws"},
+        "grad_norm": {"type": ["number", "null"]},
+        "skipped": {"type": "boolean", "description": "true: non-finite gradient, no update"},
+        "val_return": {"type": ["number", "null"], "description": "mean return on the fixed validation draws "
+                                                                  "(real clip), null between evaluations"},
+        "transitions": {"type": "integer", "description": "belief transitions simulated so far"},
+        "wall_s": {"type": "number"},
+        "params": {"type": "object", "additionalProperties": _num_array}}}
 
 _vec3 = {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}}}
 _quat = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
