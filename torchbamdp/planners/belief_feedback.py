@@ -78,6 +78,10 @@ class BeliefFeedbackPolicy(nn.Module):
             u = u + sigma @ self.std_gain.T + torch.einsum("bx,bp,uxp->bu", e, sigma, self.cross_gain)
         return saturate(u, self.model.u_max, smooth=smooth)
 
+    def forward(self, mean: Tensor, cov: Tensor | None = None, *, smooth: bool = False) -> Tensor:
+        """Same as :meth:`action` (so ``torch.func.functional_call`` can swap the parameters)."""
+        return self.action(mean, cov, smooth=smooth)
+
     def plan(self, belief: Belief, *, generator: torch.Generator | None = None,
              row_ids: Tensor | None = None) -> PlanResult:
         t0 = time.perf_counter()

@@ -86,6 +86,10 @@ class PositionController(nn.Module):
         u = -kp * mean[:, self._pos] - kd * mean[:, self._vel]
         return saturate(u, self.model.u_max, smooth=smooth)
 
+    def forward(self, mean: Tensor, cov: Tensor | None = None, *, smooth: bool = False) -> Tensor:
+        """Same as :meth:`action` (so ``torch.func.functional_call`` can swap the parameters)."""
+        return self.action(mean, cov, smooth=smooth)
+
     def plan(self, belief: Belief, *, generator: torch.Generator | None = None,
              row_ids: Tensor | None = None) -> PlanResult:
         t0 = time.perf_counter()

@@ -52,10 +52,11 @@ class NoiseFit:
                 "iterations": self.iterations}
 
 
-def innovation_log_likelihood(model: Model, data: LoggedTrajectories, *, filter_config: EKFConfig | None = None
-                              ) -> Tensor:
-    """Sum over trials and steps of log N(o_t; h(m_t^-), S_t) for the EKF on ``model`` replaying ``data``
-    (differentiable in the model's noise tensors)."""
+def innovation_log_likelihood(model: Model, data: LoggedTrajectories, *, filter_config: EKFConfig | None = None,
+                              skip_steps: int = 0) -> Tensor:
+    """Sum over trials and steps t >= ``skip_steps`` of log N(o_t; h(m_t^-), S_t) for the EKF on ``model``
+    replaying ``data`` (differentiable in the model's noise tensors); skipped steps are filtered, not
+    counted."""
     ekf = EKF(model, filter_config)
     mean, cov = data.mean0, data.cov0
     total = torch.zeros((), dtype=mean.dtype)
@@ -64,7 +65,7 @@ def innovation_log_likelihood(model: Model, data: LoggedTrajectories, *, filter_
         pm, pc = ekf._predict(mean, cov, u)
         nm, nc, inn = ekf._update(pm, pc, u, o, innovation=True)
         ll = inn.log_likelihood
-        good = keep & torch.isfinite(ll)
+        good = keep & torch.isfinite(ll) & (t >= skip_steps)
         total = total + torch.where(good, ll, torch.zeros_like(ll)).sum()
         mean = torch.where(keep.unsqueeze(1), nm, mean)
         cov = torch.where(keep.view(-1, 1, 1), nc, cov)
@@ -73,7 +74,7 @@ def innovation_log_likelihood(model: Model, data: LoggedTrajectories, *, filter_
 
 def fit_noise(logs, model: Model | None = None, params: tuple[str, ...] = ("process_noise_std",), *,
               init: dict | None = None, method: str = "lbfgs", steps: int = 100, lr: float = 0.1,
-              filter_config: EKFConfig | None = None) -> NoiseFit:
+              filter_config: EKFConfig | None = None, skip_steps: int = 0) -> NoiseFit:
     """Fit noise levels by maximum likelihood of the filter's innovations on logged trajectories.
 
     The logged actions and observations are replayed through an EKF on ``model`` whose noise fields named
@@ -95,6 +96,7 @@ def fit_noise(logs, model: Model | None = None, params: tuple[str, ...] = ("proc
         init: starting values per field (default: the model's current mean value, or 0.1 if it is 0).
         method: ``"lbfgs"`` (default) or ``"adam"`` (``steps`` iterations at ``lr``).
         filter_config: the EKF settings of the replay.
+        skip_steps: leave the first steps' innovations out of the likelihood (they are still filtered).
     """
     for p in params:
         if p not in NOISE_FIELDS:
@@ -120,7 +122,7 @@ def fit_noise(logs, model: Model | None = None, params: tuple[str, ...] = ("proc
     def nll(th: Tensor) -> Tensor:
         for i, p in enumerate(params):
             setattr(model, p, torch.exp(th[i]).expand(sizes[p]))
-        return -innovation_log_likelihood(model, data, filter_config=filter_config)
+        return -innovation_log_likelihood(model, data, filter_config=filter_config, skip_steps=skip_steps)
 
     def grad_at(th: Tensor) -> Tensor:
         th = th.detach().clone().requires_grad_(True)
@@ -137,7 +139,7 @@ def fit_noise(logs, model: Model | None = None, params: tuple[str, ...] = ("proc
             loss = nll(theta)
             loss.backward()
             evals[0] += 1
-            history.append({"nll": float(loss.detach()), **{p: math.exp(float(theta[i])) for i, p in
+            history.append({"nll": float(loss.detach()), **{p: math.exp(float(theta[i].detach())) for i, p in
                                                               enumerate(params)}})
             return loss
 
@@ -150,7 +152,7 @@ def fit_noise(logs, model: Model | None = None, params: tuple[str, ...] = ("proc
             loss.backward()
             opt.step()
             evals[0] += 1
-            history.append({"nll": float(loss.detach()), **{p: math.exp(float(theta[i])) for i, p in
+            history.append({"nll": float(loss.detach()), **{p: math.exp(float(theta[i].detach())) for i, p in
                                                               enumerate(params)}})
     th = theta.detach()
     with torch.no_grad():
@@ -164,19 +166,19 @@ def fit_noise(logs, model: Model | None = None, params: tuple[str, ...] = ("proc
         H[:, j] = (grad_at(th + e) - grad_at(th - e)) / (2 * h)
     H = 0.5 * (H + H.T)
     evals[0] += 2 * k
-    try:
-        cov = torch.linalg.inv(H)
-        se_theta = torch.sqrt(torch.diagonal(cov).clamp_min(0))
-        bad = torch.diagonal(cov) <= 0
-        se_theta = torch.where(bad, torch.full_like(se_theta, math.nan), se_theta)
-    except RuntimeError:
-        se_theta = torch.full((k,), math.nan, dtype=dtype)
     values = {p: math.exp(float(th[i])) for i, p in enumerate(params)}
-    stderr = {p: values[p] * float(se_theta[i]) for i, p in enumerate(params)}
     floor = math.sqrt(EKF(model, filter_config).config.min_measurement_var)
     at_floor = {p: (p == "measurement_noise_std" and values[p] <= floor * 1.01) for p in params}
-    for p in params:
-        if at_floor[p]:
-            stderr[p] = math.nan
-    n_inn = int(data.mask.sum())
+    # standard errors from the curvature of the identifiable fields only (a field at the floor is flat)
+    keep = [i for i, p in enumerate(params) if not at_floor[p]]
+    se_theta = torch.full((k,), math.nan, dtype=dtype)
+    if keep:
+        Hk = H[keep][:, keep]
+        try:
+            var = torch.diagonal(torch.linalg.inv(Hk))
+            se_theta[keep] = torch.where(var > 0, var.clamp_min(0).sqrt(), torch.full_like(var, math.nan))
+        except RuntimeError:  # singular curvature: no standard error
+            pass
+    stderr = {p: values[p] * float(se_theta[i]) for i, p in enumerate(params)}
+    n_inn = int(data.mask[:, skip_steps:].sum())
     return NoiseFit(values, stderr, at_floor, ll, n_inn, evals[0], history)
