@@ -273,3 +273,30 @@ def test_fit_noise_with_the_papers_zero_measurement_noise_ends_at_the_filter_flo
     assert math.isnan(fit.stderr["measurement_noise_std"]) and math.isfinite(fit.stderr["process_noise_std"])
     d = fit.to_dict()
     assert d["stderr"]["measurement_noise_std"] is None and d["process_noise_std"] == pytest.approx(0.3, rel=0.1)
+
+
+# ----- CLI --------------------------------------------------------------------------------------------------
+def test_cli_tune_then_run_with_the_gains_then_fit_noise(tmp_path, capsys):
+    from torchbamdp.cli import main
+
+    g = tmp_path / "gains.json"
+    assert main(["tune", "--steps", "3", "--batch", "8", "--horizon", "4", "--out", str(g), "--no-progress",
+                 "--runs-out", str(tmp_path / "tl"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    saved = json.loads(g.read_text())
+    assert saved["class"] == "PositionController" and saved["params"] == out["gains"]
+    assert read_run(out["log"]).config["tuning"]["steps"] == 3
+    assert main(["run", "--planner", "rollout", "--rollout-gains", str(g), "--trials", "2", "--steps", "3",
+                 "--no-progress", "--out", str(tmp_path / "runs"), "--json"]) == 0
+    run = json.loads(capsys.readouterr().out)
+    assert run["config"]["planner"]["kp"] == out["gains"]["kp"]
+    assert read_run(run["files"][0]).config["rollout_gains"]["kp"] == out["gains"]["kp"]
+    assert main(["run", "--planner", "mcts", "--iterations", "8", "--rollout-gains", str(g), "--trials", "1",
+                 "--steps", "2", "--no-progress", "--no-record", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["config"]["planner"]["rollout_policy"]["kd"] == out["gains"]["kd"]
+    assert main(["fit-noise", str(tmp_path / "runs"), "--json"]) == 0
+    fit = json.loads(capsys.readouterr().out)
+    assert set(fit) >= {"process_noise_std", "stderr"} and fit["stderr"]["process_noise_std"] > 0
+    assert main(["run", "--planner", "rollout", "--rollout-gains", str(tmp_path / "nope.json"), "--no-record",
+                 "--trials", "1", "--steps", "1", "--no-progress"]) == 2
+    assert "--rollout-gains: gains file" in capsys.readouterr().err

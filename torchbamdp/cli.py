@@ -211,6 +211,7 @@ def _run_args(r: argparse.ArgumentParser) -> None:
                                                 "(default $TORCHBAMDP_RUNS_DIR or ./runs)")
     r.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
     r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_rollout_gains_option(r)
     r.add_argument("--json", action="store_true", help="print one JSON object instead of the table "
                                                        "(progress stays on stderr)")
 
@@ -228,8 +229,10 @@ def _run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     sc = _scenario_from_args(args)
     model = sc.make_model()
+    rollout, gains_cfg = _rollout_gains(args, model)
     try:
-        planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight)
+        planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight,
+                               rollout_policy=rollout)
     except ValueError as e:
         raise UsageError(f"--planner {args.planner}: {e}") from None
     label = args.planner
@@ -242,7 +245,7 @@ def _run(args: argparse.Namespace) -> int:
 
     root = None if args.no_record else _out_root(args.out)
     tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label,
-                  on_step=progress, record=not args.no_record, runs_dir=root)
+                  on_step=progress, record=not args.no_record, runs_dir=root, extra_config=gains_cfg)
     _close_bars()
     files = [str(p) for p in tr.log_paths]
     summary = {"mean_total_reward": tr.mean_total_reward,
@@ -280,6 +283,7 @@ def _sweep_args(w: argparse.ArgumentParser) -> None:
                                                 "logs under $TORCHBAMDP_RUNS_DIR or ./runs)")
     w.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
     w.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
+    _add_rollout_gains_option(w)
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -320,7 +324,8 @@ def _sweep(args: argparse.Namespace) -> int:
             steps_bar[0].update(1)
 
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed, out=out, in_flight=args.in_flight,
-                     record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name)
+                     record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name,
+                     rollout_gains=args.rollout_gains)
     csv_path = None if out is None else out / f"{run_name}.csv"
     if cases is not None:
         while steps_bar:
@@ -436,6 +441,71 @@ def _recover(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----- tune, fit-noise (handlers in torchbamdp/tuning/commands.py) ----------------------------------------
+
+
+def _add_rollout_gains_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rollout-gains", default=None, metavar="GAINS.json",
+                   help="tuned roll-out policy (torchbamdp tune --out): MCTS values its leaves with it, "
+                        "--planner rollout runs it alone; recorded in the logs' config")
+
+
+def _rollout_gains(args: argparse.Namespace, model):
+    """(policy or None, extra config for the logs) for --rollout-gains."""
+    if getattr(args, "rollout_gains", None) is None:
+        return None, None
+    from .tuning.policies import load_policy
+
+    try:
+        pol = load_policy(args.rollout_gains, model)
+    except ValueError as e:
+        raise UsageError(f"--rollout-gains: {e}") from None
+    return pol, {"rollout_gains": {"path": str(args.rollout_gains), **pol.config_dict()}}
+
+
+def _tune_args(t: argparse.ArgumentParser) -> None:
+    _add_scenario_options(t)
+    t.add_argument("--policy", choices=("position", "belief-feedback"), default="position",
+                   help="position: the paper's roll-out controller (gains kp, kd > 0); belief-feedback: linear "
+                        "in the belief-mean error and the parameter stds (default position)")
+    t.add_argument("--from-logs", default=None, metavar="DIR",
+                   help="start beliefs: every belief logged under DIR (default: the scenario's prior)")
+    t.add_argument("--mode", choices=("belief", "closed_loop"), default="belief",
+                   help="belief: through the belief MDP G, as the tree's roll-outs; closed_loop: true system and "
+                        "filter in the loop (default belief)")
+    t.add_argument("--steps", type=_positive_int("--steps"), default=200, help="optimiser steps (default 200)")
+    t.add_argument("--batch", type=_positive_int("--batch"), default=256, help="beliefs per step (default 256)")
+    t.add_argument("--horizon", type=_positive_int("--horizon"), default=20,
+                   help="roll-out steps (default 20, the planner's depth)")
+    t.add_argument("--discount", type=_number("--discount", float, 1e-9, "a number in (0, 1]", 1.0), default=0.99,
+                   help="discount (default 0.99, the planner's)")
+    t.add_argument("--lr", type=_number("--lr", float, 1e-12, "a positive number", 1e6), default=0.05,
+                   help="learning rate (default 0.05; Adam on log-gains for position)")
+    t.add_argument("--optimizer", choices=("adam", "sgd", "lbfgs"), default="adam", help="(default adam)")
+    t.add_argument("--init-kd", type=_nonneg_float("--init-kd"), default=None,
+                   help="starting velocity gain (default 0.5 for position, whose gains stay positive and cannot "
+                        "leave 0; 0 for belief-feedback)")
+    t.add_argument("--seed", type=_seed(), default=0, help="seed of the tuning draws (default 0); evaluate "
+                                                            "with other seeds")
+    t.add_argument("--out", required=True, metavar="GAINS.json", help="where to write the tuned gains")
+    t.add_argument("--runs-out", default=None, help="folder for the /tuning MCAP log (default "
+                                                     "$TORCHBAMDP_RUNS_DIR or ./runs)")
+    t.add_argument("--no-record", action="store_true", help="do not write the /tuning MCAP log")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    t.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _fit_noise_args(f: argparse.ArgumentParser) -> None:
+    f.add_argument("logs", nargs="+", help="MCAP files or folders of closed-loop runs of one model")
+    f.add_argument("--params", nargs="+", default=["process_noise_std"],
+                   choices=("process_noise_std", "measurement_noise_std", "param_drift_std"),
+                   help="noise fields to fit (default process_noise_std)")
+    f.add_argument("--skip-steps", type=_number("--skip-steps", int, 0, "an integer >= 0"), default=0,
+                   help="leave the first steps' innovations out (still filtered; default 0)")
+    f.add_argument("--json", action="store_true", help='one JSON object: {"process_noise_std": value, ..., '
+                                                       '"stderr": {...}, "at_floor": {...}}')
+
+
 # ----- the table of subcommands -----------------------------------------------------------------------------
 
 Handler = Callable[[argparse.Namespace], int]
@@ -448,6 +518,10 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handle
     "inspect": ("one row per trial log: status, steps, reward, model, planner, seed", _inspect_args, _inspect),
     "plot": ("the paper's figures from logs alone (PNG and PDF)", _plot_args, _plot),
     "recover": ("rewrite every complete step of an unfinished log into a valid file", _recover_args, _recover),
+    "tune": ("tune roll-out gains by gradient through the belief MDP; writes gains.json", _tune_args,
+             "torchbamdp.tuning.commands:tune_command"),
+    "fit-noise": ("maximum-likelihood noise levels (with standard errors) from logged runs", _fit_noise_args,
+                  "torchbamdp.tuning.commands:fit_noise_command"),
 }
 
 

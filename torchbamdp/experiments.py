@@ -28,12 +28,14 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 
 
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
-                 **dpw_changes) -> Any:
+                 rollout_policy=None, **dpw_changes) -> Any:
     """A planner by name for ``model``, with the paper's preset for the model (Table I).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
     ``in_flight`` sets ``simulations_in_flight`` (default: max(1, n // 20), the batched mode; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
+    ``rollout_policy`` (e.g. tuned gains, :func:`torchbamdp.tuning.load_policy`) replaces the paper's roll-out
+    policy: MCTS values its leaves with it, ``rollout`` runs it alone; MPC ignores it.
     """
     planar = model.u_dim > 1
     for opt, v in (("iterations", iterations), ("in_flight", in_flight)):
@@ -43,11 +45,12 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = cfg.n_iterations if iterations is None else iterations
         w = in_flight if in_flight is not None else max(1, n // 20)
-        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes))
+        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes),
+                       rollout_policy=rollout_policy)
     if name == "mpc":
         return MPC(model, MPCConfig(fallback_gain=8.0 if planar else 4.0))
     if name == "rollout":
-        return PositionController(model, 8.0 if planar else 4.0)
+        return rollout_policy if rollout_policy is not None else PositionController(model, 8.0 if planar else 4.0)
     raise ValueError(f"planner: expected one of {PLANNERS}, got {name!r}")
 
 
@@ -192,7 +195,8 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
               out: Path | None = None, in_flight: int | None = None, record: bool | Path = True,
               progress: Callable[[str], None] | None = None, run_name: str | None = None,
               on_run: Callable[[str, int], None] | None = None,
-              on_step: Callable[[int, dict], None] | None = None) -> list[dict]:
+              on_step: Callable[[int, dict], None] | None = None,
+              rollout_gains: str | Path | None = None) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
 
     The sweep run gets one unique name ``run_name`` (default :func:`~torchbamdp.recording.run_folder_name`:
@@ -205,6 +209,8 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         progress: called with a one-line description before each run (older interface).
         on_run: called as ``on_run(label, steps)`` before each run (progress bars).
         on_step: passed to :func:`~torchbamdp.simulate` for every run.
+        rollout_gains: a ``gains.json`` (``torchbamdp tune``): the roll-out policy of MCTS and the ``rollout``
+            planner in every case (recorded in the logs' config as ``rollout_gains``).
     """
     from .recording.writer import default_runs_dir, run_folder_name
 
@@ -219,7 +225,14 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         model = sc.make_model()
         for pname in sweep.planners:
             for n in (sweep.iterations if pname == "mcts" else (None,)):
-                planner = make_planner(pname, model, iterations=n, in_flight=in_flight)
+                extra_cfg = {}
+                pol = None
+                if rollout_gains is not None and pname in ("mcts", "rollout"):
+                    from .tuning.policies import load_policy
+
+                    pol = load_policy(rollout_gains, model)
+                    extra_cfg = {"rollout_gains": {"path": str(rollout_gains), **pol.config_dict()}}
+                planner = make_planner(pname, model, iterations=n, in_flight=in_flight, rollout_policy=pol)
                 label = pname if pname != "mcts" else f"mcts n={planner.config.n_iterations}"
                 T = steps or sc.steps
                 if progress:
@@ -232,7 +245,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
                                           planner_name=label, on_step=on_step,
                                           extra_config={"sweep": {"name": sweep.name, "swept": case.swept,
                                                                   "x": case.x, "planner": label,
-                                                                  "run": name}})
+                                                                  "run": name}, **extra_cfg})
                 rows.append({"sweep": sweep.name, "model": sc.model_label, "swept": case.swept, "x": case.x,
                              "planner": label, "reward_function": sc.reward, "trials": tr.rewards.shape[0],
                              "steps": T, "seed": seed, "mean_total_reward": tr.mean_total_reward,
