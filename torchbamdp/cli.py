@@ -301,6 +301,10 @@ def _sweep_args(w: argparse.ArgumentParser) -> None:
     _filter_options(w)
     w.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     _add_rollout_gains_option(w)
+    w.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local (default: this process) or ray: each (case, planner) one Ray task (pip install "
+                        "-e '.[ray]'; logs are always written; no per-step progress)")
+    w.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -340,10 +344,15 @@ def _sweep(args: argparse.Namespace) -> int:
         if steps_bar:
             steps_bar[0].update(1)
 
+    executor = None
+    if args.executor != "local" or args.address is not None:
+        from .executors import make_executor
+
+        executor = make_executor(args.executor, address=args.address)
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed, out=out, in_flight=args.in_flight,
                      record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name,
                      filter=args.filter, param_form=args.param_form,
-                     rollout_gains=args.rollout_gains)
+                     rollout_gains=args.rollout_gains, executor=executor)
     csv_path = None if out is None else out / f"{run_name}.csv"
     if cases is not None:
         while steps_bar:
@@ -356,6 +365,62 @@ def _sweep(args: argparse.Namespace) -> int:
               f"{r['sem']:>9.1f} {r['ms_per_step']:>9.2f}")
     if csv_path is not None:
         print(f"table: {csv_path}")
+    return 0
+
+
+# ----- reproduce --------------------------------------------------------------------------------------------
+
+
+def _reproduce_args(p: argparse.ArgumentParser) -> None:
+    from .reproduce import EXPERIMENTS
+
+    p.add_argument("--trials", type=_positive_int("--trials"), default=None,
+                   help="paired trials per case (default 30; --quick: 3)")
+    p.add_argument("--steps", type=_positive_int("--steps"), default=None,
+                   help="steps per trial (default 100; --quick: 20)")
+    p.add_argument("--out", default="reproduction",
+                   help="output folder (default ./reproduction); the folder of a killed run is resumed")
+    p.add_argument("--quick", action="store_true", help="3 trials, 20 steps, small MCTS n, fewer cases: a smoke run")
+    p.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT", choices=EXPERIMENTS,
+                   help=f"run only these: {', '.join(EXPERIMENTS)} (default: the paper's five)")
+    p.add_argument("--ablations", action="store_true", help="also run the ablations (1D, sigma 0.1 and 1.0)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local (default: this process) or ray (pip install -e '.[ray]')")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--num-cpus", type=_positive_int("--num-cpus"), default=None,
+                   help="CPUs of the local Ray (default: all)")
+    p.add_argument("--chunk", type=_positive_int("--chunk"), default=None,
+                   help="trials per task (default: all trials of a case; smaller chunks spread over Ray workers)")
+    p.add_argument("--seed", type=_seed(), default=0, help="environment seed shared by every planner (default 0)")
+    p.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from .executors import make_executor
+    from .reproduce import reproduce
+
+    out = _out_root(args.out)
+    if args.executor == "local" and (args.address is not None or args.num_cpus is not None):
+        raise UsageError("--address and --num-cpus need --executor ray")
+    ex = make_executor(args.executor, address=args.address, num_cpus=args.num_cpus)
+    bar: list = []
+
+    def on_task(i: int, n: int, task, seconds: float) -> None:
+        if args.no_progress:
+            return
+        if not bar:
+            bar.append(_bar(n, "reproduce", unit="task"))
+        bar[0].set_postfix_str(task.key.removeprefix("logs/"), refresh=False)
+        bar[0].update(1)
+
+    res = reproduce(out, trials=args.trials, steps=args.steps, quick_mode=args.quick, only=args.only,
+                    ablations=args.ablations, executor=ex, seed=args.seed, chunk=args.chunk,
+                    figures=not args.no_figures, command="torchbamdp " + " ".join(sys.argv[1:]),
+                    progress=_message, on_task=on_task)
+    _close_bars()
+    print(f"report: {res['report']} ({res['ran']} tasks run, {res['skipped']} already complete, "
+          f"{res['seconds']:.1f} s)")
     return 0
 
 
@@ -540,6 +605,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handle
              "torchbamdp.tuning.commands:tune_command"),
     "fit-noise": ("maximum-likelihood noise levels (with standard errors) from logged runs", _fit_noise_args,
                   "torchbamdp.tuning.commands:fit_noise_command"),
+    "reproduce": ("the paper's five experiments on paired seeds: CSVs, logs, figures and report.md with paired "
+                  "statistics; resumable, local or on Ray", _reproduce_args, _reproduce),
 }
 
 
