@@ -67,7 +67,7 @@ class PlannerSpec:
         if self.planner == "mpc":
             return MPC(model, MPCConfig(fallback_gain=8.0 if model.u_dim > 1 else 4.0, **dict(self.mpc)))
         return make_planner(self.planner, model, iterations=self.iterations, in_flight=self.in_flight,
-                            **dict(self.dpw))
+                            filter=sc.make_filter(model), **dict(self.dpw))
 
 
 @dataclass(frozen=True)
