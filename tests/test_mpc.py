@@ -133,10 +133,17 @@ def test_l1_matches_linprog(state):
 
 
 def test_l1_default_scenario_batch():
-    b = torchbamdp.default_scenario("double-integrator").initial_belief(3)
-    res = MPC(DoubleIntegrator1D()).plan(b)
+    sc = torchbamdp.default_scenario("double-integrator")
+    mass_sc = sc.replace(model_options={**dict(sc.model_options), "param_form": "mass"})
+    b = mass_sc.initial_belief(3)
+    res = MPC(mass_sc.make_model()).plan(b)
     u0_ref, val_ref, _ = lp_reference(np.array([0.0, 10.0]), 5.0)
     assert torch.allclose(res.action[:, 0], torch.full((3,), u0_ref, dtype=torch.float64), rtol=1e-3)
+    # the default filters 1/m: certainty equivalence then plans with the mass 1 / E[1/m]
+    bi = sc.initial_belief(3)
+    inv = MPC(sc.make_model()).plan(bi)
+    u0_inv, _, _ = lp_reference(np.array([0.0, 10.0]), 1.0 / float(bi.mean[0, 2]))
+    assert torch.allclose(inv.action[:, 0], torch.full((3,), u0_inv, dtype=torch.float64), rtol=1e-3)
     assert res.info["objective"].dtype == torch.float64 and res.info["solve_time_s"].shape == (3,)
     assert isinstance(res.info["plan_time_s"], float) and len(res.info["status"]) == 3
     assert not bool(res.info["fallback"].any())

@@ -51,8 +51,12 @@ def test_round_trip_equals_the_trajectory(tmp_path):
         q = log.planner[0]
         assert len(q["root_q"]) == DPWConfig.paper_1d(n_iterations=20).action_slots and q["tree_size"] == 21
         df = read_run(p, dataframe=True)
-        assert len(df) == 7 and "mean.m" in df.columns and "u.f" in df.columns  # t = 0 .. 6
-        np.testing.assert_array_equal(df["true.m"].to_numpy(), tr.states[i, :, 2].numpy())
+        # t = 0 .. 6; the default filters 1/m (param_form="inverse"), the physical mass is reported beside it
+        assert len(df) == 7 and "mean.inv_m" in df.columns and "u.f" in df.columns
+        np.testing.assert_array_equal(df["true.inv_m"].to_numpy(), tr.states[i, :, 2].numpy())
+        np.testing.assert_allclose(df["physical_true.m"].to_numpy()[1:], 1.0 / tr.states[i, 1:, 2].numpy(),
+                                   rtol=1e-12)
+        assert np.isnan(df["physical_mean.m"].iloc[0]) and np.isfinite(df["physical_mean.m"].iloc[1:]).all()
         assert df["time_s"].iloc[0] == 0.0 and df["step"].iloc[0] == 0 and np.isnan(df["u.f"].iloc[-1])
         np.testing.assert_array_equal(df["u.f"].to_numpy()[:-1], tr.actions[i, :, 0].numpy())
 

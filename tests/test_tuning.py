@@ -54,7 +54,7 @@ def test_belief_feedback_starts_as_the_position_controller_and_uses_the_std():
     assert torch.equal(bf.action(b.mean, b.cov), ref)
     with torch.no_grad():
         bf.std_gain.fill_(2.0)
-    sigma_m = math.sqrt(10.0)
+    sigma_m = math.sqrt(float(b.cov[0, 2, 2]))  # the std of the filter's parameter coordinate
     assert torch.allclose(bf.action(b.mean, b.cov), ref + 2.0 * sigma_m)
     assert torch.equal(bf.action(b.mean), ref)  # no covariance: parameters treated as known
     u = bf.action(b.mean * 20, b.cov)

@@ -197,7 +197,8 @@ class MCTSDPW:
         acts = (2.0 * u - 1.0) * m.u_max
         if cfg.action_proposal == "uniform":
             return acts
-        pol = self.rollout_policy.action(mean).detach()  # (R, U)
+        with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
+            pol = self.rollout_policy.action(mean)  # (R, U)
         if cfg.action_proposal == "policy_gaussian":
             z = rng.normal(tag + (1,), ka, m.u_dim, dtype=mean.dtype)
             acts = torch.maximum(torch.minimum(pol.unsqueeze(1) + cfg.proposal_std * m.u_max * z, m.u_max),
@@ -261,7 +262,8 @@ class MCTSDPW:
         disc = 1.0
         alive = torch.ones_like(steps, dtype=torch.bool)
         for t in range(horizon):
-            u = self.rollout_policy.action(s)
+            with torch.no_grad():
+                u = self.rollout_policy.action(s)
             r = m.reward(s, u)
             live = (steps > t) & alive
             ret = ret + torch.where(live, disc * r, torch.zeros_like(r))

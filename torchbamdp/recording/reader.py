@@ -80,7 +80,8 @@ class RunLog:
         """One row per time index k = 0..T (t = 0 included): ``step`` k, ``time_s`` k dt, the true state,
         belief mean and std at k by name (``true.<name>``, ``mean.<name>``, ``std.<name>``), and the action
         taken at k with its rewards (``u.<name>``, ``reward``, ``belief_reward``, ``plan_time_s``; NaN in the
-        last row, after the final step)."""
+        last row, after the final step); with ``physical`` also ``physical_true.<name>``, ``physical_mean.<name>``
+        and ``physical_std.<name>`` (logged after each step, so NaN at k = 0)."""
         import pandas as pd
 
         model = self.config.get("model", {})
@@ -106,7 +107,8 @@ class RunLog:
         if self.physical:
             for j, n in enumerate(self.physical["names"]):
                 for k in ("true", "mean", "std"):
-                    d[f"physical_{k}.{n}"] = self.physical[k][:, j]
+                    col = self.physical[k][:, j].astype(np.float64)  # logged after each step: NaN at k = 0
+                    d[f"physical_{k}.{n}"] = np.concatenate([np.full(T + 1 - col.shape[0], np.nan), col])
         return pd.DataFrame(d)
 
 
