@@ -28,12 +28,17 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 
 
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
+                 filter: Any = None, rollout_policy=None,
                  **dpw_changes) -> Any:
     """A planner by name for ``model``, with the paper's preset for the model (Table I).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
     ``in_flight`` sets ``simulations_in_flight`` (default: max(1, n // 20), the batched mode; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
+    ``filter``: the filter of the planner's belief MDP G (MCTS; default ``EKF(model)``); pass the run's
+    filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
+    ``rollout_policy`` (e.g. tuned gains, :func:`torchbamdp.tuning.load_policy`) replaces the paper's roll-out
+    policy: MCTS values its leaves with it, ``rollout`` runs it alone; MPC ignores it.
     """
     planar = model.u_dim > 1
     for opt, v in (("iterations", iterations), ("in_flight", in_flight)):
@@ -43,11 +48,12 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = cfg.n_iterations if iterations is None else iterations
         w = in_flight if in_flight is not None else max(1, n // 20)
-        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes))
+        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes), filter=filter,
+                       rollout_policy=rollout_policy)
     if name == "mpc":
         return MPC(model, MPCConfig(fallback_gain=8.0 if planar else 4.0))
     if name == "rollout":
-        return PositionController(model, 8.0 if planar else 4.0)
+        return rollout_policy if rollout_policy is not None else PositionController(model, 8.0 if planar else 4.0)
     raise ValueError(f"planner: expected one of {PLANNERS}, got {name!r}")
 
 
@@ -192,8 +198,13 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
               out: Path | None = None, in_flight: int | None = None, record: bool | Path = True,
               progress: Callable[[str], None] | None = None, run_name: str | None = None,
               on_run: Callable[[str, int], None] | None = None,
-              on_step: Callable[[int, dict], None] | None = None, executor: Any = None) -> list[dict]:
+              on_step: Callable[[int, dict], None] | None = None, filter: str | None = None,
+              param_form: str | None = None,
+              rollout_gains: str | Path | None = None, executor: Any = None) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
+
+    ``filter`` (``"ekf"``, ``"iekf"``, ``"ukf"``) and ``param_form`` (``"mass"``, ``"inverse"``) override the
+    cases' scenarios; the scenario's filter makes every belief update (closed loop and the planner's G).
 
     The sweep run gets one unique name ``run_name`` (default :func:`~torchbamdp.recording.run_folder_name`:
     time, sweep name, seed and a random tag). With ``out`` the rows are written to ``<out>/<run_name>.csv``
@@ -205,6 +216,8 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         progress: called with a one-line description before each run (older interface).
         on_run: called as ``on_run(label, steps)`` before each run (progress bars).
         on_step: passed to :func:`~torchbamdp.simulate` for every run.
+        rollout_gains: a ``gains.json`` (``torchbamdp tune``): the roll-out policy of MCTS and the ``rollout``
+            planner in every case (recorded in the logs' config as ``rollout_gains``).
         executor: a :class:`~torchbamdp.executors.Executor` (e.g. ``make_executor("ray")``) that runs each
             (case, planner) as a task instead of this loop; the rows are the same, logs are always written
             (``record=False`` is ignored), ``on_run``/``on_step`` are not called.
@@ -212,8 +225,11 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
     from .recording.writer import default_runs_dir, run_folder_name
 
     if executor is not None:
+        if rollout_gains is not None:
+            raise ValueError("rollout_gains: not supported with an executor yet; run the sweep locally")
         return _run_sweep_on(executor, sweep, trials=trials, steps=steps, seed=seed, out=out, in_flight=in_flight,
-                             record=record, progress=progress, run_name=run_name)
+                             record=record, progress=progress, run_name=run_name, filter=filter,
+                             param_form=param_form)
 
     rows = []
     name = run_name or run_folder_name(f"sweep-{sweep.name}", "all", seed=seed)
@@ -223,10 +239,23 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         folder = root / name
     for ci, case in enumerate(sweep.cases):
         sc = case.scenario
+        if filter is not None:
+            sc = sc.replace(filter=filter)
+        if param_form is not None:
+            sc = sc.replace(model_options={**dict(sc.model_options), "param_form": param_form})
         model = sc.make_model()
+        flt = sc.make_filter(model)
         for pname in sweep.planners:
             for n in (sweep.iterations if pname == "mcts" else (None,)):
-                planner = make_planner(pname, model, iterations=n, in_flight=in_flight)
+                extra_cfg = {}
+                pol = None
+                if rollout_gains is not None and pname in ("mcts", "rollout"):
+                    from .tuning.policies import load_policy
+
+                    pol = load_policy(rollout_gains, model)
+                    extra_cfg = {"rollout_gains": {"path": str(rollout_gains), **pol.config_dict()}}
+                planner = make_planner(pname, model, iterations=n, in_flight=in_flight, filter=flt,
+                                       rollout_policy=pol)
                 label = pname if pname != "mcts" else f"mcts n={planner.config.n_iterations}"
                 T = steps or sc.steps
                 if progress:
@@ -235,11 +264,11 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
                     on_run(f"{case.swept}={case.x:g} {label}", T)
                 tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
                 rec = False if folder is None else folder / tag
-                tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=T, seed=seed, record=rec,
+                tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=T, seed=seed, record=rec, filter=flt,
                                           planner_name=label, on_step=on_step,
                                           extra_config={"sweep": {"name": sweep.name, "swept": case.swept,
                                                                   "x": case.x, "planner": label,
-                                                                  "run": name}})
+                                                                  "run": name}, **extra_cfg})
                 rows.append({"sweep": sweep.name, "model": sc.model_label, "swept": case.swept, "x": case.x,
                              "planner": label, "reward_function": sc.reward, "trials": tr.rewards.shape[0],
                              "steps": T, "seed": seed, "mean_total_reward": tr.mean_total_reward,
@@ -251,7 +280,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
 
 
 def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight, record, progress,
-                  run_name) -> list[dict]:
+                  run_name, filter=None, param_form=None) -> list[dict]:
     """run_sweep through an executor: one task per (case, planner), rows aggregated from its trials."""
     from .executors import PlannerSpec, Task
     from .recording.writer import default_runs_dir, run_folder_name
@@ -262,6 +291,10 @@ def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight
     tasks, meta = [], []
     for ci, case in enumerate(sweep.cases):
         sc = case.scenario
+        if filter is not None:
+            sc = sc.replace(filter=filter)
+        if param_form is not None:
+            sc = sc.replace(model_options={**dict(sc.model_options), "param_form": param_form})
         planar = sc.make_model().u_dim > 1
         for pname in sweep.planners:
             for n in (sweep.iterations if pname == "mcts" else (None,)):
