@@ -108,6 +108,9 @@ def test_catalogue_uses_the_papers_settings_and_pairs_every_planner_on_the_same_
     e = experiment("1d-process-noise")
     assert [round(c.x, 4) for c in e.cases] == [0.0316, 0.1, 0.3162, 1.0, 2.2361]
     assert [s.label for s in e.planners] == ["MPC", "MCTS n=2000"]
+    assert all(c.scenario == tb.Scenario().replace(process_noise_std=c.x) for c in e.cases)  # the paper's EKF on m
+    voi = experiment("value-of-information")
+    assert len(voi.cases) == 27 and {float(c.scenario.make_model().u_max) for c in voi.cases} == {30.0, 100.0, 300.0}
     m1 = experiment("1d-mass-uncertainty")
     assert all(c.scenario.process_noise_std == pytest.approx(math.sqrt(3.0)) for c in m1.cases)
     assert [c.scenario.param_std[0] for c in m1.cases] == pytest.approx([c.x for c in m1.cases])

@@ -94,10 +94,19 @@ def _mcts(n: int, label: str | None = None, *, paper: bool = True, **kw) -> Plan
                        **kw)
 
 
+def _paper_1d():
+    """The paper's literal 1D setting: ``Scenario()`` (EKF on the mass m). The library's
+    ``default_scenario()`` estimates 1/m instead (a consistent filter, docs/results.md), which the paper did
+    not do."""
+    from .scenarios import Scenario
+
+    return Scenario()
+
+
 def _paper_experiments() -> dict[str, Experiment]:
     from .scenarios import default_scenario
 
-    d1 = default_scenario("double-integrator")
+    d1 = _paper_1d()
     d2 = default_scenario("planar-manipulation")
     p1 = (_mpc(), _mcts(2000))
     p2 = (_mpc(), _mcts(10), _mcts(100))
@@ -137,9 +146,7 @@ def _paper_experiments() -> dict[str, Experiment]:
 
 
 def _ablations() -> Experiment:
-    from .scenarios import default_scenario
-
-    d1 = default_scenario("double-integrator")
+    d1 = _paper_1d()
     specs = (
         _mpc(),
         _mpc("MPC order=paper", order="paper"),
@@ -171,14 +178,13 @@ VOI_ITERATIONS = 200
 
 
 def _voi() -> Experiment:
-    from .scenarios import default_scenario
-
-    d1 = default_scenario("double-integrator").replace(process_noise_std=0.1)
+    d1 = _paper_1d().replace(process_noise_std=0.1)
     cases = []
     for r in VOI_MEAS_STD:
         for um in VOI_U_MAX:
             for ms in VOI_MASS_STD:
-                sc = d1.replace(measurement_noise_std=r, model_options={"u_max": um}).with_mass_std(ms)
+                sc = d1.replace(measurement_noise_std=r, model_options={**dict(d1.model_options), "u_max": um})
+                sc = sc.with_mass_std(ms)
                 cases.append(Case(sc, "initial_mass_std", ms, label=f"r={r:g} u_max={um:g} mass std={ms:g}",
                                   extra={"measurement_noise_std": r, "u_max": um, "initial_mass_std": ms}))
     return Experiment(
