@@ -217,7 +217,7 @@ QUICK_STEPS = 20
 
 
 def _quick_n(n: int) -> int:
-    """Small iteration counts for --quick: 2000 -> 20, 200 -> 20, 100 -> 10, 10 -> 4 (run in 2 waves: the
+    """Small iteration counts for --quick: 2000 -> 20, 200 -> 20, 100 -> 10, 10 -> 4, run in one wave (the
     cost of a search grows with its number of waves, n / in_flight, more than with n)."""
     return max(4, min(20, n // 10))
 
@@ -231,7 +231,7 @@ def quick(exp: Experiment) -> Experiment:
             q = _quick_n(s.iterations)
             lab = s.label.replace(f"n={s.iterations}", f"n={q}")
             rename[s.label] = lab
-            specs.append(replace(s, label=lab, iterations=q, in_flight=max(1, q // 2)))
+            specs.append(replace(s, label=lab, iterations=q, in_flight=q))
         else:
             specs.append(s)
     comps = tuple((rename.get(a, a), rename.get(b, b)) for a, b in exp.comparisons)
@@ -567,8 +567,8 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
             folders are complete are not run again).
         trials: paired trials per case (default 30, ``quick_mode``: 3).
         steps: steps per trial (default 100, ``quick_mode``: 20).
-        quick_mode: 3 trials, 20 steps, small MCTS iteration counts (2000 -> 20, 100 -> 10, 10 -> 4) in two
-            waves each: a smoke run of the whole pipeline, not a result.
+        quick_mode: 3 trials, 20 steps, small MCTS iteration counts (2000 -> 20, 100 -> 10, 10 -> 4) in one
+            wave each, 3-4 cases per line figure: a smoke run of the whole pipeline, not a result.
         only: experiment names or :class:`Experiment` values (default: the paper's five, plus
             ``"ablations"`` with ``ablations``).
         ablations: also run the ablations.
