@@ -73,6 +73,10 @@ class EKF(GaussianFilter):
         S = sym(mm(H, PHt) + R)  # (B, Z, Z)
         L, ok = cholesky(S)
         Kt = solve_upper_t(L, solve_lower(L, PHt.transpose(-1, -2)))  # (B, Z, S): K^T = S^-1 H P
+        if not bool(ok.all()):  # S not PD to rounding (a huge P, R ~ 0): the gain by LU in those rows, as
+            # before (the Joseph form keeps the covariance PSD for any gain); their innovation stays NaN
+            Klu, _ = torch.linalg.solve_ex(S, PHt.transpose(-1, -2))
+            Kt = torch.where(ok.view(-1, 1, 1), Kt, Klu)
         return Kt.transpose(-1, -2), Kt, S, L, ok
 
     def _joseph(self, cov: Tensor, K: Tensor, Kt: Tensor, H: Tensor) -> Tensor:
