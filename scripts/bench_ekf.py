@@ -1,10 +1,14 @@
-"""EKF belief updates per second, torchbamdp (batched) side by side with filterpy (a loop of filters).
+"""Filter belief updates per second, torchbamdp (batched) side by side with filterpy (a loop of filters).
 
-    python scripts/bench_ekf.py [--batches 1 32 1024 16384] [--repeats 15]
+    python scripts/bench_ekf.py [--batches 1 32 1024 16384] [--repeats 15] [--filters ekf iekf ukf]
 
-One step is predict + update. torchbamdp runs with one thread and input validation off (the planner's
-path) and on; filterpy's ExtendedKalmanFilter loops over the same beliefs with the same Jacobians
-(computed analytically, as filterpy users write them). Medians over the repeats.
+One step is predict + update. torchbamdp runs with one thread, through the public ``step`` (input checks
+on: what the issue's targets are about) and through the unchecked internals (the planner's path), for the
+EKF, the iterated EKF and the UKF on the 1D model in its default form (1/m) and the mass form, and the
+planar model. filterpy loops over the same beliefs: ``ExtendedKalmanFilter`` with the analytic Jacobians
+(as filterpy users write them) next to the EKF and IEKF rows (the 1D observation is linear, so the IEKF
+is the EKF there), ``UnscentedKalmanFilter`` with the same Merwe sigma points next to the UKF rows.
+Medians over the repeats; the ratio is torchbamdp's public step against filterpy in the same run.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import numpy as np
 import torch
 
 import torchbamdp as tb
-from torchbamdp.filters import EKF, EKFConfig
+from torchbamdp.filters import EKF, make_filter
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -45,8 +49,12 @@ def _filterpy_1d(b, u, o, model):
         filters.append(f)
     un, on = u.numpy(), o.numpy()
 
-    def step():
+    x0 = [f.x.copy() for f in filters]
+    P0 = [f.P.copy() for f in filters]
+
+    def step():  # every call steps from the same beliefs, as the torchbamdp side does
         for i, f in enumerate(filters):
+            f.x, f.P = x0[i].copy(), P0[i].copy()
             v, p, m = f.x
             fu = un[i, 0]
             a = dt / m
@@ -57,45 +65,86 @@ def _filterpy_1d(b, u, o, model):
     return step
 
 
+def _filterpy_ukf_1d(b, u, o, model, cfg):
+    from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+    dt = model.dt
+    inv = model.param_form == "inverse"
+    Q = model.process_noise_cov().numpy()
+    R = EKF(model).measurement_cov().numpy()
+
+    def fx(x, dt_, u=0.0):
+        v, p, m = x
+        a = dt * m if inv else dt / max(m, 1e-9)
+        return np.array([v + a * u, p + dt * v + a * a * u, m])
+
+    def hx(x, u=0.0):
+        return x[:2]
+
+    filters = []
+    for i in range(b.batch_size):
+        pts = MerweScaledSigmaPoints(3, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
+        f = UnscentedKalmanFilter(dim_x=3, dim_z=2, dt=dt, hx=hx, fx=fx, points=pts)
+        f.x, f.P, f.Q, f.R = b.mean[i].numpy().copy(), b.cov[i].numpy().copy(), Q, R
+        filters.append(f)
+    un, on = u.numpy(), o.numpy()
+
+    x0 = [f.x.copy() for f in filters]
+    P0 = [f.P.copy() for f in filters]
+
+    def step():  # every call steps from the same beliefs, as the torchbamdp side does
+        for i, f in enumerate(filters):
+            f.x, f.P = x0[i].copy(), P0[i].copy()
+            f.predict(u=un[i, 0])
+            f.update(on[i], u=un[i, 0])
+    return step
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 32, 1024, 16384])
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--filters", nargs="+", default=["ekf", "iekf", "ukf"])
+    ap.add_argument("--filterpy-rows", type=int, default=512, help="beliefs in filterpy's loop (per-belief time)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), float64")
-    print(f"{'model':<20} {'B':>6} {'us/step':>10} {'updates/s':>11} {'checked us':>11} {'filterpy upd/s':>15} "
-          f"{'ratio':>7}")
-    for name in ("double-integrator", "planar-manipulation"):
-        sc = tb.default_scenario(name)
+    print(f"{'model':<26} {'filter':<6} {'B':>6} {'public us':>10} {'public upd/s':>13} {'unchecked us':>13} "
+          f"{'filterpy upd/s':>15} {'ratio':>7}")
+    cases = [("double-integrator", "inverse"), ("double-integrator", "mass"), ("planar-manipulation", "mass")]
+    for name, form in cases:
+        sc = tb.default_scenario(name).replace(model_options={"param_form": form})
         model = sc.make_model()
-        model_noisy = sc.make_model()
-        fast = EKF(model, EKFConfig(validate=False))
-        checked = EKF(model)
-        for B in args.batches:
-            gen = torch.Generator().manual_seed(0)
-            b = sc.initial_belief(B)
-            b = tb.Belief(b.mean, b.cov + 0.01 * torch.eye(model.s_dim, dtype=torch.float64))
-            u = 10 * torch.randn(B, model.u_dim, generator=gen, dtype=torch.float64)
-            s = sc.sample_true_state(B, generator=gen, model=model)
-            o = model.observe(model.dynamics(s, u), u)
-            reps = max(3, min(args.repeats, int(args.repeats * 1024 / B) + 3))
+        for fname in args.filters:
+            public = make_filter(fname, model)
+            fast = make_filter(fname, model, validate=False)
+            for B in args.batches:
+                gen = torch.Generator().manual_seed(0)
+                b = sc.initial_belief(B)
+                b = tb.Belief(b.mean, b.cov + 0.01 * torch.eye(model.s_dim, dtype=torch.float64))
+                u = 10 * torch.randn(B, model.u_dim, generator=gen, dtype=torch.float64)
+                s = sc.sample_true_state(B, generator=gen, model=model)
+                o = model.observe(model.dynamics(s, u), u)
+                reps = max(3, min(args.repeats, int(args.repeats * 1024 / B) + 3))
 
-            def run_fast():
-                pm, pc = fast._predict(b.mean, b.cov, u)
-                fast._update(pm, pc, u, o)
+                def run_fast():
+                    pm, pc = fast._predict(b.mean, b.cov, u)
+                    fast._update(pm, pc, u, o)
 
-            t = _median_time(run_fast, reps)
-            tc = _median_time(lambda: checked.step(b, u, o), reps)
-            fp = ratio = ""
-            if name == "double-integrator":
-                nfp = min(B, 1024)
-                step = _filterpy_1d(b[:nfp], u[:nfp], o[:nfp], model_noisy)
-                tf = _median_time(step, 3) / nfp  # per belief
-                fp = f"{1 / tf:.3g}"
-                ratio = f"{(B / t) * tf:.1f}x"
-            print(f"{name:<20} {B:>6} {t * 1e6:>10.0f} {B / t:>11.3g} {tc * 1e6:>11.0f} {fp:>15} {ratio:>7}")
+                tc = _median_time(lambda: public.step(b, u, o), reps)
+                t = _median_time(run_fast, reps)
+                fp = ratio = ""
+                if name == "double-integrator":
+                    nfp = min(B, args.filterpy_rows)
+                    step = (_filterpy_ukf_1d(b[:nfp], u[:nfp], o[:nfp], model, public.config) if fname == "ukf"
+                            else _filterpy_1d(b[:nfp], u[:nfp], o[:nfp], model) if form == "mass" else None)
+                    if step is not None:
+                        tf = _median_time(step, 3) / nfp  # per belief
+                        fp = f"{1 / tf:.3g}"
+                        ratio = f"{(B / tc) * tf:.1f}x"
+                label = f"{name} ({form})"
+                print(f"{label:<26} {fname:<6} {B:>6} {tc * 1e6:>10.0f} {B / tc:>13.3g} {t * 1e6:>13.0f} {fp:>15} "
+                      f"{ratio:>7}", flush=True)
 
 
 if __name__ == "__main__":
