@@ -333,3 +333,47 @@ def test_small_matrix_kernels_equal_torch_at_large_batch(gen):
         torch.testing.assert_close(L[good], Lt[good], rtol=1e-12, atol=1e-12)
         x = smallmat.solve_upper_t(L[good], smallmat.solve_lower(L[good], b[good]))
         torch.testing.assert_close(x, torch.linalg.solve(S[good], b[good]), rtol=1e-9, atol=1e-9)
+
+
+# ----- consistency (statistics against their distribution) ----------------------------------------------
+def test_default_1d_filter_is_consistent_and_the_mass_ekf_is_not():
+    """The closed-loop harness on the default 1D scenario (EKF on 1/m): parameter errors beyond 3 std stay
+    near the Gaussian 0.27% and the mean NEES near its dof 1; the paper's EKF on m is far outside both."""
+    from torchbamdp.filters import consistency
+
+    df = consistency(tb.default_scenario(), trials=2000, steps=10, seed=3)
+    assert list(df.columns[:6]) == ["t", "nees_mean", "nees_median", "nees_lo", "nees_hi", "nees_out"]
+    assert df.err3.max() <= 0.01 and df.invalid.sum() == 0
+    # (the first innovation is heavier, NIS mean 2.5: 10% of the true masses sit at the bound, theta = 1)
+    assert df.nees_mean.between(0.85, 1.15).all() and df.nis_mean.iloc[1:].between(1.8, 2.2).all()
+    assert df.nees_lo.iloc[0] == pytest.approx(1 - 1.96 * math.sqrt(2 / 2000), abs=2e-3)  # chi2(2000)/2000
+    mass = consistency(tb.Scenario(), "ekf", trials=2000, steps=10, seed=3)
+    assert mass.err3.iloc[-1] > 0.1 and mass.nees_mean.iloc[-1] > 10
+
+
+def test_g_samples_observations_the_default_filter_expects():
+    """NIS of the observations that the belief MDP G samples at the initial belief (dof 2): the paper's EKF
+    on m sees 7.4 on average (issue 9 measured 7.5), the default EKF on 1/m about 2."""
+    from torchbamdp.random import RowRNG
+
+    nis = {}
+    for name, sc in (("mass", tb.Scenario()), ("inverse", tb.default_scenario())):
+        model = sc.make_model()
+        f = sc.make_filter(model)
+        B = 20000
+        b = sc.initial_belief(B)
+        u = torch.full((B, 1), -40.0, dtype=f64)
+        _, o = tb.BeliefMDP(model, f).sample_transition(b.mean, b.cov, u, RowRNG.from_generator(
+            torch.Generator().manual_seed(0), B), (0,))
+        pm, pc = f._predict(b.mean, b.cov, u)
+        nis[name] = float(f._update(pm, pc, u, o, innovation=True)[2].nis.mean())
+    assert nis["mass"] > 5 and 1.85 < nis["inverse"] < 2.15
+
+
+@pytest.mark.slow
+def test_default_1d_filter_meets_the_issue_targets_at_b20000():
+    """Issue 9's target: masses from the prior, B = 20000: share of |error| > 3 std <= 1% at t = 1, 10, 100."""
+    from torchbamdp.filters import consistency
+
+    df = consistency(tb.default_scenario(), trials=20000, steps=100)
+    assert all(df.err3.iloc[t - 1] <= 0.01 for t in (1, 10, 100)) and df.invalid.sum() == 0
