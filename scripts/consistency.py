@@ -2,6 +2,7 @@
 
     python scripts/consistency.py [--trials-1d 20000] [--trials-planar 5000] [--steps-1d 100]
                                   [--steps-planar 50] [--out consistency.csv] [--only 1d|planar]
+                                  [--r-std 0 0.01] [--forms mass inverse] [--filters ekf iekf ukf]
 
 Closed loop under the paper's roll-out position controller, true parameters drawn from the prior
 (torchbamdp.filters.consistency). Prints one markdown row per configuration: mean parameter NEES (dof P) at
@@ -33,6 +34,8 @@ def main() -> None:
     ap.add_argument("--steps-planar", type=int, default=50)
     ap.add_argument("--filters", nargs="+", default=["ekf", "iekf", "ukf"])
     ap.add_argument("--only", choices=("1d", "planar"), default=None)
+    ap.add_argument("--r-std", type=float, nargs="+", default=[0.0, 0.01], help="measurement noise stds")
+    ap.add_argument("--forms", nargs="+", default=["mass", "inverse"])
     ap.add_argument("--out", default=None, help="CSV of every per-step row")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -46,8 +49,8 @@ def main() -> None:
     for key, name, trials, steps in models:
         if args.only and args.only != key:
             continue
-        for r in (0.0, 0.01):
-            for form in ("mass", "inverse"):
+        for r in args.r_std:
+            for form in args.forms:
                 sc = tb.default_scenario(name).replace(model_options={"param_form": form}, measurement_noise_std=r)
                 for f in args.filters:
                     t0 = time.perf_counter()

@@ -133,7 +133,7 @@ def test_l1_matches_linprog(state):
 
 
 def test_l1_default_scenario_batch():
-    b = torchbamdp.default_scenario("double-integrator").initial_belief(3)
+    b = torchbamdp.Scenario().initial_belief(3)  # the paper's mass form (the default scenario filters 1/m)
     res = MPC(DoubleIntegrator1D()).plan(b)
     u0_ref, val_ref, _ = lp_reference(np.array([0.0, 10.0]), 5.0)
     assert torch.allclose(res.action[:, 0], torch.full((3,), u0_ref, dtype=torch.float64), rtol=1e-3)
