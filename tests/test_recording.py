@@ -51,7 +51,8 @@ def test_round_trip_equals_the_trajectory(tmp_path):
         q = log.planner[0]
         assert len(q["root_q"]) == DPWConfig.paper_1d(n_iterations=20).action_slots and q["tree_size"] == 21
         df = read_run(p, dataframe=True)
-        assert len(df) == 6 and "mean.m" in df.columns and "u.f" in df.columns
+        assert len(df) == 6 and "mean.inv_m" in df.columns and "u.f" in df.columns  # the filter's 1/m
+        np.testing.assert_allclose(df["physical_mean.m"], 1 / log.means[1:, 2], rtol=1e-12)  # reported mass
 
 
 def test_every_message_is_strict_json_with_step_and_sim_time(tmp_path):
