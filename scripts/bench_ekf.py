@@ -139,9 +139,12 @@ def main() -> None:
                     step = (_filterpy_ukf_1d(b[:nfp], u[:nfp], o[:nfp], model, public.config) if fname == "ukf"
                             else _filterpy_1d(b[:nfp], u[:nfp], o[:nfp], model) if form == "mass" else None)
                     if step is not None:
-                        tf = _median_time(step, 3) / nfp  # per belief
-                        fp = f"{1 / tf:.3g}"
-                        ratio = f"{(B / tc) * tf:.1f}x"
+                        try:
+                            tf = _median_time(step, 3) / nfp  # per belief
+                            fp = f"{1 / tf:.3g}"
+                            ratio = f"{(B / tc) * tf:.1f}x"
+                        except np.linalg.LinAlgError:  # filterpy's UKF on m: sigma points cross m <= 0
+                            fp = "fails"
                 label = f"{name} ({form})"
                 print(f"{label:<26} {fname:<6} {B:>6} {tc * 1e6:>10.0f} {B / tc:>13.3g} {t * 1e6:>13.0f} {fp:>15} "
                       f"{ratio:>7}", flush=True)
