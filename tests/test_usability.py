@@ -50,7 +50,9 @@ class _Zero:
 def test_readme_python_quick_start_runs(tmp_path, capsys):
     code = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
     assert code, "the README has no Python block"
-    exec(compile(code[0], "README.md", "exec"), {})
+    ns: dict = {}
+    for block in code:  # in order, in one namespace, as a reader would paste them
+        exec(compile(block, "README.md", "exec"), ns)
     out = capsys.readouterr().out.splitlines()
     assert [line.split()[0] for line in out] == ["mpc", "mcts"]
     for line in out:
@@ -307,3 +309,101 @@ def test_sweep_plot_warns_when_steps_differ_from_the_papers(tmp_path):
     (fig,) = figs.values()
     labels = fig.axes[0].get_legend_handles_labels()[1]
     assert "rollout" in labels and any(lab.startswith("paper") and "(100 steps)" in lab for lab in labels)
+
+
+# ----- bad input: a clear error naming the user's option or field ---------------------------------------------
+
+def _sweep_file(tmp_path, spec):
+    f = tmp_path / "bad_sweep.json"
+    f.write_text(json.dumps(spec))
+    return str(f)
+
+
+_OK = {"name": "t", "swept": "process_noise_std", "values": [0.1], "planners": ["rollout"]}
+
+CLI_CASES = [
+    (["run", "--param-std", "1e308"], "--param-std"),
+    (["run", "--process-noise", "1e200"], "--process-noise"),
+    (["run", "--seed", str(2**70)], "--seed"),
+    (["run", "--seed", "-1"], "--seed"),
+    (["run", "--trials", str(10**9), "--no-record"], "--trials 1000000000"),
+    (["run", "--iterations", "0"], "--iterations"),
+    (["run", "--out", "/proc/no/such/folder", "--trials", "1", "--steps", "1"], "--out /proc/no/such/folder"),
+    (["run", "--model", "no_such_pkg.mod:Model"], "--model"),
+    (["run", "--model", "foo"], "--model"),
+    (["sweep", "1d-l1-vs-l2", "--iterations", "0"], "--iterations"),
+    (["sweep", {**_OK, "values": 5}], '"values": expected a non-empty list'),
+    (["sweep", {**_OK, "values": []}], '"values": expected a non-empty list'),
+    (["sweep", {**_OK, "swept": "no_such_field"}], '"swept": expected initial_mass_std or a Scenario field'),
+    (["sweep", [_OK]], "expected a JSON object"),
+    (["sweep", {**_OK, "planners": "rollout"}], '"planners": expected a list'),
+    (["sweep", {**_OK, "planners": ["mcts"], "iterations": [0]}], "iterations: expected integers >= 1"),
+    (["sweep", {**_OK, "base": {"no_such": 1}}], "unknown Scenario fields ['no_such']"),
+    (["sweep", {**_OK, "values": ["x"]}], '"values": \'x\' for process_noise_std'),
+    (["sweep", {**_OK, "name": "../../x"}], "sweep name"),
+]
+
+
+@pytest.mark.parametrize("argv,needle", CLI_CASES, ids=[" ".join(map(str, a))[:40] for a, _ in CLI_CASES])
+def test_bad_cli_input_exits_2_naming_the_option(argv, needle, tmp_path, capsys):
+    argv = [_sweep_file(tmp_path, a) if not isinstance(a, str) else a for a in argv]
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse's own checks
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("torchbamdp: error: ") and needle in lines[0], lines
+    if "sweep file" in lines[0]:
+        assert "bad_sweep.json" in lines[0]  # the file is named
+
+
+def _api_cases():
+    import math
+
+    from torchbamdp.models import DoubleIntegrator1D
+
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    mdp = tb.BeliefMDP(model)
+    b = sc.initial_belief(2)
+    g = torch.Generator().manual_seed(0)
+    nan_u = torch.tensor([[float("nan")], [0.0]], dtype=torch.float64)
+    big_u = torch.tensor([[1e6], [0.0]], dtype=torch.float64)
+    return [
+        ("u_max", lambda: DoubleIntegrator1D(u_max=math.inf)),
+        ("u_max", lambda: DoubleIntegrator1D(u_max=1e300)),
+        ("process_noise_std", lambda: DoubleIntegrator1D(process_noise_std=math.inf)),
+        ("mass_lower", lambda: DoubleIntegrator1D(mass_lower=0)),
+        ("u_max", lambda: tb.Scenario(model_options={"u_max": math.inf})),
+        ("action: expected finite", lambda: mdp.generate(b, nan_u, generator=g)),
+        ("action box", lambda: mdp.generate(b, big_u, generator=g)),
+        ("iterations", lambda: make_planner("mcts", model, iterations=0)),
+        ("scenario.param_mean", lambda: tb.Scenario(param_mean=(math.nan,))),
+        ("scenario.param_std", lambda: tb.Scenario(param_std=(1e308,))),
+        ("scenario.process_noise_std", lambda: tb.Scenario(process_noise_std=1e200)),
+        ("trials", lambda: tb.simulate(sc, PositionController(model), trials=True, record=False)),
+        ("seed", lambda: tb.simulate(sc, PositionController(model), trials=1, steps=1, seed=2**70, record=False)),
+        ("trials x steps", lambda: tb.simulate(sc, PositionController(model), trials=10**9, record=False)),
+    ]
+
+
+@pytest.mark.parametrize("case", range(14))
+def test_bad_api_input_raises_a_value_error_naming_the_field(case):
+    needle, call = _api_cases()[case]
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        call()
+
+
+def test_a_closed_pipe_on_stdout_ends_inspect_quietly(tmp_path):
+    sc = tb.default_scenario()
+    tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=2, record=tmp_path / "r")
+    r, w = os.pipe()
+    os.close(r)  # the reader is gone before anything is written: every write fails with EPIPE
+    try:
+        p = subprocess.run([sys.executable, "-m", "torchbamdp", "inspect", str(tmp_path)], stdout=w,
+                           stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    finally:
+        os.close(w)
+    assert p.returncode == 141 and p.stderr == ""

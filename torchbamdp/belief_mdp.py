@@ -66,6 +66,11 @@ class BeliefMDP:
         m = self.model
         belief.validate(s_dim=m.s_dim)
         check_tensor("action", action, (belief.batch_size, m.u_dim))
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("action: expected finite values, got NaN or infinity")
+        if bool((action.abs() > m.u_max * (1 + 1e-12)).any()):
+            raise ValueError(f"action: expected values inside the action box |u| <= u_max = {m.u_max.tolist()}, "
+                             f"got max |u| = {action.abs().amax(0).tolist()}")
         rng = generator if isinstance(generator, RowRNG) else RowRNG.from_generator(
             generator, belief.batch_size, device=belief.device)
         mean, cov, r = self._generate(belief.mean, belief.cov, action, rng, tag)

@@ -233,14 +233,21 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UsageError(f"--planner {args.planner}: {e}") from None
     label = args.planner
-    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
+    bar = None
 
     def progress(t: int, rec: dict) -> None:
         if bar is not None:
             bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/step", refresh=False)
             bar.update(1)
 
+    from .simulation import _check_memory
+
+    try:
+        _check_memory(args.trials, args.steps, model.s_dim)
+    except ValueError as e:
+        raise UsageError(f"--trials {args.trials} --steps {args.steps}: {e}") from None
     root = None if args.no_record else _out_root(args.out)
+    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
     tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label,
                   on_step=progress, record=not args.no_record, runs_dir=root)
     _close_bars()

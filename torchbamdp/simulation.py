@@ -155,11 +155,11 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63):
         raise ValueError(f"seed: expected an integer in [0, 2**63 - 1], got {seed!r}")
+    _check_memory(B, T, scenario.reference_model().s_dim)
     trial_ids = torch.arange(B) if trial_ids is None else torch.as_tensor(trial_ids, dtype=torch.int64)
     if trial_ids.shape != (B,):
         raise ValueError(f"trial_ids: expected shape ({B},), got {tuple(trial_ids.shape)}")
     model = scenario.make_model()
-    _check_memory(B, T, model.s_dim)
     if generator is None:
         seed = 0 if seed is None else seed
         generator = torch.Generator().manual_seed(seed)

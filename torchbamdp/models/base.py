@@ -14,14 +14,23 @@ __all__ = ["Model", "REWARDS"]
 REWARDS = ("l1", "l2")
 
 
-def _as_vector(name: str, value, n: int, dtype: torch.dtype, *, nonneg: bool = True) -> Tensor:
-    """A float, a sequence of length n or a tensor broadcastable to (n,) -> (n,) tensor."""
+_SQUARE_MAX = 1e150  # noise levels and bounds are squared (covariances, L2 rewards): keep the squares finite
+
+
+def _as_vector(name: str, value, n: int, dtype: torch.dtype, *, nonneg: bool = True, finite: bool = True
+               ) -> Tensor:
+    """A float, a sequence of length n or a tensor broadcastable to (n,) -> (n,) tensor; ``finite``: every
+    entry in [-1e150, 1e150] (``finite=False`` allows -inf, for lower bounds)."""
     t = value if isinstance(value, Tensor) else torch.as_tensor(value, dtype=dtype)
     if t.ndim > 1 or (t.ndim == 1 and t.shape[0] not in (1, n)):
         raise ValueError(f"{name}: expected a number or {n} numbers, got shape {tuple(t.shape)}")
     t = t.to(dtype)
     if bool(torch.isnan(t).any()) or (nonneg and bool((t < 0).any())):
         raise ValueError(f"{name}: expected {'non-negative ' if nonneg else ''}numbers, got {t.tolist()}")
+    too_big = (t.detach().abs() if finite else t.detach()) > _SQUARE_MAX
+    if bool(too_big.any()):
+        raise ValueError(f"{name}: expected finite numbers of magnitude <= {_SQUARE_MAX:g} (their squares must "
+                         f"stay finite), got {t.tolist()}")
     return t.expand(n) if t.ndim == 0 or t.shape[0] == 1 else t
 
 
@@ -90,7 +99,8 @@ class Model(nn.Module, abc.ABC):
         self.register_buffer("measurement_noise_std",
                              _as_vector("measurement_noise_std", measurement_noise_std, Z, dtype))
         self.register_buffer("param_drift_std", _as_vector("param_drift_std", param_drift_std, P, dtype))
-        self.register_buffer("param_lower", _as_vector("param_lower", param_lower, P, dtype, nonneg=False))
+        self.register_buffer("param_lower", _as_vector("param_lower", param_lower, P, dtype, nonneg=False,
+                                                       finite=False))
         self.register_buffer("u_max", _as_vector("u_max", u_max, U, dtype))
         if bool((self.u_max <= 0).any()):
             raise ValueError(f"u_max: expected positive numbers, got {self.u_max.tolist()}")

@@ -47,6 +47,8 @@ class DoubleIntegrator1D(Model):
                  mass_lower: float = 1.0, dtype: torch.dtype = torch.float64) -> None:
         if b_form not in B_FORMS:
             raise ValueError(f"b_form: expected one of {B_FORMS}, got {b_form!r}")
+        if not (isinstance(mass_lower, (int, float)) and mass_lower > 0):
+            raise ValueError(f"mass_lower: expected a number > 0 (the dynamics divide by the mass), got {mass_lower!r}")
         self.b_form = b_form
         super().__init__(dt=dt, process_noise_std=process_noise_std, measurement_noise_std=measurement_noise_std,
                          param_drift_std=param_drift_std, param_lower=[mass_lower], u_max=u_max,

@@ -54,6 +54,9 @@ class PlanarManipulation(Model):
                  param_lower: float = 1.0, dtype: torch.dtype = torch.float64) -> None:
         if torque_form not in TORQUE_FORMS:
             raise ValueError(f"torque_form: expected one of {TORQUE_FORMS}, got {torque_form!r}")
+        if not (isinstance(param_lower, (int, float)) and param_lower > 0):
+            raise ValueError(f"param_lower: expected a number > 0 (the dynamics divide by the mass and inertia), "
+                             f"got {param_lower!r}")
         self.torque_form = torque_form
         inf = math.inf
         super().__init__(dt=dt, process_noise_std=process_noise_std, measurement_noise_std=measurement_noise_std,
