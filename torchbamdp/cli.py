@@ -117,13 +117,24 @@ def _scenario_from_args(args: argparse.Namespace):
     for opt, value, change in (("--reward", args.reward, lambda s, v: s.replace(reward=v)),
                                ("--process-noise", args.process_noise,
                                 lambda s, v: s.replace(process_noise_std=v)),
-                               ("--param-std", args.param_std, lambda s, v: s.with_mass_std(v))):
+                               ("--param-std", args.param_std, lambda s, v: s.with_mass_std(v)),
+                               ("--filter", getattr(args, "filter", None), lambda s, v: s.replace(filter=v)),
+                               ("--param-form", getattr(args, "param_form", None),
+                                lambda s, v: s.replace(model_options={**dict(s.model_options), "param_form": v}))):
         if value is not None:
             try:
                 sc = change(sc, value)
             except ValueError as e:
                 raise UsageError(f"{opt} {value}: {e}") from None
     return sc
+
+
+def _filter_options(p: argparse.ArgumentParser) -> None:
+    """--filter, --param-form: the filter of every belief update (closed loop and planner) and its coordinates."""
+    p.add_argument("--filter", choices=("ekf", "iekf", "ukf"), default=None,
+                   help="filter of every belief update, closed loop and planner (default: the scenario's)")
+    p.add_argument("--param-form", choices=("mass", "inverse"), default=None,
+                   help="parameter coordinates of the filter: m or 1/m (and J or 1/J) (default: the scenario's)")
 
 
 def _out_root(out: str | None):
@@ -156,36 +167,38 @@ def _demo_args(d: argparse.ArgumentParser) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    """The EKF tracking the unknown mass of the 1D system under a proportional controller."""
+    """The scenario's filter tracking the unknown mass of the 1D system under a proportional controller."""
     import torch
 
-    from .filters import EKF
     from .scenarios import default_scenario
 
     torch.set_num_threads(1)
     sc = default_scenario().replace(process_noise_std=args.process_noise)
     model, truth_model = sc.make_model(), sc.make_model(for_filter=False)
-    ekf = EKF(model)
+    ekf = sc.make_filter(model)
     gen = torch.Generator().manual_seed(args.seed)
     b = sc.initial_belief(args.trials)
     s = sc.sample_true_state(args.trials, generator=gen, model=model)
     noise = torch.Generator().manual_seed(args.seed + 1)
     print(f"1D double integrator, {args.trials} trials, process noise {args.process_noise}, "
           f"prior mass 5 +- {sc.param_std[0]:.2f}")
-    print("true masses: " + " ".join(f"{v:.2f}" for v in s[:, 2].tolist()))
+    true_m = model.physical_params(s, torch.zeros(args.trials, 3, 3, dtype=s.dtype))[0][:, 0]
+    print(f"filter {type(ekf).__name__} on {model.param_names[0]} (param_form {model.param_form!r}); masses "
+          f"reported as {model.physical_param_names[0]} (Model.physical_params)")
+    print("true masses: " + " ".join(f"{v:.2f}" for v in true_m.tolist()))
     print(f"{'step':>4}  " + "  ".join(f"{'m_hat +- std':>15}" for _ in range(args.trials)))
     for t in range(args.steps + 1):
         if t % max(1, args.steps // 10) == 0:
-            std = b.std()[:, 2]
-            print(f"{t:>4}  " + "  ".join(f"{m:7.3f} +- {sd:5.3f}" for m, sd in zip(b.mean[:, 2].tolist(),
-                                                                                     std.tolist())))
+            pm, ps = model.physical_params(b.mean, b.cov)
+            print(f"{t:>4}  " + "  ".join(f"{m:7.3f} +- {sd:5.3f}" for m, sd in zip(pm[:, 0].tolist(),
+                                                                                     ps[:, 0].tolist())))
         if t == args.steps:
             break
         u = (-4.0 * b.mean[:, 1:2]).clamp(-300, 300)
         s = truth_model.dynamics(s, u)
         s[:, :2] += sc.process_noise_std * torch.randn(args.trials, 2, generator=noise, dtype=s.dtype)
         b = ekf.step(b, u, truth_model.observe(s, u))
-    err = (b.mean[:, 2] - s[:, 2]).abs()
+    err = (model.physical_params(b.mean, b.cov)[0][:, 0] - true_m).abs()
     print(f"final |m_hat - m|: mean {err.mean():.4f}, max {err.max():.4f}")
     return 0
 
@@ -210,6 +223,7 @@ def _run_args(r: argparse.ArgumentParser) -> None:
     r.add_argument("--out", default=None, help="folder under which the run's MCAP folder is written "
                                                 "(default $TORCHBAMDP_RUNS_DIR or ./runs)")
     r.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    _filter_options(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     r.add_argument("--json", action="store_true", help="print one JSON object instead of the table "
                                                        "(progress stays on stderr)")
@@ -228,8 +242,10 @@ def _run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     sc = _scenario_from_args(args)
     model = sc.make_model()
+    flt = sc.make_filter(model)
     try:
-        planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight)
+        planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight,
+                               filter=flt)
     except ValueError as e:
         raise UsageError(f"--planner {args.planner}: {e}") from None
     label = args.planner
@@ -248,7 +264,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"--trials {args.trials} --steps {args.steps}: {e}") from None
     root = None if args.no_record else _out_root(args.out)
     bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
-    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label,
+    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label, filter=flt,
                   on_step=progress, record=not args.no_record, runs_dir=root)
     _close_bars()
     files = [str(p) for p in tr.log_paths]
@@ -286,6 +302,7 @@ def _sweep_args(w: argparse.ArgumentParser) -> None:
                                                 "its log folder) and the sweep's MCAP folder (default: no table, "
                                                 "logs under $TORCHBAMDP_RUNS_DIR or ./runs)")
     w.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    _filter_options(w)
     w.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
 
 
@@ -327,7 +344,8 @@ def _sweep(args: argparse.Namespace) -> int:
             steps_bar[0].update(1)
 
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed, out=out, in_flight=args.in_flight,
-                     record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name)
+                     record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name,
+                     filter=args.filter, param_form=args.param_form)
     csv_path = None if out is None else out / f"{run_name}.csv"
     if cases is not None:
         while steps_bar:

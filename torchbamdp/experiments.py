@@ -28,12 +28,14 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 
 
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
-                 **dpw_changes) -> Any:
+                 filter: Any = None, **dpw_changes) -> Any:
     """A planner by name for ``model``, with the paper's preset for the model (Table I).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
     ``in_flight`` sets ``simulations_in_flight`` (default: max(1, n // 20), the batched mode; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
+    ``filter``: the filter of the planner's belief MDP G (MCTS; default ``EKF(model)``); pass the run's
+    filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
     """
     planar = model.u_dim > 1
     for opt, v in (("iterations", iterations), ("in_flight", in_flight)):
@@ -43,7 +45,7 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = cfg.n_iterations if iterations is None else iterations
         w = in_flight if in_flight is not None else max(1, n // 20)
-        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes))
+        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes), filter=filter)
     if name == "mpc":
         return MPC(model, MPCConfig(fallback_gain=8.0 if planar else 4.0))
     if name == "rollout":
@@ -192,8 +194,12 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
               out: Path | None = None, in_flight: int | None = None, record: bool | Path = True,
               progress: Callable[[str], None] | None = None, run_name: str | None = None,
               on_run: Callable[[str, int], None] | None = None,
-              on_step: Callable[[int, dict], None] | None = None) -> list[dict]:
+              on_step: Callable[[int, dict], None] | None = None, filter: str | None = None,
+              param_form: str | None = None) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
+
+    ``filter`` (``"ekf"``, ``"iekf"``, ``"ukf"``) and ``param_form`` (``"mass"``, ``"inverse"``) override the
+    cases' scenarios; the scenario's filter makes every belief update (closed loop and the planner's G).
 
     The sweep run gets one unique name ``run_name`` (default :func:`~torchbamdp.recording.run_folder_name`:
     time, sweep name, seed and a random tag). With ``out`` the rows are written to ``<out>/<run_name>.csv``
@@ -216,10 +222,15 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         folder = root / name
     for ci, case in enumerate(sweep.cases):
         sc = case.scenario
+        if filter is not None:
+            sc = sc.replace(filter=filter)
+        if param_form is not None:
+            sc = sc.replace(model_options={**dict(sc.model_options), "param_form": param_form})
         model = sc.make_model()
+        flt = sc.make_filter(model)
         for pname in sweep.planners:
             for n in (sweep.iterations if pname == "mcts" else (None,)):
-                planner = make_planner(pname, model, iterations=n, in_flight=in_flight)
+                planner = make_planner(pname, model, iterations=n, in_flight=in_flight, filter=flt)
                 label = pname if pname != "mcts" else f"mcts n={planner.config.n_iterations}"
                 T = steps or sc.steps
                 if progress:
@@ -228,7 +239,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
                     on_run(f"{case.swept}={case.x:g} {label}", T)
                 tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
                 rec = False if folder is None else folder / tag
-                tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=T, seed=seed, record=rec,
+                tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=T, seed=seed, record=rec, filter=flt,
                                           planner_name=label, on_step=on_step,
                                           extra_config={"sweep": {"name": sweep.name, "swept": case.swept,
                                                                   "x": case.x, "planner": label,

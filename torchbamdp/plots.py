@@ -153,12 +153,17 @@ def profile_figure(logs: Iterable):
         axes[0].plot(t, log.states[:, pos], label=label)
         axes[1].plot(t, log.states[:, vel])
         axes[2].step(t[:-1], log.actions[:, 0], where="post")
-        if par < log.states.shape[1]:
-            line, = axes[3].plot(t, log.means[:, par])
-            axes[3].axhline(log.states[0, par], color=line.get_color(), ls=":", lw=0.8)
+        if par >= log.states.shape[1]:
+            continue
+        if log.physical:  # the physical mass whatever the filter's coordinates (param_form)
+            pm, sd, truth = log.physical["mean"][:, 0], log.physical["std"][:, 0], log.physical["true"][0, 0]
+            tp = t[1:]
+        else:
+            pm, truth, tp = log.means[:, par], log.states[0, par], t
             sd = [math.sqrt(max(c[par, par], 0.0)) for c in log.covs]
-            axes[3].fill_between(t, log.means[:, par] - sd, log.means[:, par] + sd, color=line.get_color(),
-                                 alpha=0.15)
+        line, = axes[3].plot(tp, pm)
+        axes[3].axhline(truth, color=line.get_color(), ls=":", lw=0.8)
+        axes[3].fill_between(tp, pm - sd, pm + sd, color=line.get_color(), alpha=0.15)
     for ax, text in zip(axes, labels or ["position", "velocity", "action", "parameter estimate"]):
         ax.set_ylabel(text)
     axes[3].set_xlabel("time [s]")

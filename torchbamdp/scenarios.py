@@ -103,7 +103,11 @@ class Scenario:
             constant). 1e-3, i.e. variance 1e-6.
         measurement_noise_std: observation noise of the true system (0 in the paper; the filter floors its
             R at ``EKFConfig.min_measurement_var``).
-        model_options: extra model keywords (``b_form`` for the 1D model, ``torque_form`` for the planar one).
+        model_options: extra model keywords (``b_form`` for the 1D model, ``torque_form`` for the planar one,
+            ``param_form`` (``"mass"`` or ``"inverse"``) for both). ``param_mean``, ``param_std`` and
+            ``param_drift_std`` stay physical; the model maps them to its coordinates.
+        filter: the filter of every belief update of a run, closed loop and planner (G) alike: ``"ekf"``,
+            ``"iekf"`` or ``"ukf"`` with its default config (:meth:`make_filter`).
     """
 
     model: Any = "double-integrator"
@@ -117,8 +121,13 @@ class Scenario:
     param_drift_std: float = 1e-3
     measurement_noise_std: float = 0.0
     model_options: Mapping[str, Any] = field(default_factory=dict)
+    filter: str = "ekf"
 
     def __post_init__(self) -> None:
+        from .filters import FILTERS
+
+        if self.filter not in FILTERS:
+            raise ValueError(f"scenario.filter: expected one of {tuple(FILTERS)}, got {self.filter!r}")
         m = self.model
         if isinstance(m, str):
             resolve_model(m)  # raises ValueError naming the model
@@ -206,24 +215,43 @@ class Scenario:
                     out.param_drift_std.zero_()
             return out
         factory = resolve_model(m) if isinstance(m, str) else m
-        return _call_factory(factory, self._model_kwargs(dtype, for_filter))
+        model = _call_factory(factory, self._model_kwargs(dtype, for_filter))
+        if for_filter and getattr(model, "param_form", "mass") not in ("mass", "direct"):
+            # the physical drift in the model's coordinates (Model.drift_from_physical)
+            model.param_drift_std = model.drift_from_physical(
+                model.param_drift_std.clone(), torch.tensor(self.param_mean, dtype=dtype))
+        return model
+
+    def make_filter(self, model: Model | None = None, **config):
+        """The scenario's filter (``self.filter``) for ``model`` (default ``self.make_model()``); keywords
+        override fields of its config."""
+        from .filters import make_filter
+
+        return make_filter(self.filter, model if model is not None else self.make_model(), **config)
 
     def initial_belief(self, batch: int, *, dtype: torch.dtype = torch.float64,
                        device: torch.device | str | None = None) -> Belief:
-        """b_0: mean (x0, param_mean), covariance diag(0, param_std^2), repeated ``batch`` times."""
-        mean = torch.tensor(self.x0 + self.param_mean, dtype=dtype, device=device)
-        var = torch.tensor((0.0,) * len(self.x0) + tuple(s * s for s in self.param_std), dtype=dtype, device=device)
+        """b_0: mean (x0, param_mean), covariance diag(0, param_std^2), repeated ``batch`` times (an inverse
+        parameter form maps the prior: ``Model.prior_moments``)."""
+        pm = torch.tensor(self.param_mean, dtype=torch.float64)
+        pv = torch.tensor(self.param_std, dtype=torch.float64) ** 2
+        ref = self.reference_model()
+        if getattr(ref, "param_form", "mass") not in ("mass", "direct"):
+            pm, pv = ref.prior_moments(pm, pv.sqrt())
+        mean = torch.cat([torch.tensor(self.x0, dtype=torch.float64), pm]).to(dtype=dtype, device=device)
+        var = torch.cat([torch.zeros(len(self.x0), dtype=torch.float64), pv]).to(dtype=dtype, device=device)
         return Belief(mean.expand(batch, -1).clone(), torch.diag_embed(var.expand(batch, -1)).clone())
 
     def sample_true_state(self, batch: int, *, generator: torch.Generator | RowRNG, model: Model | None = None,
                           dtype: torch.dtype = torch.float64) -> torch.Tensor:
-        """True augmented states s_0 (B, S): x0 and parameters drawn from the prior, held at the bounds."""
+        """True augmented states s_0 (B, S): x0 and physical parameters drawn from the prior, held at the
+        bounds, in the model's coordinates (``Model.params_from_physical``)."""
         model = model or self.make_model(dtype=dtype)
         rng = generator if isinstance(generator, RowRNG) else RowRNG.from_generator(generator, batch)
         z = rng.normal((7,), len(self.param_mean), dtype=dtype)
         p = torch.tensor(self.param_mean, dtype=dtype) + torch.tensor(self.param_std, dtype=dtype) * z
         x = torch.tensor(self.x0, dtype=dtype).expand(batch, -1)
-        return model.clamp_params(torch.cat([x, p], -1))
+        return torch.cat([x, model.params_from_physical(p)], -1)
 
     def to_dict(self) -> dict:
         """Plain data (logs, tables): the model as its name or ``module:qualname`` (instances: the class's,
@@ -245,8 +273,10 @@ def default_scenario(model: Any = "double-integrator") -> Scenario:
     for your own model (class, factory, instance or ``"package.module:Class"``), the prior and initial state
     its class declares in an optional ``scenario_defaults`` dict (``x0``, ``param_mean``, ``param_std`` and
     any other Scenario field)."""
-    if model == "double-integrator":
-        return Scenario()
+    if model == "double-integrator":  # the filter and parameter form from the consistency table
+        # (docs/results.md): the EKF on theta = 1/m keeps |error| > 3 std at 0.25% (on m: 12-24%), at the
+        # EKF's speed; Scenario() itself stays the paper's literal setting (EKF on m)
+        return Scenario(model_options={"param_form": "inverse"}, filter="ekf")
     if model == "planar-manipulation":
         return Scenario(model="planar-manipulation", param_mean=(5.0, 2.0, 2.0, 0.5, 0.5),
                         param_std=(math.sqrt(10.0), math.sqrt(10.0), math.sqrt(10.0), 0.5, 0.5),
