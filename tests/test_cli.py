@@ -21,7 +21,7 @@ def test_run_json_reports_paired_rewards_and_logs(capsys, tmp_path):
 
 
 def test_run_mcts_table(capsys):
-    assert main(["run", "--planner", "mcts", "--iterations", "20", "--trials", "2", "--steps", "2"]) == 0
+    assert main(["run", "--planner", "mcts", "--iterations", "20", "--in-flight", "10", "--trials", "2", "--steps", "2"]) == 0
     assert "mean total reward" in capsys.readouterr().out
 
 
@@ -35,11 +35,21 @@ def test_run_mcts_table(capsys):
     (["plot", "/no/such/dir"], "no such file"),
     (["recover", "/no/such/file.mcap"], "no such file"),
 ])
-def test_bad_input_exits_2_with_one_line(argv, needle):
-    p = subprocess.run([sys.executable, "-m", "torchbamdp", *argv], capture_output=True, text=True)
-    assert p.returncode == 2
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in p.stderr
+def test_bad_input_exits_2_with_one_line(argv, needle, capsys):
+    try:  # in process (main is what the console script calls); one real process below
+        code = main(argv)
+    except SystemExit as e:  # argparse's own checks
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err
+
+
+def test_bad_input_in_a_real_process_exits_2_with_one_line():
+    p = subprocess.run([sys.executable, "-m", "torchbamdp", "run", "--trials", "0"], capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.strip().splitlines() == [
+        "torchbamdp: error: argument --trials: --trials expects an integer >= 1, got 0"]
 
 
 def test_sweep_file_writes_csv(tmp_path, capsys):
@@ -58,13 +68,23 @@ def test_sweep_file_writes_csv(tmp_path, capsys):
     assert any(p.endswith("process_noise_std.png") for p in made) and any(p.endswith(".pdf") for p in made)
 
 
-def test_foreign_and_empty_inputs_exit_2(tmp_path):
+def test_foreign_and_empty_inputs_exit_2(tmp_path, capsys):
     bad = tmp_path / "x.mcap"
     bad.write_bytes(b"not an mcap file at all")
     (tmp_path / "empty").mkdir()
-    for argv in (["inspect", str(bad)], ["plot", str(tmp_path / "empty")]):
-        p = subprocess.run([sys.executable, "-m", "torchbamdp", *argv], capture_output=True, text=True)
-        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    for argv, needle in ((["inspect", str(bad)], "not an MCAP file"), (["plot", str(tmp_path / "empty")], "holds no")):
+        assert main(argv) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], lines
+
+
+def test_sweep_iterations_override_the_sweeps_mcts_counts(tmp_path, capsys):
+    spec = tmp_path / "s.json"
+    spec.write_text(json.dumps({"name": "it", "swept": "process_noise_std", "values": [0.1], "planners": ["mcts"]}))
+    assert main(["sweep", str(spec), "--iterations", "3", "5", "--trials", "1", "--steps", "1", "--no-record",
+                 "--no-progress", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "mcts n=3" in out and "mcts n=5" in out
 
 
 def test_paper_points_are_numeric_and_match_the_csv():
