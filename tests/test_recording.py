@@ -151,7 +151,8 @@ def _wait_for_a_step_on_disk(folder: Path, proc, deadline_s: float = 300.0) -> N
 
 def test_sigterm_in_the_cli_marks_the_run_interrupted(tmp_path):
     code = ("import sys; from torchbamdp.cli import main; "
-            "sys.exit(main(['run', '--planner', 'mcts', '--iterations', '20', '--trials', '2', '--steps', '100000', "
+            "sys.exit(main(['run', '--planner', 'mcts', '--iterations', '20', '--in-flight', '20', '--trials', '2', "
+            "'--steps', '100000', "
             f"'--no-progress', '--out', {str(tmp_path)!r}]))")
     p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     _wait_for_a_step_on_disk(tmp_path, p)

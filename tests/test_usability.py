@@ -179,6 +179,23 @@ def test_a_trial_file_is_never_written_over(tmp_path):
     assert [p.read_bytes() for p in first.log_paths] == before and len(list((tmp_path / "r").iterdir())) == 2
 
 
+def test_open_file_limit_checked_before_anything_is_written(tmp_path, monkeypatch, capsys):
+    import resource
+
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (64, 64) if which == resource.RLIMIT_NOFILE else
+                        (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+    sc = tb.default_scenario()
+    with pytest.raises(RecordingError, match="open-file limit"):
+        tb.simulate(sc, PositionController(sc.make_model()), trials=100, steps=2, record=tmp_path / "r")
+    assert not (tmp_path / "r").exists()
+    assert main(["run", "--planner", "rollout", "--trials", "100", "--steps", "2", "--out", str(tmp_path / "o")]) == 2
+    assert "open-file limit" in capsys.readouterr().err and not list((tmp_path / "o").rglob("*.mcap"))
+    # within the limit it records as usual
+    assert len(tb.simulate(sc, PositionController(sc.make_model()), trials=8, steps=1,
+                           record=tmp_path / "ok").log_paths) == 8
+
+
+@pytest.mark.slow
 def test_more_trials_than_the_open_file_limit_is_refused_before_anything_is_written(tmp_path):
     code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_NOFILE, (64, 64)); "
             "from torchbamdp.cli import main; "
@@ -234,9 +251,17 @@ def test_recover_is_atomic_and_refuses_to_overwrite(tmp_path, monkeypatch):
     with pytest.raises(LogError, match="already exists; pass force=True"):
         recover(src)
     assert recover(src, force=True) == dst
-    p = _cli("recover", str(src))
-    assert p.returncode == 2 and "--force" in p.stderr
-    assert _cli("recover", str(src), "--force").returncode == 0
+
+
+def test_cli_recover_refuses_to_overwrite_without_force(tmp_path, capsys):
+    sc = tb.default_scenario()
+    tr = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=2, record=tmp_path / "r")
+    src = str(tr.log_paths[0])
+    assert main(["recover", src]) == 0
+    capsys.readouterr()
+    assert main(["recover", src]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["recover", src, "--force"]) == 0
 
 
 # ----- packaged data, CLI surface ----------------------------------------------------------------------------------

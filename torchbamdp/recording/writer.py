@@ -13,8 +13,6 @@ import subprocess
 from pathlib import Path
 from typing import Any, Sequence
 
-import torch
-
 from .schemas import FOXGLOVE_SCHEMAS, FORMAT_VERSION, SCHEMAS, TOPICS, schema_bytes
 
 __all__ = ["RunRecorder", "TrialWriter", "RecordingError", "default_runs_dir", "run_folder_name", "to_json"]
@@ -89,6 +87,8 @@ def to_json(obj: Any) -> bytes:
 
 def _versions() -> dict:
     import numpy
+
+    import torch
 
     out = {"torchbamdp": _pkg_version(), "torch": torch.__version__, "numpy": numpy.__version__,
            "python": platform.python_version()}
@@ -324,7 +324,7 @@ class RunRecorder:
 
 
 def _row(x, i):
-    if isinstance(x, torch.Tensor):
+    if hasattr(x, "ndim") and hasattr(x, "tolist") and not isinstance(x, (list, tuple)):  # a tensor
         return x[i].tolist() if x.ndim > 0 else x.item()
     if isinstance(x, (list, tuple)) and len(x) > i:
         return x[i]
