@@ -26,7 +26,8 @@ _LAZY = {
     "Belief": ".belief", "BeliefMDP": ".belief_mdp", "RowRNG": ".random", "Scenario": ".scenarios",
     "default_scenario": ".scenarios", "simulate": ".simulation", "Trajectory": ".simulation",
 }
-_SUBMODULES = ("filters", "models", "planners", "recording", "experiments", "plots", "examples")
+_SUBMODULES = ("filters", "models", "planners", "recording", "experiments", "plots", "examples", "analysis",
+               "executors", "reproduce")
 
 __all__ = ["Belief", "BeliefMDP", "RowRNG", "Scenario", "default_scenario", "simulate", "Trajectory", "filters",
            "models", "planners", "__version__"]

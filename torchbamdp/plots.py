@@ -179,11 +179,15 @@ def plot_profiles(logs: Iterable, out_dir: str | Path, *, name: str = "profile")
 
 
 def _save(fig, out_dir: Path, stem: str) -> list[Path]:
-    """Write ``fig`` as <stem>.png and <stem>.pdf under ``out_dir``."""
+    """Write ``fig`` as <stem>.png and <stem>.pdf under ``out_dir`` (a pyplot figure is closed after)."""
+    import sys
+
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for ext in ("png", "pdf"):
         p = out_dir / f"{stem}.{ext}"
         fig.savefig(p)
         paths.append(p)
+    if "matplotlib.pyplot" in sys.modules:  # figures made through pyplot (callers elsewhere) are released
+        sys.modules["matplotlib.pyplot"].close(fig)
     return paths

@@ -11,7 +11,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .schemas import TOPICS
+from .schemas import TOPICS, TUNING_TOPIC
 
 __all__ = ["RunLog", "LogError", "read_run", "load_runs", "find_logs", "recover", "inspect_log"]
 
@@ -45,6 +45,8 @@ class RunLog:
         physical: the physical parameters (``Model.physical_params``; under ``param_form="inverse"`` the state
             holds 1/m): {"names": [...], "mean": (T, P), "std": (T, P), "true": (T, P)} after each step, or
             None for logs written without them
+        tuning: the ``/tuning`` messages of a tuning log (:func:`torchbamdp.tuning.tune`), one dict per optimiser
+            step; empty for closed-loop runs (a tuning log has no closed-loop steps)
     """
 
     states: np.ndarray
@@ -64,6 +66,7 @@ class RunLog:
     complete: bool = True
     path: str = ""
     physical: dict | None = None
+    tuning: list = field(default_factory=list)
 
     @property
     def steps(self) -> int:
@@ -77,7 +80,8 @@ class RunLog:
         """One row per time index k = 0..T (t = 0 included): ``step`` k, ``time_s`` k dt, the true state,
         belief mean and std at k by name (``true.<name>``, ``mean.<name>``, ``std.<name>``), and the action
         taken at k with its rewards (``u.<name>``, ``reward``, ``belief_reward``, ``plan_time_s``; NaN in the
-        last row, after the final step)."""
+        last row, after the final step); with ``physical`` also ``physical_true.<name>``, ``physical_mean.<name>``
+        and ``physical_std.<name>`` (logged after each step, so NaN at k = 0)."""
         import pandas as pd
 
         model = self.config.get("model", {})
@@ -103,7 +107,8 @@ class RunLog:
         if self.physical:  # logged per step (after it): NaN at k = 0
             for j, n in enumerate(self.physical["names"]):
                 for k in ("true", "mean", "std"):
-                    d[f"physical_{k}.{n}"] = np.concatenate([[np.nan], self.physical[k][:, j]])
+                    col = self.physical[k][:, j].astype(np.float64)  # logged after each step: NaN at k = 0
+                    d[f"physical_{k}.{n}"] = np.concatenate([np.full(T + 1 - col.shape[0], np.nan), col])
         return pd.DataFrame(d)
 
 
@@ -152,7 +157,7 @@ def _stream(path: Path):
 
 def _collect(path: Path) -> tuple[dict, dict[str, dict[int, dict]], bool]:
     meta: dict[str, dict] = {}
-    per_topic: dict[str, dict[int, dict]] = {t: {} for t in TOPICS}
+    per_topic: dict[str, dict[int, dict]] = {t: {} for t in (*TOPICS, TUNING_TOPIC)}
     footer = False
     for kind, rec in _stream(path):
         if kind == "metadata":
@@ -194,6 +199,8 @@ def read_run(path: str | Path, *, dataframe: bool = False):
     meta, per_topic, footer = _collect(path)
     if "config" not in meta or "run" not in meta:
         raise LogError(f"{path}: not a torchbamdp log (no config/run metadata)")
+    tuning_msgs = per_topic.pop(TUNING_TOPIC)
+    tuning = [tuning_msgs[k] for k in sorted(tuning_msgs)]
     steps = sorted(set.intersection(*(set(v) for v in per_topic.values())))
     steps = [s for i, s in enumerate(steps) if s == i]  # the complete prefix 0..T-1
     run = meta["run"]
@@ -204,7 +211,7 @@ def read_run(path: str | Path, *, dataframe: bool = False):
 
     states = _arr([run.get("initial_state", [math.nan] * S)] + col("/true_state", "values"))
     means = _arr([run.get("initial_mean", [math.nan] * S)] + col("/belief", "mean"))
-    covs = _arr([run.get("initial_cov", [math.nan] * S * S)] + col("/belief", "cov")).reshape(-1, S, S)
+    covs = _arr([run.get("initial_cov", [math.nan] * S * S)] + col("/belief", "cov")).reshape(-1, S, S) if S else np.zeros((1, 0, 0))
     U = len(meta["config"].get("model", {}).get("action_names", [])) or 1
     Z = len(meta["config"].get("model", {}).get("observation_names", [])) or 1
     outcome = meta.get("outcome", {"status": "unfinished", "steps": len(steps)})
@@ -220,7 +227,8 @@ def read_run(path: str | Path, *, dataframe: bool = False):
         planner=[per_topic["/planner"][s] for s in steps],
         timing=[{k: v for k, v in per_topic["/timing"][s].items() if k not in ("step", "time_s")} for s in steps],
         config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path),
-        physical=_physical(per_topic, steps))
+        physical=_physical(per_topic, steps),
+        tuning=tuning)
     return log.to_dataframe() if dataframe else log
 
 
