@@ -117,7 +117,7 @@ def _run_child(folder: Path, sig: int, wait_steps: int = 6) -> None:
     assert seen >= wait_steps
 
 
-def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path):
+def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path, capsys):
     _run_child(tmp_path / "killed", signal.SIGKILL)
     path = tmp_path / "killed" / "trial_001.mcap"
     log = read_run(path)
@@ -125,6 +125,11 @@ def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path):
     assert log.steps >= 5  # every step reported before the kill is readable
     table = load_runs(tmp_path / "killed")
     assert set(table["status"]) == {"unfinished"}
+    from torchbamdp.cli import main
+
+    assert main(["inspect", str(path)]) == 0  # one row: unfinished, the complete steps on disk, no reward
+    row = capsys.readouterr().out.strip().splitlines()[1].split()
+    assert row[1] == "unfinished" and int(row[2]) >= log.steps and row[3] == "-"
     fixed = recover(path)
     back = read_run(fixed)
     assert back.complete and back.outcome["status"] == "recovered" and back.steps == log.steps
@@ -154,8 +159,7 @@ def _wait_for_a_step_on_disk(folder: Path, proc, deadline_s: float = 300.0) -> N
 
 def test_sigterm_in_the_cli_marks_the_run_interrupted(tmp_path):
     code = ("import sys; from torchbamdp.cli import main; "
-            "sys.exit(main(['run', '--planner', 'mcts', '--iterations', '20', '--in-flight', '20', '--trials', '2', "
-            "'--steps', '100000', "
+            "sys.exit(main(['run', '--planner', 'rollout', '--trials', '2', '--steps', '1000000', "
             f"'--no-progress', '--out', {str(tmp_path)!r}]))")
     p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     _wait_for_a_step_on_disk(tmp_path, p)

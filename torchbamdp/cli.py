@@ -460,7 +460,7 @@ def _inspect(args: argparse.Namespace) -> int:
         out, sc, run = info["outcome"], info["config"].get("scenario", {}), info["run"]
         tr = out.get("total_reward")
         row = {"file": info["path"], "status": out.get("status", "unfinished"),
-               "steps": out.get("steps", info.get("steps_on_disk")),
+               "steps": out.get("steps", info["topics"].get("/reward", 0)),  # unfinished: complete steps on disk
                "total reward": "-" if tr is None else f"{float(tr):.1f}",
                "model": info["config"].get("model", {}).get("class", sc.get("model")),
                "planner": info["config"].get("planner", {}).get("class"),
