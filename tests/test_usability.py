@@ -432,3 +432,13 @@ def test_a_closed_pipe_on_stdout_ends_inspect_quietly(tmp_path):
     finally:
         os.close(w)
     assert p.returncode == 141 and p.stderr == ""
+
+
+def test_profile_figure_labels_come_from_the_model(tmp_path):
+    from torchbamdp.plots import profile_figure
+
+    sc = tb.default_scenario()  # filters 1/m; the figure shows the physical mass and says so
+    tr = tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=3, record=tmp_path / "r")
+    fig = profile_figure([read_run(p) for p in tr.log_paths])
+    assert [a.get_ylabel() for a in fig.axes] == ["p (position)", "v (velocity)", "f (action)", "m estimate"]
+    assert len(fig.axes[0].lines) == 2

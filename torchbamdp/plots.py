@@ -145,7 +145,7 @@ def profile_figure(logs: Iterable):
     for log in logs:
         model = log.config.get("model", {})
         lab = profile_labels(model)
-        labels = labels or lab["labels"]
+        labels = labels or list(lab["labels"])
         dt = float(model.get("dt", 1.0))
         t = [i * dt for i in range(log.states.shape[0])]
         pos, vel, par = lab["position"], lab["velocity"], lab["param"]
@@ -158,6 +158,7 @@ def profile_figure(logs: Iterable):
         if log.physical:  # the physical mass whatever the filter's coordinates (param_form)
             pm, sd, truth = log.physical["mean"][:, 0], log.physical["std"][:, 0], log.physical["true"][0, 0]
             tp = t[1:]
+            labels[3] = f"{log.physical['names'][0]} estimate"  # the physical name, not the filter's coordinate
         else:
             pm, truth, tp = log.means[:, par], log.states[0, par], t
             sd = [math.sqrt(max(c[par, par], 0.0)) for c in log.covs]
