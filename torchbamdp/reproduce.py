@@ -94,10 +94,19 @@ def _mcts(n: int, label: str | None = None, *, paper: bool = True, **kw) -> Plan
                        **kw)
 
 
+def _paper_1d():
+    """The paper's literal 1D setting: ``Scenario()`` (EKF on the mass m). The library's
+    ``default_scenario()`` estimates 1/m instead (a consistent filter, docs/results.md), which the paper did
+    not do."""
+    from .scenarios import Scenario
+
+    return Scenario()
+
+
 def _paper_experiments() -> dict[str, Experiment]:
     from .scenarios import default_scenario
 
-    d1 = default_scenario("double-integrator")
+    d1 = _paper_1d()
     d2 = default_scenario("planar-manipulation")
     p1 = (_mpc(), _mcts(2000))
     p2 = (_mpc(), _mcts(10), _mcts(100))
@@ -137,9 +146,7 @@ def _paper_experiments() -> dict[str, Experiment]:
 
 
 def _ablations() -> Experiment:
-    from .scenarios import default_scenario
-
-    d1 = default_scenario("double-integrator")
+    d1 = _paper_1d()
     specs = (
         _mpc(),
         _mpc("MPC order=paper", order="paper"),
@@ -171,14 +178,13 @@ VOI_ITERATIONS = 200
 
 
 def _voi() -> Experiment:
-    from .scenarios import default_scenario
-
-    d1 = default_scenario("double-integrator").replace(process_noise_std=0.1)
+    d1 = _paper_1d().replace(process_noise_std=0.1)
     cases = []
     for r in VOI_MEAS_STD:
         for um in VOI_U_MAX:
             for ms in VOI_MASS_STD:
-                sc = d1.replace(measurement_noise_std=r, model_options={"u_max": um}).with_mass_std(ms)
+                sc = d1.replace(measurement_noise_std=r, model_options={**dict(d1.model_options), "u_max": um})
+                sc = sc.with_mass_std(ms)
                 cases.append(Case(sc, "initial_mass_std", ms, label=f"r={r:g} u_max={um:g} mass std={ms:g}",
                                   extra={"measurement_noise_std": r, "u_max": um, "initial_mass_std": ms}))
     return Experiment(
@@ -371,9 +377,9 @@ def render_section(exp: Experiment, summary: Sequence[dict], paired: Sequence[di
     lines += ["| case | planner | trials | ours mean +- SE | paper mean +- SE | ours / paper | ms per step |",
               "|---|---|---|---|---|---|---|"]
     for r in summary:
+        paper = "-" if not math.isfinite(r["paper_mean"]) else f"{_fmt(r['paper_mean'])} +- {_fmt(r['paper_sem'])}"
         lines.append(f"| {r['label']} | {r['planner']} | {r['trials']} | {_fmt(r['mean_total_reward'])} +- "
-                     f"{_fmt(r['sem'])} | {_fmt(r['paper_mean'])} +- {_fmt(r['paper_sem'])} | "
-                     f"{_fmt(r['ratio_to_paper'], 2)} | {_fmt(r['ms_per_step'], 2)} |")
+                     f"{_fmt(r['sem'])} | {paper} | {_fmt(r['ratio_to_paper'], 2)} | {_fmt(r['ms_per_step'], 2)} |")
     lines += ["", "Paired differences (same trials: same true mass and noise; > 0: A collects more reward):", "",
               "| case | A - B | n | difference +- SE | bootstrap 95% CI | paired t-test p |",
               "|---|---|---|---|---|---|"]
@@ -489,7 +495,9 @@ def _plot_heatmap(exp: Experiment, paired: Sequence[dict], out_dir: Path) -> lis
     umax = sorted({r["u_max"] for r in rs})
     mstd = sorted({r["initial_mass_std"] for r in rs})
     vmax = max([abs(r["diff"]) for r in rs] + [1.0])
-    fig, axes = plt.subplots(1, max(1, len(meas)), figsize=(4 * max(1, len(meas)), 3.6), squeeze=False)
+    k_panels = max(1, len(meas))
+    fig, axes = plt.subplots(1, k_panels + 1, figsize=(4 * k_panels + 0.6, 3.6), squeeze=False,
+                             gridspec_kw={"width_ratios": [1.0] * k_panels + [0.06]})
     im = None
     for k, r_std in enumerate(meas):
         ax = axes[0][k]
@@ -511,7 +519,7 @@ def _plot_heatmap(exp: Experiment, paired: Sequence[dict], out_dir: Path) -> lis
         ax.set_ylabel("u_max")
         ax.set_title(f"measurement noise std {r_std:g}", fontsize=9)
     if im is not None:
-        fig.colorbar(im, ax=axes[0].tolist(), label=f"{exp.comparisons[0][0]} - {exp.comparisons[0][1]}")
+        fig.colorbar(im, cax=axes[0][-1], label=f"{exp.comparisons[0][0]} - {exp.comparisons[0][1]}")
     fig.suptitle("paired difference (blue: MCTS better; * p < 0.05)", fontsize=9)
     return _save(fig, out_dir, exp.name)
 
