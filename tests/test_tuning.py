@@ -300,3 +300,23 @@ def test_cli_tune_then_run_with_the_gains_then_fit_noise(tmp_path, capsys):
     assert main(["run", "--planner", "rollout", "--rollout-gains", str(tmp_path / "nope.json"), "--no-record",
                  "--trials", "1", "--steps", "1", "--no-progress"]) == 2
     assert "--rollout-gains: gains file" in capsys.readouterr().err
+
+
+# ----- notebook ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_tune_rollout_gains_notebook_runs_and_shows_its_figures(tmp_path, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+
+    for k, v in {"NB_TRIALS": "3", "NB_STEPS": "20", "NB_TUNE_STEPS": "4", "NB_BATCH": "16",
+                 "NB_OUT": str(tmp_path / "nb")}.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parents[1]))
+    nb = nbformat.read(Path(__file__).parents[1] / "notebooks" / "tune_rollout_gains.ipynb", as_version=4)
+    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    outs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    text = "".join(o.get("text", "") for o in outs)
+    figures = sum("image/png" in o.get("data", {}) for o in outs)
+    assert figures == 3, figures
+    assert "tuned gains" in text and "paired difference tuned - paper" in text and "fitted" in text
+    assert (tmp_path / "nb" / "gains.json").is_file() and (tmp_path / "nb" / "tuning.mcap").is_file()
