@@ -33,7 +33,8 @@ class RunLog:
         rewards: np.ndarray       # (T,)
         belief_rewards: np.ndarray  # (T,)
         plan_time_s: np.ndarray   # (T,) planning time per trial (the batch's time / B)
-        update_ok: np.ndarray     # (T,) bool, False where the EKF update diverged (the belief was kept)
+        update_ok: np.ndarray     # (T,) bool, False where the update failed (the predicted belief was kept) or
+            its innovation was an outlier (NIS above the chi-square 99.9% point)
         planner: list of per-step planner statistics dicts
         timing: list of per-step timing dicts as written (``plan_s`` for the batch, ``step_wall_s``)
         config: the run configuration (scenario, model, planner, filter, ...)
@@ -41,6 +42,9 @@ class RunLog:
         outcome: status, steps, total_reward; ``{"status": "unfinished"}`` for a file cut short
         complete: False when the file has no summary (the writer was killed) or is unfinished
         path: the file
+        physical: the physical parameters (``Model.physical_params``; under ``param_form="inverse"`` the state
+            holds 1/m): {"names": [...], "mean": (T, P), "std": (T, P), "true": (T, P)} after each step, or
+            None for logs written without them
         tuning: the ``/tuning`` messages of a tuning log (:func:`torchbamdp.tuning.tune`), one dict per optimiser
             step; empty for closed-loop runs (a tuning log has no closed-loop steps)
     """
@@ -61,6 +65,7 @@ class RunLog:
     outcome: dict = field(default_factory=dict)
     complete: bool = True
     path: str = ""
+    physical: dict | None = None
     tuning: list = field(default_factory=list)
 
     @property
@@ -72,24 +77,36 @@ class RunLog:
         return float(self.rewards.sum())
 
     def to_dataframe(self):
-        """One row per step: step, time, rewards, actions, state, belief mean and std by name."""
+        """One row per time index k = 0..T (t = 0 included): ``step`` k, ``time_s`` k dt, the true state,
+        belief mean and std at k by name (``true.<name>``, ``mean.<name>``, ``std.<name>``), and the action
+        taken at k with its rewards (``u.<name>``, ``reward``, ``belief_reward``, ``plan_time_s``; NaN in the
+        last row, after the final step)."""
         import pandas as pd
 
-        names = self.config.get("model", {}).get("state_names", []) + \
-            self.config.get("model", {}).get("param_names", [])
-        act_names = self.config.get("model", {}).get("action_names", [])
-        dt = self.config.get("model", {}).get("dt", 1.0)
+        model = self.config.get("model", {})
+        names = list(model.get("state_names", [])) + list(model.get("param_names", []))
+        act_names = model.get("action_names", [])
+        dt = model.get("dt", 1.0)
         T = self.steps
-        d: dict[str, Any] = {"step": np.arange(T), "time_s": (np.arange(T) + 1) * dt, "reward": self.rewards,
-                             "belief_reward": self.belief_rewards, "plan_time_s": self.plan_time_s}
+
+        def pad(a: np.ndarray) -> np.ndarray:  # (T, ...) -> (T+1, ...), NaN after the last step
+            return np.concatenate([a.astype(np.float64), np.full((1,) + a.shape[1:], np.nan)])
+
+        d: dict[str, Any] = {"step": np.arange(T + 1), "time_s": np.arange(T + 1) * dt,
+                             "reward": pad(self.rewards), "belief_reward": pad(self.belief_rewards),
+                             "plan_time_s": pad(self.plan_time_s)}
         for j in range(self.actions.shape[1]):
-            d[f"u.{act_names[j] if j < len(act_names) else j}"] = self.actions[:, j]
-        std = np.sqrt(np.clip(np.diagonal(self.covs[1:], axis1=1, axis2=2), 0, None))
+            d[f"u.{act_names[j] if j < len(act_names) else j}"] = pad(self.actions[:, j])
+        std = np.sqrt(np.clip(np.diagonal(self.covs, axis1=1, axis2=2), 0, None))
         for j in range(self.states.shape[1]):
             n = names[j] if j < len(names) else str(j)
-            d[f"true.{n}"] = self.states[1:, j]
-            d[f"mean.{n}"] = self.means[1:, j]
+            d[f"true.{n}"] = self.states[:, j]
+            d[f"mean.{n}"] = self.means[:, j]
             d[f"std.{n}"] = std[:, j]
+        if self.physical:
+            for j, n in enumerate(self.physical["names"]):
+                for k in ("true", "mean", "std"):
+                    d[f"physical_{k}.{n}"] = self.physical[k][:, j]
         return pd.DataFrame(d)
 
 
@@ -157,6 +174,16 @@ def _arr(x) -> np.ndarray:
     return np.array([[math.nan if v is None else v for v in row] for row in x], dtype=np.float64)
 
 
+def _physical(per_topic, steps) -> dict | None:
+    bel = [per_topic["/belief"][s].get("physical") for s in steps]
+    tru = [per_topic["/true_state"][s].get("physical") for s in steps]
+    if not steps or any(b is None for b in bel) or any(t is None for t in tru):
+        return None
+    names = bel[0]["names"]
+    return {"names": names, "mean": _arr([b["mean"] for b in bel]), "std": _arr([b["std"] for b in bel]),
+            "true": _arr([[t[n] for n in names] for t in tru])}
+
+
 def read_run(path: str | Path, *, dataframe: bool = False):
     """Read one trial's file into a :class:`RunLog` (or, with ``dataframe=True``, a pandas DataFrame).
 
@@ -198,6 +225,7 @@ def read_run(path: str | Path, *, dataframe: bool = False):
         planner=[per_topic["/planner"][s] for s in steps],
         timing=[{k: v for k, v in per_topic["/timing"][s].items() if k not in ("step", "time_s")} for s in steps],
         config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path),
+        physical=_physical(per_topic, steps),
         tuning=tuning)
     return log.to_dataframe() if dataframe else log
 
@@ -291,6 +319,8 @@ def load_runs(paths_or_glob: str | Path | Iterable[str | Path]):
         row["status"] = out.get("status", "unfinished") if complete or "outcome" in meta else "unfinished"
         row["steps"] = out.get("steps")
         row["total_reward"] = out.get("total_reward")
+        uf = out.get("update_failures")  # steps whose update failed or was an NIS outlier (update_ok False)
+        row["update_failures"] = int(uf) if uf is not None else None
         rows.append(row)
     return pd.DataFrame(rows)
 

@@ -161,6 +161,7 @@ class TrialWriter:
         self.dt = float(dt)
         self.steps = 0
         self.cumulative = 0.0
+        self.update_failures = 0
         self._closed = False
 
     def _add(self, topic: str, t_ns: int, msg: dict) -> None:
@@ -177,11 +178,15 @@ class TrialWriter:
         d = len(mean)
         diag = [cov[i * d + i] for i in range(d)]
         self.cumulative += rec["reward"]
-        self._add("/true_state", t_ns, {**head, "values": s, "names": sn, "named": dict(zip(sn, s))})
+        self.update_failures += not rec.get("update_ok", True)
+        phys = rec.get("physical")  # {"names", "mean", "std", "true"} of the physical parameters
+        self._add("/true_state", t_ns, {**head, "values": s, "names": sn, "named": dict(zip(sn, s)),
+                                        **({"physical": dict(zip(phys["names"], phys["true"]))} if phys else {})})
         self._add("/belief", t_ns, {**head, "mean": mean, "cov": cov, "cov_dim": d, "cov_diagonal": diag,
                                     "std": [math.sqrt(max(v, 0.0)) if math.isfinite(v) else None for v in diag],
                                     "names": sn, "named_mean": dict(zip(sn, mean)),
-                                    "update_ok": bool(rec.get("update_ok", True))})
+                                    "update_ok": bool(rec.get("update_ok", True)),
+                                    **({"physical": {k: phys[k] for k in ("names", "mean", "std")}} if phys else {})})
         self._add("/action", t_ns, {**head, "values": rec["action"], "named": dict(zip(an, rec["action"]))})
         self._add("/observation", t_ns, {**head, "values": rec["observation"],
                                          "named": dict(zip(on, rec["observation"]))})
@@ -205,7 +210,10 @@ class TrialWriter:
             return {"timestamp": ts, "frame_id": "world", "id": ident, "lifetime": {"sec": 0, "nsec": 0},
                     "frame_locked": False,
                     "cubes": [{"pose": {"position": {"x": st[0], "y": st[1], "z": 0.25}, "orientation": quat(st[2])},
-                               "size": {"x": 1.0, "y": 1.0, "z": 0.5}, "color": color}], "arrows": []}
+                               "size": {"x": 1.0, "y": 1.0, "z": 0.5}, "color": color}],
+                    # every other field of foxglove.SceneEntity, empty (Foxglove's JSON schema requires them)
+                    "metadata": [], "arrows": [], "spheres": [], "cylinders": [], "lines": [], "triangles": [],
+                    "texts": [], "models": []}
 
         self._add("/scene", t_ns, {"deletions": [], "entities": [
             box("true_box", s, {"r": 0.2, "g": 0.5, "b": 1.0, "a": 0.9}),
@@ -221,6 +229,7 @@ class TrialWriter:
         self._closed = True
         try:
             self._w.add_metadata("outcome", {"status": status, "steps": str(self.steps),
+                                             "update_failures": str(self.update_failures),
                                              "total_reward": to_json(self.cumulative if total_reward is None
                                                                      else total_reward).decode()})
             self._w.finish()
@@ -291,12 +300,15 @@ class RunRecorder:
         B = len(self.writers)
         ok = rec["update_ok"].tolist() if "update_ok" in rec else [True] * B
         stats = _planner_stats(info, B, rec.get("planner_name", ""), rec.get("value"))
+        phys = rec.get("physical")
+        phys = [{"names": phys["names"], **{k: phys[k][i] for k in ("mean", "std", "true")}} for i in range(B)] \
+            if phys else [None] * B
         timing = {"plan_s": rec["plan_time_s"], "plan_s_per_trial": rec["plan_time_s"] / B,
                   "step_wall_s": rec.get("step_wall_s", rec["plan_time_s"])}
         for i, w in enumerate(self.writers):
             w.write_step(t, {"state": states[i], "mean": means[i], "cov": covs[i], "action": acts[i],
                              "observation": obs[i], "reward": rew[i], "belief_reward": brew[i],
-                             "planner": stats[i], "timing": timing, "update_ok": ok[i]})
+                             "planner": stats[i], "timing": timing, "update_ok": ok[i], "physical": phys[i]})
 
     def close(self, status: str) -> None:
         """Close every trial file with ``status``, even if closing one of them fails (that error is raised
