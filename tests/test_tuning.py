@@ -54,8 +54,8 @@ def test_belief_feedback_starts_as_the_position_controller_and_uses_the_std():
     assert torch.equal(bf.action(b.mean, b.cov), ref)
     with torch.no_grad():
         bf.std_gain.fill_(2.0)
-    sigma_m = math.sqrt(10.0)
-    assert torch.allclose(bf.action(b.mean, b.cov), ref + 2.0 * sigma_m)
+    sigma_p = b.std()[:, 2:]  # the parameter's std in the model's coordinates (mass or 1/mass)
+    assert torch.allclose(bf.action(b.mean, b.cov), ref + 2.0 * sigma_p, rtol=1e-12, atol=1e-12)
     assert torch.equal(bf.action(b.mean), ref)  # no covariance: parameters treated as known
     u = bf.action(b.mean * 20, b.cov)
     assert torch.equal(u.abs(), model.u_max.expand_as(u))  # the clip
