@@ -118,6 +118,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     ap.add_argument("--json-out", default=None)
+    ap.add_argument("--only-timing", action="store_true", help="only parts 1 and 2 (costs and the tuning run)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.quick:
@@ -148,6 +149,8 @@ def main() -> None:
     print(f"[tune] {a.steps} steps x {a.batch} beliefs x horizon {a.horizon}: {wall:.1f} s; gains {res.params}; "
           f"validation return {report['tuning_run']['initial_return']:.1f} -> {report['tuning_run']['best_return']:.1f}")
 
+    if a.only_timing:
+        return
     rtrace = random_search(obj, a.steps, a.batch, a.seed + 7, score)
     report["random_search"] = rtrace
     print(f"[compare] validation return (same draws, real clip) at equal belief transitions:")

@@ -55,6 +55,11 @@ def main() -> None:
     ap.add_argument("--mcts-n", type=int, default=0)
     ap.add_argument("--mcts-trials", type=int, default=None)
     ap.add_argument("--no-mpc", action="store_true")
+    ap.add_argument("--no-rollouts", action="store_true", help="do not evaluate the roll-out policies alone")
+    ap.add_argument("--gains-from", default=None, help="reuse DIR/gains_<policy>_sigma<s>.json of an earlier run "
+                                                        "instead of tuning")
+    ap.add_argument("--mcts-rollouts", nargs="+", default=["paper", "tuned-position", "tuned-belief-feedback"],
+                    help="which roll-out policies MCTS is run with")
     a = ap.parse_args()
     torch.set_num_threads(1)
     out = Path(a.out)
@@ -64,14 +69,21 @@ def main() -> None:
         sc = tb.default_scenario(a.model).replace(process_noise_std=sigma)
         model = sc.make_model()
         paper = make_planner("rollout", model)
-        logs = out / f"tuning_logs_sigma{sigma:g}"
-        tb.simulate(sc, paper, trials=a.trials, steps=a.steps, generator=torch.Generator().manual_seed(TUNE_SEED),
-                    record=logs, seed=TUNE_SEED)
-        pool = beliefs_from_logs(logs)
-        obj = Objective.for_scenario(sc, ObjectiveConfig(horizon=a.horizon))
         policies = {"paper": paper}
-        for name, start in (("tuned-position", make_policy("position", model, kd=0.5)),
-                            ("tuned-belief-feedback", make_policy("belief-feedback", model))):
+        if a.gains_from:
+            from torchbamdp.tuning import load_policy
+
+            for name in ("tuned-position", "tuned-belief-feedback"):
+                policies[name] = load_policy(Path(a.gains_from) / f"gains_{name}_sigma{sigma:g}.json", model)
+        else:
+            logs = out / f"tuning_logs_sigma{sigma:g}"
+            tb.simulate(sc, paper, trials=a.trials, steps=a.steps,
+                        generator=torch.Generator().manual_seed(TUNE_SEED), record=logs, seed=TUNE_SEED)
+            pool = beliefs_from_logs(logs)
+            obj = Objective.for_scenario(sc, ObjectiveConfig(horizon=a.horizon))
+        for name, start in (() if a.gains_from else (
+                ("tuned-position", make_policy("position", model, kd=0.5)),
+                ("tuned-belief-feedback", make_policy("belief-feedback", model)))):
             t0 = time.perf_counter()
             res = tune(start, obj, steps=a.tune_steps, batch=a.batch, lr=0.05, seed=TUNE_SEED, beliefs=pool,
                        log=out / f"tuning_{name}_sigma{sigma:g}.mcap", progress=False)
@@ -92,15 +104,17 @@ def main() -> None:
             print(f"  sigma {sigma:g} {label:<34} {tr.mean_total_reward:>10.1f} +- {tr.sem_total_reward:6.1f} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
 
-        for name, pol in policies.items():
+        for name, pol in policies.items() if not a.no_rollouts else ():
             run(f"rollout {name}", pol, a.trials)
         if not a.no_mpc:
             run("mpc", make_planner("mpc", model), a.trials)
         if a.mcts_n > 0:
-            for name, pol in policies.items():
+            for name, pol in ((k, policies[k]) for k in a.mcts_rollouts):
                 run(f"mcts n={a.mcts_n} rollout {name}", make_planner("mcts", model, iterations=a.mcts_n,
                                                                        rollout_policy=pol),
                     a.mcts_trials or a.trials)
+        with open(out / f"totals_sigma{sigma:g}.json", "w") as fh:  # per-trial totals, for later pairing
+            json.dump({k: v.tolist() for k, v in results.items()}, fh)
         for label, tot in results.items():
             row = {"model": a.model, "sigma": sigma, "case": label, "trials": tot.numel(), "steps": a.steps,
                    "eval_seed": EVAL_SEED, "tune_seed": TUNE_SEED, "mean_total_reward": float(tot.mean()),
