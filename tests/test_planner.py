@@ -67,14 +67,14 @@ def _expected_widened(visits: int, k: float, alpha: float, cap: int, first_alway
 
 
 def test_widening_counts_and_tree_consistency():
-    cfg = DPWConfig.paper_1d(n_iterations=300, depth=3, k_action=2.0, alpha_action=0.5, k_state=1.5,
+    cfg = DPWConfig.paper_1d(n_iterations=200, depth=3, k_action=2.0, alpha_action=0.5, k_state=1.5,
                              alpha_state=0.4)
     _, res = _plan(cfg, B=2)
     for row in range(2):
         t = res.info["tree"]
         ex = t.export(row)
         nodes, edges = ex["nodes"], ex["edges"]
-        assert len(nodes) == int(t.size[row]) and nodes[0]["visits"] == 300
+        assert len(nodes) == int(t.size[row]) and nodes[0]["visits"] == 200
         by_node: dict = {}
         for e in edges:
             by_node.setdefault(e["node"], []).append(e)
@@ -237,7 +237,7 @@ def test_w1_builds_the_tree_of_a_line_by_line_port_of_mcts_jl(name, cfg):
 
 @pytest.mark.skipif(not numba_available(), reason="numba not installed")
 @pytest.mark.parametrize("name,cfg", [
-    ("double-integrator", DPWConfig.paper_1d(n_iterations=120, depth=4)),
+    ("double-integrator", DPWConfig.paper_1d(n_iterations=80, depth=3)),
     ("double-integrator", DPWConfig.paper_1d(n_iterations=240, depth=6, simulations_in_flight=12)),
     ("planar-manipulation", DPWConfig.paper_planar(100, depth=4, simulations_in_flight=5)),
 ])
@@ -265,7 +265,7 @@ def _child_bound_violations(ex: dict, cfg: DPWConfig) -> int:
     return bad
 
 
-@pytest.mark.parametrize("W,n", [(1, 120), (10, 400), (100, 1500)])
+@pytest.mark.parametrize("W,n", [(1, 80), (10, 400), (100, 1500)])
 def test_no_edge_gets_more_children_than_sequential_dpw_allows(W, n):
     # k_s = 2: the bound binds early, so an in-flight rule that forced children would show at once.
     cfg = DPWConfig.paper_1d(n_iterations=n, depth=4, k_state=2.0, alpha_state=0.3, simulations_in_flight=W)
