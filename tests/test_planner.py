@@ -133,11 +133,13 @@ def test_rows_independent_of_batch_and_seed_deterministic():
     assert not torch.equal(other.action, big.action)
 
 
-@pytest.mark.parametrize("W", [1, 7])
-def test_check_planner_on_mcts_and_rollout(W):
+@pytest.mark.parametrize("W,extra", [(1, {}), (7, {}), (7, dict(action_proposal="policy_gaussian",
+                                                                 rollout_mode="state", descent="torch"))])
+def test_check_planner_on_mcts_and_rollout(W, extra):
     sc = tb.default_scenario("planar-manipulation")
     model = sc.make_model()
-    check_planner(MCTSDPW(model, DPWConfig.paper_planar(10, depth=6, simulations_in_flight=W)), sc.initial_belief(3))
+    check_planner(MCTSDPW(model, DPWConfig.paper_planar(10, depth=6, simulations_in_flight=W, **extra)),
+                  sc.initial_belief(3))
     check_planner(PositionController(model, 8.0), sc.initial_belief(3))
 
 
