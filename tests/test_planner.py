@@ -400,3 +400,15 @@ def test_action_proposals_put_the_policy_action_first():
             assert 8.0 < float(r0.std()) < 22.0
         else:
             assert float(rest.abs().max()) > 200.0  # uniform over [-300, 300]
+
+
+def test_gains_that_require_grad_plan_like_plain_ones():
+    # Tunable roll-out gains (nn.Parameter-like tensors) must not change the search or build a graph through it.
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    cfg = DPWConfig.paper_1d(n_iterations=100, depth=4, simulations_in_flight=10)
+    plain = MCTSDPW(model, cfg).plan(sc.initial_belief(2), generator=torch.Generator().manual_seed(0))
+    pol = PositionController(model, torch.tensor([4.0], dtype=f64, requires_grad=True))
+    tuned = MCTSDPW(model, cfg, rollout_policy=pol).plan(sc.initial_belief(2), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(plain.action, tuned.action) and torch.equal(plain.value, tuned.value)
+    assert not tuned.value.requires_grad

@@ -514,6 +514,12 @@ class MCTSDPW:
             ``root_unreturned`` (B, waves, Ka): descents of each wave to each root action that had no
             completed return when chosen, ``plan_time_s`` (float).
         """
+        # The search is not differentiated: no graph through the tree even when the roll-out gains or the model
+        # require grad (the EKF's Jacobians enable grad locally).
+        with torch.no_grad():
+            return self._plan(belief, generator, row_ids, return_tree)
+
+    def _plan(self, belief: Belief, generator, row_ids, return_tree: bool) -> PlanResult:
         t_start = time.perf_counter()
         cfg, m = self.config, self.model
         if not isinstance(belief, Belief):
