@@ -117,13 +117,24 @@ def _scenario_from_args(args: argparse.Namespace):
     for opt, value, change in (("--reward", args.reward, lambda s, v: s.replace(reward=v)),
                                ("--process-noise", args.process_noise,
                                 lambda s, v: s.replace(process_noise_std=v)),
-                               ("--param-std", args.param_std, lambda s, v: s.with_mass_std(v))):
+                               ("--param-std", args.param_std, lambda s, v: s.with_mass_std(v)),
+                               ("--filter", getattr(args, "filter", None), lambda s, v: s.replace(filter=v)),
+                               ("--param-form", getattr(args, "param_form", None),
+                                lambda s, v: s.replace(model_options={**dict(s.model_options), "param_form": v}))):
         if value is not None:
             try:
                 sc = change(sc, value)
             except ValueError as e:
                 raise UsageError(f"{opt} {value}: {e}") from None
     return sc
+
+
+def _filter_options(p: argparse.ArgumentParser) -> None:
+    """--filter, --param-form: the filter of every belief update (closed loop and planner) and its coordinates."""
+    p.add_argument("--filter", choices=("ekf", "iekf", "ukf"), default=None,
+                   help="filter of every belief update, closed loop and planner (default: the scenario's)")
+    p.add_argument("--param-form", choices=("mass", "inverse"), default=None,
+                   help="parameter coordinates of the filter: m or 1/m (and J or 1/J) (default: the scenario's)")
 
 
 def _out_root(out: str | None):
@@ -156,36 +167,38 @@ def _demo_args(d: argparse.ArgumentParser) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    """The EKF tracking the unknown mass of the 1D system under a proportional controller."""
+    """The scenario's filter tracking the unknown mass of the 1D system under a proportional controller."""
     import torch
 
-    from .filters import EKF
     from .scenarios import default_scenario
 
     torch.set_num_threads(1)
     sc = default_scenario().replace(process_noise_std=args.process_noise)
     model, truth_model = sc.make_model(), sc.make_model(for_filter=False)
-    ekf = EKF(model)
+    ekf = sc.make_filter(model)
     gen = torch.Generator().manual_seed(args.seed)
     b = sc.initial_belief(args.trials)
     s = sc.sample_true_state(args.trials, generator=gen, model=model)
     noise = torch.Generator().manual_seed(args.seed + 1)
     print(f"1D double integrator, {args.trials} trials, process noise {args.process_noise}, "
           f"prior mass 5 +- {sc.param_std[0]:.2f}")
-    print("true masses: " + " ".join(f"{v:.2f}" for v in s[:, 2].tolist()))
+    true_m = model.physical_params(s, torch.zeros(args.trials, 3, 3, dtype=s.dtype))[0][:, 0]
+    print(f"filter {type(ekf).__name__} on {model.param_names[0]} (param_form {model.param_form!r}); masses "
+          f"reported as {model.physical_param_names[0]} (Model.physical_params)")
+    print("true masses: " + " ".join(f"{v:.2f}" for v in true_m.tolist()))
     print(f"{'step':>4}  " + "  ".join(f"{'m_hat +- std':>15}" for _ in range(args.trials)))
     for t in range(args.steps + 1):
         if t % max(1, args.steps // 10) == 0:
-            std = b.std()[:, 2]
-            print(f"{t:>4}  " + "  ".join(f"{m:7.3f} +- {sd:5.3f}" for m, sd in zip(b.mean[:, 2].tolist(),
-                                                                                     std.tolist())))
+            pm, ps = model.physical_params(b.mean, b.cov)
+            print(f"{t:>4}  " + "  ".join(f"{m:7.3f} +- {sd:5.3f}" for m, sd in zip(pm[:, 0].tolist(),
+                                                                                     ps[:, 0].tolist())))
         if t == args.steps:
             break
         u = (-4.0 * b.mean[:, 1:2]).clamp(-300, 300)
         s = truth_model.dynamics(s, u)
         s[:, :2] += sc.process_noise_std * torch.randn(args.trials, 2, generator=noise, dtype=s.dtype)
         b = ekf.step(b, u, truth_model.observe(s, u))
-    err = (b.mean[:, 2] - s[:, 2]).abs()
+    err = (model.physical_params(b.mean, b.cov)[0][:, 0] - true_m).abs()
     print(f"final |m_hat - m|: mean {err.mean():.4f}, max {err.max():.4f}")
     return 0
 
@@ -210,7 +223,9 @@ def _run_args(r: argparse.ArgumentParser) -> None:
     r.add_argument("--out", default=None, help="folder under which the run's MCAP folder is written "
                                                 "(default $TORCHBAMDP_RUNS_DIR or ./runs)")
     r.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    _filter_options(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_rollout_gains_option(r)
     r.add_argument("--json", action="store_true", help="print one JSON object instead of the table "
                                                        "(progress stays on stderr)")
 
@@ -228,21 +243,32 @@ def _run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     sc = _scenario_from_args(args)
     model = sc.make_model()
+    flt = sc.make_filter(model)
+    rollout, gains_cfg = _rollout_gains(args, model)
     try:
-        planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight)
+        planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight,
+                               filter=flt, rollout_policy=rollout)
     except ValueError as e:
         raise UsageError(f"--planner {args.planner}: {e}") from None
     label = args.planner
-    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
+    bar = None
 
     def progress(t: int, rec: dict) -> None:
         if bar is not None:
             bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/step", refresh=False)
             bar.update(1)
 
+    from .simulation import _check_memory
+
+    try:
+        _check_memory(args.trials, args.steps, model.s_dim)
+    except ValueError as e:
+        raise UsageError(f"--trials {args.trials} --steps {args.steps}: {e}") from None
     root = None if args.no_record else _out_root(args.out)
-    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label,
-                  on_step=progress, record=not args.no_record, runs_dir=root)
+    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
+    tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label, filter=flt,
+                  on_step=progress, record=not args.no_record, runs_dir=root,
+                  extra_config=gains_cfg)
     _close_bars()
     files = [str(p) for p in tr.log_paths]
     summary = {"mean_total_reward": tr.mean_total_reward,
@@ -279,7 +305,13 @@ def _sweep_args(w: argparse.ArgumentParser) -> None:
                                                 "its log folder) and the sweep's MCAP folder (default: no table, "
                                                 "logs under $TORCHBAMDP_RUNS_DIR or ./runs)")
     w.add_argument("--no-record", action="store_true", help="do not write MCAP logs")
+    _filter_options(w)
     w.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
+    _add_rollout_gains_option(w)
+    w.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local (default: this process) or ray: each (case, planner) one Ray task (pip install "
+                        "-e '.[ray]'; logs are always written; no per-step progress)")
+    w.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -319,8 +351,15 @@ def _sweep(args: argparse.Namespace) -> int:
         if steps_bar:
             steps_bar[0].update(1)
 
+    executor = None
+    if args.executor != "local" or args.address is not None:
+        from .executors import make_executor
+
+        executor = make_executor(args.executor, address=args.address)
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed, out=out, in_flight=args.in_flight,
-                     record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name)
+                     record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name,
+                     filter=args.filter, param_form=args.param_form,
+                     rollout_gains=args.rollout_gains, executor=executor)
     csv_path = None if out is None else out / f"{run_name}.csv"
     if cases is not None:
         while steps_bar:
@@ -333,6 +372,62 @@ def _sweep(args: argparse.Namespace) -> int:
               f"{r['sem']:>9.1f} {r['ms_per_step']:>9.2f}")
     if csv_path is not None:
         print(f"table: {csv_path}")
+    return 0
+
+
+# ----- reproduce --------------------------------------------------------------------------------------------
+
+
+def _reproduce_args(p: argparse.ArgumentParser) -> None:
+    from .reproduce import EXPERIMENTS
+
+    p.add_argument("--trials", type=_positive_int("--trials"), default=None,
+                   help="paired trials per case (default 30; --quick: 3)")
+    p.add_argument("--steps", type=_positive_int("--steps"), default=None,
+                   help="steps per trial (default 100; --quick: 20)")
+    p.add_argument("--out", default="reproduction",
+                   help="output folder (default ./reproduction); the folder of a killed run is resumed")
+    p.add_argument("--quick", action="store_true", help="3 trials, 20 steps, small MCTS n, fewer cases: a smoke run")
+    p.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT", choices=EXPERIMENTS,
+                   help=f"run only these: {', '.join(EXPERIMENTS)} (default: the paper's five)")
+    p.add_argument("--ablations", action="store_true", help="also run the ablations (1D, sigma 0.1 and 1.0)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local (default: this process) or ray (pip install -e '.[ray]')")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--num-cpus", type=_positive_int("--num-cpus"), default=None,
+                   help="CPUs of the local Ray (default: all)")
+    p.add_argument("--chunk", type=_positive_int("--chunk"), default=None,
+                   help="trials per task (default: all trials of a case; smaller chunks spread over Ray workers)")
+    p.add_argument("--seed", type=_seed(), default=0, help="environment seed shared by every planner (default 0)")
+    p.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from .executors import make_executor
+    from .reproduce import reproduce
+
+    out = _out_root(args.out)
+    if args.executor == "local" and (args.address is not None or args.num_cpus is not None):
+        raise UsageError("--address and --num-cpus need --executor ray")
+    ex = make_executor(args.executor, address=args.address, num_cpus=args.num_cpus)
+    bar: list = []
+
+    def on_task(i: int, n: int, task, seconds: float) -> None:
+        if args.no_progress:
+            return
+        if not bar:
+            bar.append(_bar(n, "reproduce", unit="task"))
+        bar[0].set_postfix_str(task.key.removeprefix("logs/"), refresh=False)
+        bar[0].update(1)
+
+    res = reproduce(out, trials=args.trials, steps=args.steps, quick_mode=args.quick, only=args.only,
+                    ablations=args.ablations, executor=ex, seed=args.seed, chunk=args.chunk,
+                    figures=not args.no_figures, command="torchbamdp " + " ".join(sys.argv[1:]),
+                    progress=_message, on_task=on_task)
+    _close_bars()
+    print(f"report: {res['report']} ({res['ran']} tasks run, {res['skipped']} already complete, "
+          f"{res['seconds']:.1f} s)")
     return 0
 
 
@@ -365,7 +460,7 @@ def _inspect(args: argparse.Namespace) -> int:
         out, sc, run = info["outcome"], info["config"].get("scenario", {}), info["run"]
         tr = out.get("total_reward")
         row = {"file": info["path"], "status": out.get("status", "unfinished"),
-               "steps": out.get("steps", info.get("steps_on_disk")),
+               "steps": out.get("steps", info["topics"].get("/reward", 0)),  # unfinished: complete steps on disk
                "total reward": "-" if tr is None else f"{float(tr):.1f}",
                "model": info["config"].get("model", {}).get("class", sc.get("model")),
                "planner": info["config"].get("planner", {}).get("class"),
@@ -436,6 +531,71 @@ def _recover(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----- tune, fit-noise (handlers in torchbamdp/tuning/commands.py) ----------------------------------------
+
+
+def _add_rollout_gains_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rollout-gains", default=None, metavar="GAINS.json",
+                   help="tuned roll-out policy (torchbamdp tune --out): MCTS values its leaves with it, "
+                        "--planner rollout runs it alone; recorded in the logs' config")
+
+
+def _rollout_gains(args: argparse.Namespace, model):
+    """(policy or None, extra config for the logs) for --rollout-gains."""
+    if getattr(args, "rollout_gains", None) is None:
+        return None, None
+    from .tuning.policies import load_policy
+
+    try:
+        pol = load_policy(args.rollout_gains, model)
+    except ValueError as e:
+        raise UsageError(f"--rollout-gains: {e}") from None
+    return pol, {"rollout_gains": {"path": str(args.rollout_gains), **pol.config_dict()}}
+
+
+def _tune_args(t: argparse.ArgumentParser) -> None:
+    _add_scenario_options(t)
+    t.add_argument("--policy", choices=("position", "belief-feedback"), default="position",
+                   help="position: the paper's roll-out controller (gains kp, kd > 0); belief-feedback: linear "
+                        "in the belief-mean error and the parameter stds (default position)")
+    t.add_argument("--from-logs", default=None, metavar="DIR",
+                   help="start beliefs: every belief logged under DIR (default: the scenario's prior)")
+    t.add_argument("--mode", choices=("belief", "closed_loop"), default="belief",
+                   help="belief: through the belief MDP G, as the tree's roll-outs; closed_loop: true system and "
+                        "filter in the loop (default belief)")
+    t.add_argument("--steps", type=_positive_int("--steps"), default=200, help="optimiser steps (default 200)")
+    t.add_argument("--batch", type=_positive_int("--batch"), default=256, help="beliefs per step (default 256)")
+    t.add_argument("--horizon", type=_positive_int("--horizon"), default=20,
+                   help="roll-out steps (default 20, the planner's depth)")
+    t.add_argument("--discount", type=_number("--discount", float, 1e-9, "a number in (0, 1]", 1.0), default=0.99,
+                   help="discount (default 0.99, the planner's)")
+    t.add_argument("--lr", type=_number("--lr", float, 1e-12, "a positive number", 1e6), default=0.05,
+                   help="learning rate (default 0.05; Adam on log-gains for position)")
+    t.add_argument("--optimizer", choices=("adam", "sgd", "lbfgs"), default="adam", help="(default adam)")
+    t.add_argument("--init-kd", type=_nonneg_float("--init-kd"), default=None,
+                   help="starting velocity gain (default 0.5 for position, whose gains stay positive and cannot "
+                        "leave 0; 0 for belief-feedback)")
+    t.add_argument("--seed", type=_seed(), default=0, help="seed of the tuning draws (default 0); evaluate "
+                                                            "with other seeds")
+    t.add_argument("--out", required=True, metavar="GAINS.json", help="where to write the tuned gains")
+    t.add_argument("--runs-out", default=None, help="folder for the /tuning MCAP log (default "
+                                                     "$TORCHBAMDP_RUNS_DIR or ./runs)")
+    t.add_argument("--no-record", action="store_true", help="do not write the /tuning MCAP log")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    t.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _fit_noise_args(f: argparse.ArgumentParser) -> None:
+    f.add_argument("logs", nargs="+", help="MCAP files or folders of closed-loop runs of one model")
+    f.add_argument("--params", nargs="+", default=["process_noise_std"],
+                   choices=("process_noise_std", "measurement_noise_std", "param_drift_std"),
+                   help="noise fields to fit (default process_noise_std)")
+    f.add_argument("--skip-steps", type=_number("--skip-steps", int, 0, "an integer >= 0"), default=0,
+                   help="leave the first steps' innovations out (still filtered; default 0)")
+    f.add_argument("--json", action="store_true", help='one JSON object: {"process_noise_std": value, ..., '
+                                                       '"stderr": {...}, "at_floor": {...}}')
+
+
 # ----- the table of subcommands -----------------------------------------------------------------------------
 
 Handler = Callable[[argparse.Namespace], int]
@@ -448,6 +608,12 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handle
     "inspect": ("one row per trial log: status, steps, reward, model, planner, seed", _inspect_args, _inspect),
     "plot": ("the paper's figures from logs alone (PNG and PDF)", _plot_args, _plot),
     "recover": ("rewrite every complete step of an unfinished log into a valid file", _recover_args, _recover),
+    "tune": ("tune roll-out gains by gradient through the belief MDP; writes gains.json", _tune_args,
+             "torchbamdp.tuning.commands:tune_command"),
+    "fit-noise": ("maximum-likelihood noise levels (with standard errors) from logged runs", _fit_noise_args,
+                  "torchbamdp.tuning.commands:fit_noise_command"),
+    "reproduce": ("the paper's five experiments on paired seeds: CSVs, logs, figures and report.md with paired "
+                  "statistics; resumable, local or on Ray", _reproduce_args, _reproduce),
 }
 
 

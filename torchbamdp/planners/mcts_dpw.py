@@ -168,8 +168,10 @@ class MCTSDPW:
         model: the system the beliefs are over.
         config: :class:`DPWConfig`.
         filter: the EKF inside G (default ``EKF(model)``).
-        rollout_policy: the roll-out policy (default: ``PositionController(model, rollout_kp, rollout_kd)``);
-            anything with ``action(mean (R, S)) -> (R, U)``.
+        rollout_policy: the roll-out policy, anything with ``action(mean (R, S), cov (R, S, S)) -> (R, U)``
+            and ``config_dict()`` (a tuned :class:`PositionController` or
+            :class:`~torchbamdp.planners.BeliefFeedbackPolicy`); default: ``PositionController`` with the
+            config's ``rollout_kp``/``rollout_kd``.
     """
 
     def __init__(self, model: Model, config: DPWConfig | None = None, *, filter: EKF | None = None,
@@ -177,12 +179,15 @@ class MCTSDPW:
         self.model = model
         self.config = config or DPWConfig()
         self.mdp = BeliefMDP(model, filter)
+        self._custom_rollout = rollout_policy is not None
         self.rollout_policy = rollout_policy if rollout_policy is not None else \
             PositionController(model, self.config.rollout_kp, self.config.rollout_kd)
 
     def config_dict(self) -> dict:
-        return {"class": type(self).__name__, **self.config.to_dict(),
-                "filter": self.mdp.filter.config_dict()}
+        out = {"class": type(self).__name__, **self.config.to_dict(), "filter": self.mdp.filter.config_dict()}
+        if self._custom_rollout:
+            out["rollout_policy"] = self.rollout_policy.config_dict()
+        return out
 
     # ---------------------------------------------------------------------------------------------- helpers
     def _propose(self, mean: Tensor, rng: RowRNG, tag: tuple[int, ...], ka: int) -> Tensor:
@@ -192,7 +197,8 @@ class MCTSDPW:
         acts = (2.0 * u - 1.0) * m.u_max
         if cfg.action_proposal == "uniform":
             return acts
-        pol = self.rollout_policy.action(mean).detach()  # (R, U)
+        with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
+            pol = self.rollout_policy.action(mean)  # (R, U)
         if cfg.action_proposal == "policy_gaussian":
             z = rng.normal(tag + (1,), ka, m.u_dim, dtype=mean.dtype)
             acts = torch.maximum(torch.minimum(pol.unsqueeze(1) + cfg.proposal_std * m.u_max * z, m.u_max),
@@ -229,7 +235,8 @@ class MCTSDPW:
         disc = 1.0
         alive = torch.ones_like(steps, dtype=torch.bool)
         for t in range(horizon):
-            u = self.rollout_policy.action(mean)
+            with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
+                u = self.rollout_policy.action(mean, cov)
             nm, nc, r = self.mdp._generate(mean, cov, u, rng, (_TAG_ROLLOUT, wave, t))
             live = (steps > t) & alive
             ret = ret + torch.where(live, disc * r, torch.zeros_like(r))
@@ -255,7 +262,8 @@ class MCTSDPW:
         disc = 1.0
         alive = torch.ones_like(steps, dtype=torch.bool)
         for t in range(horizon):
-            u = self.rollout_policy.action(s)
+            with torch.no_grad():
+                u = self.rollout_policy.action(s)
             r = m.reward(s, u)
             live = (steps > t) & alive
             ret = ret + torch.where(live, disc * r, torch.zeros_like(r))
