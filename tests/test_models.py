@@ -146,11 +146,8 @@ def test_linear_model_matrix_shape_is_checked():
 
 def test_readme_linear_model_example_runs_in_at_most_15_lines():
     text = (Path(__file__).parents[1] / "README.md").read_text()
-    quick = re.search(r"```python\n(.*?)```", text, re.S).group(1)
-    # the model part of the README's quick start: from the time step to the model's last line
-    block = re.search(r"(dt = .*?\n)check_model\(spring\)", quick, re.S).group(1)
+    block = re.search(r"```python\n(# your own model.*?)```", text, re.S).group(1)
     assert len(block.strip().splitlines()) <= 15
-    block = "import torch\nfrom torchbamdp.models import LinearGaussianModel\n" + block
     ns: dict = {}
     exec(block, ns)
     check_model(ns["spring"])
