@@ -56,6 +56,8 @@ class DoubleIntegrator1D(InverseParams, Model):
                  mass_lower: float = 1.0, param_form: str = "mass", dtype: torch.dtype = torch.float64) -> None:
         if b_form not in B_FORMS:
             raise ValueError(f"b_form: expected one of {B_FORMS}, got {b_form!r}")
+        if not (isinstance(mass_lower, (int, float)) and mass_lower > 0):
+            raise ValueError(f"mass_lower: expected a number > 0 (the dynamics divide by the mass), got {mass_lower!r}")
         self._check_form(param_form)
         self.b_form = b_form
         self.param_form = param_form

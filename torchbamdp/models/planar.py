@@ -63,6 +63,9 @@ class PlanarManipulation(InverseParams, Model):
                  param_lower: float = 1.0, param_form: str = "mass", dtype: torch.dtype = torch.float64) -> None:
         if torque_form not in TORQUE_FORMS:
             raise ValueError(f"torque_form: expected one of {TORQUE_FORMS}, got {torque_form!r}")
+        if not (isinstance(param_lower, (int, float)) and param_lower > 0):
+            raise ValueError(f"param_lower: expected a number > 0 (the dynamics divide by the mass and inertia), "
+                             f"got {param_lower!r}")
         self._check_form(param_form)
         self.torque_form = torque_form
         self.param_form = param_form
