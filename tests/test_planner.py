@@ -191,7 +191,9 @@ def test_closed_loop_paired_and_reproducible():
 
 
 def _mcts_vs_rollout(n, W, trials):
-    sc = tb.default_scenario().replace(process_noise_std=0.1)
+    # the paper's setting (EKF on m), where these margins were measured; with the default EKF on 1/m the
+    # n = 200 margin over 4 trials was +25 +- 232 (docs/results.md, issue 9 item 7)
+    sc = tb.Scenario().replace(process_noise_std=0.1)
     model = sc.make_model()
     kw = dict(trials=trials, steps=40, generator=torch.Generator().manual_seed(11), record=False)
     mcts = tb.simulate(sc, MCTSDPW(model, DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=W)), **kw)
