@@ -104,7 +104,7 @@ class RunLog:
             d[f"true.{n}"] = self.states[:, j]
             d[f"mean.{n}"] = self.means[:, j]
             d[f"std.{n}"] = std[:, j]
-        if self.physical:
+        if self.physical:  # logged per step (after it): NaN at k = 0
             for j, n in enumerate(self.physical["names"]):
                 for k in ("true", "mean", "std"):
                     col = self.physical[k][:, j].astype(np.float64)  # logged after each step: NaN at k = 0
