@@ -93,6 +93,10 @@ class ReferenceDPW:
         return q
 
     def plan(self, belief):
+        with torch.no_grad():  # the roll-out gains may be tunable parameters; nothing here is differentiated
+            return self._plan(belief)
+
+    def _plan(self, belief):
         cfg, m = self.cfg, self.model
         cands = (2.0 * self.rng.uniform((TAG_ROOT_ACTIONS,), cfg.action_slots, m.u_dim, dtype=belief.dtype)[0]
                  - 1.0) * m.u_max

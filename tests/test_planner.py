@@ -193,7 +193,7 @@ def test_closed_loop_paired_and_reproducible():
 
 
 def _mcts_vs_rollout(n, W, trials):
-    sc = tb.default_scenario().replace(process_noise_std=0.1)
+    sc = tb.Scenario(process_noise_std=0.1)  # the paper's literal setting (EKF on the mass m)
     model = sc.make_model()
     kw = dict(trials=trials, steps=40, generator=torch.Generator().manual_seed(11), record=False)
     mcts = tb.simulate(sc, MCTSDPW(model, DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=W)), **kw)
