@@ -64,11 +64,14 @@ def main(argv=None) -> None:
     ap.add_argument("--kd", type=float, default=0.0)
     ap.add_argument("--proposal-std", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--default-scenario", action="store_true",
+                    help="tb.default_scenario() (its parameter form and filter) instead of the paper's literal "
+                         "Scenario() (EKF on the mass m)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    sc = tb.default_scenario().replace(process_noise_std=args.noise)
+    sc = (tb.default_scenario() if args.default_scenario else tb.Scenario()).replace(process_noise_std=args.noise)
     model = sc.make_model()
-    print(f"1D, sigma = {args.noise}, n = {args.iterations}, {args.trials} trials x {args.steps} steps, seed "
+    print(f"1D ({'default_scenario()' if args.default_scenario else 'Scenario(), EKF on m'}), sigma = {args.noise}, n = {args.iterations}, {args.trials} trials x {args.steps} steps, seed "
           f"{args.seed}, roll-out gains kp = {args.kp}, kd = {args.kd}", flush=True)
     totals, dists = {}, {}
     for v in args.variants:

@@ -190,15 +190,15 @@ class MCTSDPW:
         return out
 
     # ---------------------------------------------------------------------------------------------- helpers
-    def _propose(self, mean: Tensor, rng: RowRNG, tag: tuple[int, ...], ka: int) -> Tensor:
-        """Ka candidate actions (R, Ka, U) for nodes with belief means ``mean`` (R, S)."""
+    def _propose(self, mean: Tensor, cov: Tensor, rng: RowRNG, tag: tuple[int, ...], ka: int) -> Tensor:
+        """Ka candidate actions (R, Ka, U) for nodes with beliefs ``mean`` (R, S), ``cov`` (R, S, S)."""
         cfg, m = self.config, self.model
         u = rng.uniform(tag, ka, m.u_dim, dtype=mean.dtype)
         acts = (2.0 * u - 1.0) * m.u_max
         if cfg.action_proposal == "uniform":
             return acts
         with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
-            pol = self.rollout_policy.action(mean)  # (R, U)
+            pol = self.rollout_policy.action(mean, cov)  # (R, U), as in the belief roll-out
         if cfg.action_proposal == "policy_gaussian":
             z = rng.normal(tag + (1,), ka, m.u_dim, dtype=mean.dtype)
             acts = torch.maximum(torch.minimum(pol.unsqueeze(1) + cfg.proposal_std * m.u_max * z, m.u_max),
@@ -456,7 +456,7 @@ class MCTSDPW:
         m1 = torch.where(ok.unsqueeze(1), m1, pm)
         c1 = torch.where(ok.view(-1, 1, 1), c1, pc)
         t.mean[nf], t.cov[nf], t.reward[nf] = m1, c1, r1
-        t.actions[nf] = self._propose(m1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
+        t.actions[nf] = self._propose(m1, c1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
         steps = left if cfg.rollout_depth is None else torch.full_like(left, cfg.rollout_depth)
         bad = ~ok
         pess = torch.zeros_like(r1)
@@ -549,7 +549,7 @@ class MCTSDPW:
         base = tree.base
         tree.mean[base] = belief.mean
         tree.cov[base] = belief.cov
-        tree.actions[base] = self._propose(belief.mean, rng, (_TAG_ROOT_ACTIONS,), Ka)
+        tree.actions[base] = self._propose(belief.mean, belief.cov, rng, (_TAG_ROOT_ACTIONS,), Ka)
         if in_flight:  # the root's own value estimate v0, the prior of its in-flight-only edges
             tree.vsum[base] = self._rollout(belief.mean, belief.cov, torch.full((B,), D if cfg.rollout_depth is None
                                             else cfg.rollout_depth, dtype=torch.int64, device=dev), rng,
