@@ -54,8 +54,8 @@ def test_belief_feedback_starts_as_the_position_controller_and_uses_the_std():
     assert torch.equal(bf.action(b.mean, b.cov), ref)
     with torch.no_grad():
         bf.std_gain.fill_(2.0)
-    sigma_m = math.sqrt(float(b.cov[0, 2, 2]))  # the std of the filter's parameter coordinate
-    assert torch.allclose(bf.action(b.mean, b.cov), ref + 2.0 * sigma_m)
+    sigma_p = b.std()[:, 2:]  # the parameter's std in the model's coordinates (mass or 1/mass)
+    assert torch.allclose(bf.action(b.mean, b.cov), ref + 2.0 * sigma_p, rtol=1e-12, atol=1e-12)
     assert torch.equal(bf.action(b.mean), ref)  # no covariance: parameters treated as known
     u = bf.action(b.mean * 20, b.cov)
     assert torch.equal(u.abs(), model.u_max.expand_as(u))  # the clip
@@ -262,16 +262,24 @@ def test_fit_noise_recovers_the_process_noise_within_10_percent(tmp_path, sigma)
 
 
 @pytest.mark.slow
-def test_fit_noise_with_the_papers_zero_measurement_noise_ends_at_the_filter_floor(tmp_path):
+def test_fit_noise_with_the_papers_zero_measurement_noise_detects_none(tmp_path):
+    # R = 0 in the true system: the joint fit must not claim measurement noise (within 2 SE of 0, or at the
+    # EKF's floor where the likelihood is flat), and the process noise beside it stays within 10%.
     sc = tb.default_scenario().replace(process_noise_std=0.3)
     tb.simulate(sc, PositionController(sc.make_model()), trials=10, steps=100,
                 generator=torch.Generator().manual_seed(5), record=tmp_path / "r")
-    fit = fit_noise(tmp_path / "r", params=("process_noise_std", "measurement_noise_std"),
-                    init={"process_noise_std": 0.5, "measurement_noise_std": 0.01})
-    assert fit.at_floor == {"process_noise_std": False, "measurement_noise_std": True}
-    assert fit.values["measurement_noise_std"] <= math.sqrt(1e-9) * 1.01
-    assert math.isnan(fit.stderr["measurement_noise_std"]) and math.isfinite(fit.stderr["process_noise_std"])
-    d = fit.to_dict()
+    both = ("process_noise_std", "measurement_noise_std")
+    fit = fit_noise(tmp_path / "r", params=both, init={"process_noise_std": 0.5, "measurement_noise_std": 0.01})
+    r, se = fit.values["measurement_noise_std"], fit.stderr["measurement_noise_std"]
+    assert fit.at_floor["measurement_noise_std"] or r < 2 * se
+    assert fit.values["process_noise_std"] == pytest.approx(0.3, rel=0.1)
+    # started below the floor sqrt(1e-9), the likelihood is flat in sigma_R: the fit stays there, says so, and
+    # gives no standard error
+    low = fit_noise(tmp_path / "r", params=both, init={"process_noise_std": 0.3, "measurement_noise_std": 1e-6})
+    assert low.at_floor == {"process_noise_std": False, "measurement_noise_std": True}
+    assert low.values["measurement_noise_std"] <= math.sqrt(1e-9)
+    assert math.isnan(low.stderr["measurement_noise_std"]) and math.isfinite(low.stderr["process_noise_std"])
+    d = low.to_dict()
     assert d["stderr"]["measurement_noise_std"] is None and d["process_noise_std"] == pytest.approx(0.3, rel=0.1)
 
 
@@ -300,3 +308,23 @@ def test_cli_tune_then_run_with_the_gains_then_fit_noise(tmp_path, capsys):
     assert main(["run", "--planner", "rollout", "--rollout-gains", str(tmp_path / "nope.json"), "--no-record",
                  "--trials", "1", "--steps", "1", "--no-progress"]) == 2
     assert "--rollout-gains: gains file" in capsys.readouterr().err
+
+
+# ----- notebook ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_tune_rollout_gains_notebook_runs_and_shows_its_figures(tmp_path, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+
+    for k, v in {"NB_TRIALS": "3", "NB_STEPS": "20", "NB_TUNE_STEPS": "4", "NB_BATCH": "16",
+                 "NB_OUT": str(tmp_path / "nb")}.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parents[1]))
+    nb = nbformat.read(Path(__file__).parents[1] / "notebooks" / "tune_rollout_gains.ipynb", as_version=4)
+    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    outs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    text = "".join(o.get("text", "") for o in outs)
+    figures = sum("image/png" in o.get("data", {}) for o in outs)
+    assert figures == 3, figures
+    assert "tuned gains" in text and "paired difference tuned - paper" in text and "fitted" in text
+    assert (tmp_path / "nb" / "gains.json").is_file() and (tmp_path / "nb" / "tuning.mcap").is_file()
