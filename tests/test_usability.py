@@ -356,6 +356,7 @@ CLI_CASES = [
     (["run", "--out", "/proc/no/such/folder", "--trials", "1", "--steps", "1"], "--out /proc/no/such/folder"),
     (["run", "--model", "no_such_pkg.mod:Model"], "--model"),
     (["run", "--model", "foo"], "--model"),
+    (["run", "--model", "torchbamdp.models:LinearGaussianModel"], "cannot build 'LinearGaussianModel'"),  # needs A, B, C
     (["sweep", "1d-l1-vs-l2", "--iterations", "0"], "--iterations"),
     (["sweep", {**_OK, "values": 5}], '"values": expected a non-empty list'),
     (["sweep", {**_OK, "values": []}], '"values": expected a non-empty list'),

@@ -56,7 +56,12 @@ def _call_factory(factory: Callable[..., Model], kwargs: dict) -> Model:
             kwargs = {k: v for k, v in kwargs.items() if k in names}
     except (TypeError, ValueError):  # builtins without a signature: pass everything
         pass
-    model = factory(**kwargs)
+    try:
+        model = factory(**kwargs)
+    except TypeError as e:  # e.g. required constructor arguments: name the model, not an internal frame
+        raise ValueError(f"model: cannot build {getattr(factory, '__name__', factory)!r} from the scenario's "
+                         f"keywords {sorted(kwargs)} ({e}); pass a Model instance or a factory whose arguments "
+                         f"all have defaults") from e
     if not isinstance(model, Model):
         raise ValueError(f"model: the factory {getattr(factory, '__name__', factory)!r} returned "
                          f"{type(model).__name__}, expected a torchbamdp.models.Model")
