@@ -57,8 +57,12 @@ def tune_command(args: argparse.Namespace) -> int:
     print(f"policy {type(res.policy).__name__} ({args.mode}, horizon {args.horizon}, {args.steps} steps x "
           f"{args.batch} beliefs)")
     print(f"validation return: start {res.initial_return:.1f} -> best {res.best_return:.1f} (step {res.best_step})")
+    import numpy as np
+
     for k, v in res.params.items():
-        print(f"  {k} = {json.dumps(v)}")
+        a = np.asarray(v)
+        print(f"  {k} = {json.dumps(v)}" if a.size <= 8 else f"  {k}: {' x '.join(map(str, a.shape))} array, "
+              f"|max| {np.abs(a).max():.3g} (see {args.out})")
     print(f"gains: {path}")
     if res.log_path:
         print(f"log: {res.log_path}")
@@ -77,7 +81,7 @@ def fit_noise_command(args: argparse.Namespace) -> int:
     try:
         fit = fit_noise(args.logs, params=tuple(args.params), skip_steps=args.skip_steps)
     except LogError as e:
-        raise UsageError(f"{args.logs}: {e}") from None
+        raise UsageError(str(e)) from None
     d = fit.to_dict()
     if args.json:
         print(json.dumps(d, allow_nan=False))
