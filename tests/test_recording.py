@@ -51,8 +51,12 @@ def test_round_trip_equals_the_trajectory(tmp_path):
         q = log.planner[0]
         assert len(q["root_q"]) == DPWConfig.paper_1d(n_iterations=20).action_slots and q["tree_size"] == 21
         df = read_run(p, dataframe=True)
-        assert len(df) == 7 and "mean.m" in df.columns and "u.f" in df.columns  # t = 0 .. 6
-        np.testing.assert_array_equal(df["true.m"].to_numpy(), tr.states[i, :, 2].numpy())
+        # t = 0 .. 6; the default filters 1/m (param_form="inverse"), the physical mass is reported beside it
+        assert len(df) == 7 and "mean.inv_m" in df.columns and "u.f" in df.columns
+        np.testing.assert_array_equal(df["true.inv_m"].to_numpy(), tr.states[i, :, 2].numpy())
+        np.testing.assert_allclose(df["physical_true.m"].to_numpy()[1:], 1.0 / tr.states[i, 1:, 2].numpy(),
+                                   rtol=1e-12)
+        assert np.isnan(df["physical_mean.m"].iloc[0]) and np.isfinite(df["physical_mean.m"].iloc[1:]).all()
         assert df["time_s"].iloc[0] == 0.0 and df["step"].iloc[0] == 0 and np.isnan(df["u.f"].iloc[-1])
         np.testing.assert_array_equal(df["u.f"].to_numpy()[:-1], tr.actions[i, :, 0].numpy())
 
@@ -113,7 +117,7 @@ def _run_child(folder: Path, sig: int, wait_steps: int = 6) -> None:
     assert seen >= wait_steps
 
 
-def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path):
+def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path, capsys):
     _run_child(tmp_path / "killed", signal.SIGKILL)
     path = tmp_path / "killed" / "trial_001.mcap"
     log = read_run(path)
@@ -121,6 +125,11 @@ def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path):
     assert log.steps >= 5  # every step reported before the kill is readable
     table = load_runs(tmp_path / "killed")
     assert set(table["status"]) == {"unfinished"}
+    from torchbamdp.cli import main
+
+    assert main(["inspect", str(path)]) == 0  # one row: unfinished, the complete steps on disk, no reward
+    row = capsys.readouterr().out.strip().splitlines()[1].split()
+    assert row[1] == "unfinished" and int(row[2]) >= log.steps and row[3] == "-"
     fixed = recover(path)
     back = read_run(fixed)
     assert back.complete and back.outcome["status"] == "recovered" and back.steps == log.steps
@@ -150,7 +159,7 @@ def _wait_for_a_step_on_disk(folder: Path, proc, deadline_s: float = 300.0) -> N
 
 def test_sigterm_in_the_cli_marks_the_run_interrupted(tmp_path):
     code = ("import sys; from torchbamdp.cli import main; "
-            "sys.exit(main(['run', '--planner', 'mcts', '--iterations', '20', '--trials', '2', '--steps', '100000', "
+            "sys.exit(main(['run', '--planner', 'rollout', '--trials', '2', '--steps', '1000000', "
             f"'--no-progress', '--out', {str(tmp_path)!r}]))")
     p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     _wait_for_a_step_on_disk(tmp_path, p)

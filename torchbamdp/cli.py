@@ -251,14 +251,21 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UsageError(f"--planner {args.planner}: {e}") from None
     label = args.planner
-    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
+    bar = None
 
     def progress(t: int, rec: dict) -> None:
         if bar is not None:
             bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/step", refresh=False)
             bar.update(1)
 
+    from .simulation import _check_memory
+
+    try:
+        _check_memory(args.trials, args.steps, model.s_dim)
+    except ValueError as e:
+        raise UsageError(f"--trials {args.trials} --steps {args.steps}: {e}") from None
     root = None if args.no_record else _out_root(args.out)
+    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
     tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label, filter=flt,
                   on_step=progress, record=not args.no_record, runs_dir=root,
                   extra_config=gains_cfg)
@@ -453,7 +460,7 @@ def _inspect(args: argparse.Namespace) -> int:
         out, sc, run = info["outcome"], info["config"].get("scenario", {}), info["run"]
         tr = out.get("total_reward")
         row = {"file": info["path"], "status": out.get("status", "unfinished"),
-               "steps": out.get("steps", info.get("steps_on_disk")),
+               "steps": out.get("steps", info["topics"].get("/reward", 0)),  # unfinished: complete steps on disk
                "total reward": "-" if tr is None else f"{float(tr):.1f}",
                "model": info["config"].get("model", {}).get("class", sc.get("model")),
                "planner": info["config"].get("planner", {}).get("class"),

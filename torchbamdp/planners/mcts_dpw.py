@@ -197,7 +197,8 @@ class MCTSDPW:
         acts = (2.0 * u - 1.0) * m.u_max
         if cfg.action_proposal == "uniform":
             return acts
-        pol = self.rollout_policy.action(mean).detach()  # (R, U)
+        with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
+            pol = self.rollout_policy.action(mean)  # (R, U)
         if cfg.action_proposal == "policy_gaussian":
             z = rng.normal(tag + (1,), ka, m.u_dim, dtype=mean.dtype)
             acts = torch.maximum(torch.minimum(pol.unsqueeze(1) + cfg.proposal_std * m.u_max * z, m.u_max),
@@ -261,7 +262,8 @@ class MCTSDPW:
         disc = 1.0
         alive = torch.ones_like(steps, dtype=torch.bool)
         for t in range(horizon):
-            u = self.rollout_policy.action(s)
+            with torch.no_grad():
+                u = self.rollout_policy.action(s)
             r = m.reward(s, u)
             live = (steps > t) & alive
             ret = ret + torch.where(live, disc * r, torch.zeros_like(r))
@@ -520,6 +522,12 @@ class MCTSDPW:
             ``root_unreturned`` (B, waves, Ka): descents of each wave to each root action that had no
             completed return when chosen, ``plan_time_s`` (float).
         """
+        # The search is not differentiated: no graph through the tree even when the roll-out gains or the model
+        # require grad (the EKF's Jacobians enable grad locally).
+        with torch.no_grad():
+            return self._plan(belief, generator, row_ids, return_tree)
+
+    def _plan(self, belief: Belief, generator, row_ids, return_tree: bool) -> PlanResult:
         t_start = time.perf_counter()
         cfg, m = self.config, self.model
         if not isinstance(belief, Belief):
