@@ -58,6 +58,8 @@ def main() -> None:
     ap.add_argument("--no-rollouts", action="store_true", help="do not evaluate the roll-out policies alone")
     ap.add_argument("--gains-from", default=None, help="reuse DIR/gains_<policy>_sigma<s>.json of an earlier run "
                                                         "instead of tuning")
+    ap.add_argument("--mcts-proposal", default=None, help="DPWConfig.action_proposal for MCTS (default: the "
+                                                           "preset's, uniform)")
     ap.add_argument("--mcts-rollouts", nargs="+", default=["paper", "tuned-position", "tuned-belief-feedback"],
                     help="which roll-out policies MCTS is run with")
     a = ap.parse_args()
@@ -110,8 +112,10 @@ def main() -> None:
             run("mpc", make_planner("mpc", model), a.trials)
         if a.mcts_n > 0:
             for name, pol in ((k, policies[k]) for k in a.mcts_rollouts):
-                run(f"mcts n={a.mcts_n} rollout {name}", make_planner("mcts", model, iterations=a.mcts_n,
-                                                                       rollout_policy=pol),
+                extra = {} if a.mcts_proposal is None else {"action_proposal": a.mcts_proposal}
+                tag = "" if a.mcts_proposal is None else f" {a.mcts_proposal}"
+                run(f"mcts n={a.mcts_n}{tag} rollout {name}", make_planner("mcts", model, iterations=a.mcts_n,
+                                                                            rollout_policy=pol, **extra),
                     a.mcts_trials or a.trials)
         with open(out / f"totals_sigma{sigma:g}.json", "w") as fh:  # per-trial totals, for later pairing
             json.dump({k: v.tolist() for k, v in results.items()}, fh)
