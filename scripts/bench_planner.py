@@ -7,6 +7,7 @@
     python scripts/bench_planner.py --compile-times                                # numba kernel cold/warm load
     python scripts/bench_planner.py --seq 1d:200                                   # one sequential numpy config
     python scripts/bench_planner.py --split                                        # wave split only
+    python scripts/bench_planner.py --compiled-rollout 1d:2000:100:30              # eager vs compiled roll-out
 
 Measured, with torch.set_num_threads(1) (and OMP/MKL threads 1): milliseconds per planning step per tree = the
 wall time of one ``MCTSDPW.plan(belief, generator=torch.Generator().manual_seed(k))`` call divided by B, median
@@ -292,6 +293,55 @@ def _fmt(x, spec=".2f"):
     return "—" if x is None else format(x, spec)
 
 
+def run_compiled_rollout(spec: str, repeats: int) -> dict:
+    """Eager vs compiled belief roll-out (``TORCHBAMDP_COMPILE``) in this process, interleaved: ms per tree-step
+    of the whole plan call and of its ``_rollout`` calls, the first compiled call's time (the compile, cold or
+    from the inductor cache), and whether both plans chose the same action."""
+    preset, n, W, B = spec.split(":")[:4]
+    n, W, B = int(n), int(W), int(B)
+    torch, planner, belief, *_ = _planner(preset, n, W, B, "auto", "belief")
+    acc = {"t": 0.0}
+    ro = planner._rollout
+
+    def timed(*a, **k):
+        t = time.perf_counter()
+        try:
+            return ro(*a, **k)
+        finally:
+            acc["t"] += time.perf_counter() - t
+
+    planner._rollout = timed
+
+    def one(flag: str, seed: int):
+        os.environ["TORCHBAMDP_COMPILE"] = flag
+        acc["t"] = 0.0
+        t = time.perf_counter()
+        res = planner.plan(belief, generator=torch.Generator().manual_seed(seed))
+        return time.perf_counter() - t, acc["t"], res
+
+    one("0", 99)  # eager warm-up
+    t = time.perf_counter()
+    os.environ["TORCHBAMDP_COMPILE"] = "1"
+    planner._compiled_rollout()
+    first = one("1", 99)[0]
+    first_s = time.perf_counter() - t
+    rows = {"0": [], "1": []}
+    same = True
+    for k in range(repeats):
+        got = {}
+        for flag in ("0", "1"):
+            tot, rol, res = one(flag, k)
+            rows[flag].append((tot, rol))
+            got[flag] = res
+        same &= bool(torch.allclose(got["0"].action, got["1"].action, rtol=0, atol=1e-9))
+    med = {f: (statistics.median(r[0] for r in v), statistics.median(r[1] for r in v)) for f, v in rows.items()}
+    return dict(spec=spec, repeats=repeats, first_compiled_call_s=first_s, first_plan_s=first,
+                eager_tree_ms=1e3 * med["0"][0] / B, compiled_tree_ms=1e3 * med["1"][0] / B,
+                eager_rollout_tree_ms=1e3 * med["0"][1] / B, compiled_rollout_tree_ms=1e3 * med["1"][1] / B,
+                rollout_speedup=med["0"][1] / med["1"][1], plan_speedup=med["0"][0] / med["1"][0],
+                same_actions=same)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--one", help="preset:n:W:B, run in this process and print a RESULT line")
@@ -301,7 +351,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="at most 1 timed call (+1 warm-up under 10 s)")
     ap.add_argument("--max-call-s", type=float, default=150.0, help="skip a configuration estimated above this")
     ap.add_argument("--budget-s", type=float, default=720.0, help="skip what would end past this total wall time")
+    ap.add_argument("--compiled-rollout", metavar="PRESET:N:W:B", nargs="?", const="1d:2000:100:30",
+                    help="eager vs compiled belief roll-out side by side in one process (default 1d:2000:100:30)")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of --compiled-rollout")
     args = ap.parse_args(argv)
+    if args.compiled_rollout:
+        print(json.dumps(run_compiled_rollout(args.compiled_rollout, args.repeats)), flush=True)
+        return 0
     if args.one:
         print("RESULT " + json.dumps(run_one(args.one, args.quick, args.max_call_s)), flush=True)
         return 0

@@ -414,3 +414,55 @@ def test_gains_that_require_grad_plan_like_plain_ones():
     tuned = MCTSDPW(model, cfg, rollout_policy=pol).plan(sc.initial_belief(2), generator=torch.Generator().manual_seed(0))
     assert torch.equal(plain.action, tuned.action) and torch.equal(plain.value, tuned.value)
     assert not tuned.value.requires_grad
+
+
+def _fused_vs_eager_returns(scenario: str, R: int, monkeypatch, *, compiled: bool):
+    """Roll-out returns (eager, fused) from the same beliefs and RowRNG: the fused step of
+    torchbamdp.planners._compiled_rollout, run uncompiled (fast) or through torch.compile (slow: a cold compile)."""
+    from torchbamdp.planners import _compiled_rollout as cr
+    from torchbamdp.random import RowRNG
+    sc = tb.default_scenario(scenario)
+    model = sc.make_model()
+    cfg = DPWConfig.paper_planar() if model.u_dim > 1 else DPWConfig.paper_1d()
+    pl = MCTSDPW(model, cfg)
+    b = sc.initial_belief(R)
+    rng = RowRNG.from_generator(torch.Generator().manual_seed(0), R)
+    steps = torch.arange(R) % 21  # varied roll-out lengths, some 0
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
+    assert pl._compiled_rollout() is None  # the default is eager
+    eager = pl._rollout(b.mean, b.cov, steps, rng, 3)
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    comp = pl._compiled_rollout()
+    assert isinstance(comp, cr.CompiledRollout)
+    if not compiled:
+        comp._fn = cr.rollout_step
+    fused = pl._rollout(b.mean, b.cov, steps, rng, 3)
+    return eager, fused
+
+
+def _assert_returns_match(eager, fused, scenario):
+    if scenario == "double-integrator":
+        torch.testing.assert_close(fused, eager, rtol=0, atol=1e-10)
+        return
+    # planar: a few rows' belief roll-outs blow up (|return| up to ~1e19, the eager ones too), where any rounding
+    # difference changes the value; every other row agrees to 1e-10 relative
+    sane = eager.abs() < 1e6
+    assert int(sane.sum()) >= 0.9 * eager.numel()
+    torch.testing.assert_close(fused[sane], eager[sane], rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("scenario", ["double-integrator", "planar-manipulation"])
+def test_fused_rollout_step_equals_eager(scenario, monkeypatch):
+    # The fused, side-effect-free step (draws passed in, jacfwd Jacobians, no data-dependent branch), run
+    # uncompiled: the same returns as the eager roll-out (fast; no compile).
+    eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=False)
+    _assert_returns_match(eager, fused, scenario)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["double-integrator", "planar-manipulation"])
+def test_compiled_rollout_equals_eager(scenario, monkeypatch):
+    # torch.compile of the fused step (cold compile 13-90 s: slow): returns equal the eager ones.
+    pytest.importorskip("torch._inductor")
+    eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=True)
+    _assert_returns_match(eager, fused, scenario)

@@ -225,6 +225,17 @@ class MCTSDPW:
         geo = k if g == 1.0 else (1.0 - g ** k) / (1.0 - g)
         return self._worst_reward(mean) * geo
 
+    def _compiled_rollout(self):
+        """The compiled roll-out step (:mod:`._compiled_rollout`) when ``TORCHBAMDP_COMPILE=1`` asks for it and
+        it computes what the eager step does, else None (eager, the reference)."""
+        from ._compiled_rollout import CompiledRollout, compile_requested
+        if not compile_requested() or not CompiledRollout.usable(self):
+            return None
+        comp = self.__dict__.get("_compiled")
+        if comp is None:
+            comp = self.__dict__["_compiled"] = CompiledRollout(self)
+        return comp
+
     def _rollout(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int) -> Tensor:
         """Discounted return (R,) of the roll-out policy for ``steps`` (R,) steps from each belief."""
         if self.config.rollout_mode == "state":
@@ -234,13 +245,19 @@ class MCTSDPW:
         horizon = int(steps.max()) if steps.numel() else 0
         disc = 1.0
         alive = torch.ones_like(steps, dtype=torch.bool)
+        comp = self._compiled_rollout()
         for t in range(horizon):
-            with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
-                u = self.rollout_policy.action(mean, cov)
-            nm, nc, r = self.mdp._generate(mean, cov, u, rng, (_TAG_ROLLOUT, wave, t))
+            fell_back = True
+            if comp is not None:  # the compiled step; a rare eigh/LU fallback redoes the step eagerly
+                nm, nc, r, ok, fb = comp.step(mean, cov, rng, (_TAG_ROLLOUT, wave, t))
+                fell_back = bool(fb)
+            if fell_back:
+                with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
+                    u = self.rollout_policy.action(mean, cov)
+                nm, nc, r = self.mdp._generate(mean, cov, u, rng, (_TAG_ROLLOUT, wave, t))
+                ok = valid_moments(nm, nc)
             live = (steps > t) & alive
             ret = ret + torch.where(live, disc * r, torch.zeros_like(r))
-            ok = valid_moments(nm, nc)
             broke = live & ~ok & (steps > t + 1)
             if bool(broke.any()):  # the rest of a diverged roll-out is valued pessimistically
                 ret = ret + torch.where(broke, disc * gamma * self._pessimistic(mean, steps - t - 1),
