@@ -440,15 +440,15 @@ def _fused_vs_eager_returns(scenario: str, R: int, monkeypatch, *, compiled: boo
     return eager, fused
 
 
-def _assert_returns_match(eager, fused, scenario):
+def _assert_returns_match(eager, fused, scenario, *, planar_rtol=1e-10):
     if scenario == "double-integrator":
         torch.testing.assert_close(fused, eager, rtol=0, atol=1e-10)
         return
     # planar: a few rows' belief roll-outs blow up (|return| up to ~1e19, the eager ones too), where any rounding
-    # difference changes the value; every other row agrees to 1e-10 relative
+    # difference changes the value; every other row agrees to planar_rtol relative
     sane = eager.abs() < 1e6
     assert int(sane.sum()) >= 0.9 * eager.numel()
-    torch.testing.assert_close(fused[sane], eager[sane], rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(fused[sane], eager[sane], rtol=planar_rtol, atol=1e-10)
 
 
 @pytest.mark.parametrize("scenario", ["double-integrator", "planar-manipulation"])
@@ -462,7 +462,10 @@ def test_fused_rollout_step_equals_eager(scenario, monkeypatch):
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["double-integrator", "planar-manipulation"])
 def test_compiled_rollout_equals_eager(scenario, monkeypatch):
-    # torch.compile of the fused step (cold compile 13-90 s: slow): returns equal the eager ones.
+    # torch.compile of the fused step (cold compile 13-90 s: slow): returns equal the eager ones, 1D to 1e-10.
+    # Planar to 1e-7 relative only: inductor's fused kernels round differently (measured up to 9e-9 relative
+    # on 8 of 196 rows), and the planar EKF update with R ~ 0 (S's condition ~1e9) amplifies it; the
+    # uncompiled fused step above is bit-identical to the eager one there.
     pytest.importorskip("torch._inductor")
     eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=True)
-    _assert_returns_match(eager, fused, scenario)
+    _assert_returns_match(eager, fused, scenario, planar_rtol=1e-7)
