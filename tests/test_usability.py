@@ -303,6 +303,19 @@ def test_inspect_prints_one_row_per_trial_and_json(tmp_path, capsys):
     assert len(infos) == 3 and all(i["run"]["seed"] == 9 and i["outcome"]["status"] == "complete" for i in infos)
 
 
+def test_inspect_lists_the_good_logs_beside_an_unreadable_file(tmp_path, capsys):
+    """A full disk can leave a headerless trial file; the folder's other logs stay listed, the bad one is named."""
+    sc = tb.default_scenario()
+    tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=3, record=tmp_path / "r")
+    (tmp_path / "r" / "trial_009.mcap").write_bytes(b"")  # what a full disk leaves
+    assert main(["inspect", str(tmp_path)]) == 0
+    cap = capsys.readouterr()
+    assert len(cap.out.strip().splitlines()) == 3 and "trial_009.mcap" not in cap.out
+    assert cap.err.strip().splitlines() == [f"torchbamdp: warning: skipped {tmp_path / 'r' / 'trial_009.mcap'}: "
+                                            "not an MCAP file (bad magic bytes)"]
+    assert main(["inspect", str(tmp_path / "r" / "trial_009.mcap")]) == 2  # nothing readable: an error
+
+
 def test_interrupt_message_starts_on_its_own_line(tmp_path, capsys, monkeypatch):
     import torchbamdp.simulation as simulation
 

@@ -447,9 +447,19 @@ def _inspect(args: argparse.Namespace) -> int:
     from .recording import LogError, find_logs, inspect_log
 
     try:
-        infos = [inspect_log(p) for p in find_logs(args.paths)]
+        paths = find_logs(args.paths)
     except LogError as e:
         raise UsageError(str(e)) from None
+    infos, bad = [], []
+    for p in paths:  # one unreadable file (a full disk, a stray file) does not hide the folder's good logs
+        try:
+            infos.append(inspect_log(p))
+        except LogError as e:
+            bad.append(str(e))
+    if not infos:
+        raise UsageError(bad[0])
+    for msg in bad:
+        _message(f"torchbamdp: warning: skipped {msg}")
     if args.json:
         print(json.dumps(infos, allow_nan=False, default=str))
         return 0
