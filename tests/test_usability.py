@@ -316,6 +316,16 @@ def test_inspect_lists_the_good_logs_beside_an_unreadable_file(tmp_path, capsys)
     assert main(["inspect", str(tmp_path / "r" / "trial_009.mcap")]) == 2  # nothing readable: an error
 
 
+def test_planning_time_unit_says_per_trial_beside_the_bars_batched_step_rate(capsys):
+    """tqdm's rate is per batched step (s/step); the postfix and the table give ms per step and trial: the
+    labels must not both say "step" for numbers three orders apart at 500 trials."""
+    assert main(["run", "--planner", "rollout", "--trials", "3", "--steps", "2", "--no-record"]) == 0
+    cap = capsys.readouterr()
+    assert "ms/trial-step" in cap.err and " ms/step" not in cap.err
+    header, row = cap.out.strip().splitlines()[:2]
+    assert header.split()[-1] == "ms/trial-step" and float(row.split()[-1]) >= 0
+
+
 def test_interrupt_message_starts_on_its_own_line(tmp_path, capsys, monkeypatch):
     import torchbamdp.simulation as simulation
 

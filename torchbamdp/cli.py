@@ -255,7 +255,7 @@ def _run(args: argparse.Namespace) -> int:
 
     def progress(t: int, rec: dict) -> None:
         if bar is not None:
-            bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/step", refresh=False)
+            bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/trial-step", refresh=False)
             bar.update(1)
 
     from .simulation import _check_memory
@@ -280,9 +280,10 @@ def _run(args: argparse.Namespace) -> int:
     else:
         sem = "nan" if summary["sem"] is None else f"{summary['sem']:.1f}"
         name = sc.model_label
-        print(f"{'model':<20} {'planner':<8} {'trials':>6} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
-        print(f"{name:<20} {label:<8} {args.trials:>6} {tr.mean_total_reward:>18.1f} {sem:>9} "
-              f"{tr.ms_per_step:>9.2f}")
+        w = max(20, len(name))  # the planning time is per step and trial (the bar's s/step is per batched step)
+        print(f"{'model':<{w}} {'planner':<8} {'trials':>6} {'mean total reward':>18} {'sem':>9} {'ms/trial-step':>13}")
+        print(f"{name:<{w}} {label:<8} {args.trials:>6} {tr.mean_total_reward:>18.1f} {sem:>9} "
+              f"{tr.ms_per_step:>13.2f}")
         if files:
             print(f"logs: {os.path.dirname(files[0])}")
     return 0
@@ -366,10 +367,10 @@ def _sweep(args: argparse.Namespace) -> int:
             steps_bar.pop().close()
         cases.update(n_runs - cases.n)
     _close_bars()
-    print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
+    print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/trial-step':>13}")
     for r in rows:
         print(f"{r['swept']:<18} {r['x']:>10.4g} {r['planner']:<14} {r['mean_total_reward']:>18.1f} "
-              f"{r['sem']:>9.1f} {r['ms_per_step']:>9.2f}")
+              f"{r['sem']:>9.1f} {r['ms_per_step']:>13.2f}")
     if csv_path is not None:
         print(f"table: {csv_path}")
     return 0
