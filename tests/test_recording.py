@@ -56,7 +56,7 @@ def test_round_trip_equals_the_trajectory(tmp_path):
         np.testing.assert_array_equal(df["true.inv_m"].to_numpy(), tr.states[i, :, 2].numpy())
         np.testing.assert_allclose(df["physical_true.m"].to_numpy()[1:], 1.0 / tr.states[i, 1:, 2].numpy(),
                                    rtol=1e-12)
-        assert np.isnan(df["physical_mean.m"].iloc[0]) and np.isfinite(df["physical_mean.m"].iloc[1:]).all()
+        assert np.isfinite(df["physical_mean.m"]).all()  # k = 0 too: the prior, from the run metadata
         assert df["time_s"].iloc[0] == 0.0 and df["step"].iloc[0] == 0 and np.isnan(df["u.f"].iloc[-1])
         np.testing.assert_array_equal(df["u.f"].to_numpy()[:-1], tr.actions[i, :, 0].numpy())
 

@@ -466,3 +466,22 @@ def test_profile_figure_labels_come_from_the_model(tmp_path):
     fig = profile_figure([read_run(p) for p in tr.log_paths])
     assert [a.get_ylabel() for a in fig.axes] == ["p (position)", "v (velocity)", "f (action)", "m estimate"]
     assert len(fig.axes[0].lines) == 2
+
+
+def test_physical_parameters_include_the_prior_at_k0(tmp_path):
+    """to_dataframe keeps t = 0 for the physical parameters too (the prior), and the profile's parameter
+    panel starts at t = 0 (it started one step late)."""
+    from torchbamdp.plots import profile_figure
+
+    sc = tb.default_scenario()  # the mass filter runs in 1/m: the physical m is the delta-method transform
+    tr = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=3, record=tmp_path / "r")
+    log = read_run(tr.log_paths[0])
+    df = log.to_dataframe()
+    assert len(df) == 4 and np.isfinite(df["physical_mean.m"]).all() and np.isfinite(df["physical_std.m"]).all()
+    m0, s0 = sc.make_model().physical_params(tr.means[:, 0], tr.covs[:, 0])
+    assert df["physical_mean.m"][0] == pytest.approx(float(m0[0, 0])) and df["physical_std.m"][0] == pytest.approx(
+        float(s0[0, 0]))
+    assert (df["physical_true.m"] == df["physical_true.m"][3]).all()  # the true mass is constant
+    assert df["physical_std.m"][0] > df["physical_std.m"][3]  # the prior is wider than the posterior
+    ax = profile_figure([log]).axes[3]
+    assert list(ax.lines[0].get_xdata()) == pytest.approx([0.0, 0.1, 0.2, 0.3])

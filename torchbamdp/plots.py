@@ -157,7 +157,7 @@ def profile_figure(logs: Iterable):
             continue
         if log.physical:  # the physical mass whatever the filter's coordinates (param_form)
             pm, sd, truth = log.physical["mean"][:, 0], log.physical["std"][:, 0], log.physical["true"][0, 0]
-            tp = t[1:]
+            tp = t[len(t) - len(pm):]  # k = 0 too (the prior) where the log records it
             labels[3] = f"{log.physical['names'][0]} estimate"  # the physical name, not the filter's coordinate
         else:
             pm, truth, tp = log.means[:, par], log.states[0, par], t

@@ -207,7 +207,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                                names={"state": list(model.augmented_names), "action": list(model.action_names),
                                       "observation": list(model.observation_names)},
                                scene=_is_planar(model),
-                               initial={"state": s, "mean": b.mean, "cov": b.cov})
+                               initial={"state": s, "mean": b.mean, "cov": b.cov,
+                                        "physical": (model.physical_params(b.mean, b.cov),
+                                                     model.physical_params(s, torch.zeros_like(b.cov))[0])})
     try:
         for t in range(T):
             t_step = time.perf_counter()

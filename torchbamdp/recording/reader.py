@@ -43,8 +43,8 @@ class RunLog:
         complete: False when the file has no summary (the writer was killed) or is unfinished
         path: the file
         physical: the physical parameters (``Model.physical_params``; under ``param_form="inverse"`` the state
-            holds 1/m): {"names": [...], "mean": (T, P), "std": (T, P), "true": (T, P)} after each step, or
-            None for logs written without them
+            holds 1/m): {"names": [...], "mean": (T+1, P), "std": (T+1, P), "true": (T+1, P)} for k = 0..T
+            (T rows, after each step, in logs written before k = 0 was recorded), or None for logs without them
         tuning: the ``/tuning`` messages of a tuning log (:func:`torchbamdp.tuning.tune`), one dict per optimiser
             step; empty for closed-loop runs (a tuning log has no closed-loop steps)
     """
@@ -81,7 +81,7 @@ class RunLog:
         belief mean and std at k by name (``true.<name>``, ``mean.<name>``, ``std.<name>``), and the action
         taken at k with its rewards (``u.<name>``, ``reward``, ``belief_reward``, ``plan_time_s``; NaN in the
         last row, after the final step); with ``physical`` also ``physical_true.<name>``, ``physical_mean.<name>``
-        and ``physical_std.<name>`` (logged after each step, so NaN at k = 0)."""
+        and ``physical_std.<name>`` (k = 0 from the run metadata; NaN there in logs written before it was)."""
         import pandas as pd
 
         model = self.config.get("model", {})
@@ -104,10 +104,10 @@ class RunLog:
             d[f"true.{n}"] = self.states[:, j]
             d[f"mean.{n}"] = self.means[:, j]
             d[f"std.{n}"] = std[:, j]
-        if self.physical:  # logged per step (after it): NaN at k = 0
+        if self.physical:  # k = 0 from the run metadata (NaN in logs written before it was recorded)
             for j, n in enumerate(self.physical["names"]):
                 for k in ("true", "mean", "std"):
-                    col = self.physical[k][:, j].astype(np.float64)  # logged after each step: NaN at k = 0
+                    col = self.physical[k][:, j].astype(np.float64)
                     d[f"physical_{k}.{n}"] = np.concatenate([np.full(T + 1 - col.shape[0], np.nan), col])
         return pd.DataFrame(d)
 
@@ -176,14 +176,18 @@ def _arr(x) -> np.ndarray:
     return np.array([[math.nan if v is None else v for v in row] for row in x], dtype=np.float64)
 
 
-def _physical(per_topic, steps) -> dict | None:
+def _physical(per_topic, steps, run: dict | None = None) -> dict | None:
     bel = [per_topic["/belief"][s].get("physical") for s in steps]
     tru = [per_topic["/true_state"][s].get("physical") for s in steps]
     if not steps or any(b is None for b in bel) or any(t is None for t in tru):
         return None
     names = bel[0]["names"]
-    return {"names": names, "mean": _arr([b["mean"] for b in bel]), "std": _arr([b["std"] for b in bel]),
-            "true": _arr([[t[n] for n in names] for t in tru])}
+    mean, std = [b["mean"] for b in bel], [b["std"] for b in bel]
+    true = [[t[n] for n in names] for t in tru]
+    first = (run or {}).get("initial_physical")  # k = 0 (the prior), in the run metadata of newer logs
+    if first is not None:
+        mean, std, true = [first["mean"]] + mean, [first["std"]] + std, [first["true"]] + true
+    return {"names": names, "mean": _arr(mean), "std": _arr(std), "true": _arr(true)}
 
 
 def read_run(path: str | Path, *, dataframe: bool = False):
@@ -227,7 +231,7 @@ def read_run(path: str | Path, *, dataframe: bool = False):
         planner=[per_topic["/planner"][s] for s in steps],
         timing=[{k: v for k, v in per_topic["/timing"][s].items() if k not in ("step", "time_s")} for s in steps],
         config=meta["config"], run=run, outcome=outcome, complete=footer and "outcome" in meta, path=str(path),
-        physical=_physical(per_topic, steps),
+        physical=_physical(per_topic, steps, run),
         tuning=tuning)
     return log.to_dataframe() if dataframe else log
 

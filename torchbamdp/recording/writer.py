@@ -275,6 +275,10 @@ class RunRecorder:
                 info["initial_state"] = initial["state"][row].tolist()
                 info["initial_mean"] = initial["mean"][row].tolist()
                 info["initial_cov"] = initial["cov"][row].flatten().tolist()
+                if initial.get("physical") is not None:  # k = 0 of the physical parameters (the prior)
+                    (pm0, ps0), pt0 = initial["physical"]
+                    info["initial_physical"] = {"mean": pm0[row].tolist(), "std": ps0[row].tolist(),
+                                                "true": pt0[row].tolist()}
             try:
                 self.writers.append(TrialWriter(self.folder / f"trial_{i:03d}.mcap", config=config,
                                                 run_info=info, names=names, dt=dt, scene=scene))
