@@ -485,3 +485,17 @@ def test_physical_parameters_include_the_prior_at_k0(tmp_path):
     assert df["physical_std.m"][0] > df["physical_std.m"][3]  # the prior is wider than the posterior
     ax = profile_figure([log]).axes[3]
     assert list(ax.lines[0].get_xdata()) == pytest.approx([0.0, 0.1, 0.2, 0.3])
+
+
+def test_recover_keeps_the_physical_parameters(tmp_path):
+    """A recovered file of a 1/m filter still reports the physical mass (its profile said inv_m before)."""
+    from torchbamdp.plots import profile_figure
+
+    sc = tb.default_scenario()
+    tr = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=4, record=tmp_path / "r")
+    src = read_run(tr.log_paths[0])
+    got = read_run(recover(tr.log_paths[0]))
+    assert got.physical is not None and got.physical["names"] == ["m"]
+    for k in ("mean", "std", "true"):
+        np.testing.assert_allclose(got.physical[k], src.physical[k], rtol=1e-15)
+    assert profile_figure([got]).axes[3].get_ylabel() == "m estimate"

@@ -380,14 +380,18 @@ def recover(path: str | Path, out: str | Path | None = None, *, force: bool = Fa
         w = TrialWriter(tmp, config=log.config, run_info={**log.run, "recovered_from": str(src)}, names=names,
                         dt=float(model.get("dt", 1.0)), scene=scene)
         try:
+            ph = log.physical
+            k0 = 0 if ph is None else len(ph["mean"]) - log.steps  # 1 where k = 0 (the prior) is recorded
             for t in range(log.steps):
                 p = {k: v for k, v in log.planner[t].items() if k not in ("step", "time_s")}
+                phys = None if ph is None else {"names": ph["names"], **{k: ph[k][k0 + t].tolist()
+                                                                         for k in ("mean", "std", "true")}}
                 w.write_step(t, {"state": log.states[t + 1].tolist(), "mean": log.means[t + 1].tolist(),
                                  "cov": log.covs[t + 1].flatten().tolist(), "action": log.actions[t].tolist(),
                                  "observation": log.observations[t].tolist(), "reward": float(log.rewards[t]),
                                  "belief_reward": float(log.belief_rewards[t]), "planner": p,
                                  "timing": log.timing[t],
-                                 "update_ok": bool(log.update_ok[t])})
+                                 "update_ok": bool(log.update_ok[t]), "physical": phys})
         finally:
             w.close(status="recovered" if not log.complete else log.outcome.get("status", "complete"), sync=True)
         os.replace(tmp, dst)
