@@ -499,3 +499,13 @@ def test_recover_keeps_the_physical_parameters(tmp_path):
     for k in ("mean", "std", "true"):
         np.testing.assert_allclose(got.physical[k], src.physical[k], rtol=1e-15)
     assert profile_figure([got]).axes[3].get_ylabel() == "m estimate"
+
+
+def test_a_seed_that_disagrees_with_the_given_generator_is_refused():
+    """The logs must not record a seed the run did not use (seed=5 with a generator seeded 0 ran seed 0)."""
+    sc = tb.default_scenario()
+    pol = PositionController(sc.make_model())
+    with pytest.raises(ValueError, match="seed: 5 would be written"):
+        tb.simulate(sc, pol, trials=1, steps=1, seed=5, generator=torch.Generator().manual_seed(0), record=False)
+    tr = tb.simulate(sc, pol, trials=1, steps=1, seed=3, generator=torch.Generator().manual_seed(3), record=False)
+    assert tr.states.shape == (1, 2, 3)  # a matching pair (the tuning notebook passes both) still runs

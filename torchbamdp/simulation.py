@@ -116,7 +116,8 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     environment (true parameters, process and measurement noise) draws from ``generator`` and the planner
     from ``planner_generator`` (default: a generator seeded from ``generator``), on per-trial streams: for
     one seed every planner meets the same true parameters and noise sequence (paired comparisons).
-    ``seed`` seeds every generator not given (``generator = Generator().manual_seed(seed)``; default seed 0),
+    ``seed`` seeds every generator not given (``generator = Generator().manual_seed(seed)``; default seed 0;
+    with a ``generator`` it must equal ``generator.initial_seed()``, else ValueError),
     and the logs record the seeds used: ``seed`` (None when a ``generator`` was passed without one) and
     ``planner_seed``.
 
@@ -165,6 +166,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     if trial_ids.shape != (B,):
         raise ValueError(f"trial_ids: expected shape ({B},), got {tuple(trial_ids.shape)}")
     model = scenario.make_model()
+    if generator is not None and seed is not None and generator.initial_seed() != seed:
+        raise ValueError(f"seed: {seed} would be written into the logs, but the run draws from the given "
+                         f"generator (seeded {generator.initial_seed()}); pass one of seed= and generator=")
     if generator is None:
         seed = 0 if seed is None else seed
         generator = torch.Generator().manual_seed(seed)
