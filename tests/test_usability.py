@@ -316,6 +316,32 @@ def test_inspect_lists_the_good_logs_beside_an_unreadable_file(tmp_path, capsys)
     assert main(["inspect", str(tmp_path / "r" / "trial_009.mcap")]) == 2  # nothing readable: an error
 
 
+def test_load_runs_and_plot_skip_an_unreadable_file_with_a_warning(tmp_path, capsys):
+    """The same full-disk leftover must not make ``load_runs`` or ``plot`` give up on the folder."""
+    sc = tb.default_scenario()
+    tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=3, record=tmp_path / "r")
+    bad = tmp_path / "r" / "trial_009.mcap"
+    bad.write_bytes(b"")
+    with pytest.warns(UserWarning, match=r"skipped .*trial_009\.mcap: not an MCAP file"):
+        table = load_runs(tmp_path)
+    assert sorted(Path(p).name for p in table["path"]) == ["trial_000.mcap", "trial_001.mcap"]
+    with pytest.raises(LogError, match="trial_009"):
+        load_runs(tmp_path, skip_unreadable=False)
+    with pytest.raises(LogError, match="not an MCAP file"):
+        load_runs(bad)  # nothing readable: still an error
+    assert main(["plot", str(tmp_path), "--out", str(tmp_path / "fig")]) == 0
+    cap = capsys.readouterr()
+    assert "torchbamdp: warning: skipped" in cap.err and "trial_009.mcap" in cap.err
+    assert (tmp_path / "fig" / "profile.png").is_file()
+    assert main(["plot", str(bad), "--out", str(tmp_path / "fig2")]) == 2
+
+
+def test_a_misspelt_model_option_is_an_error_naming_it():
+    with pytest.raises(ValueError, match=r"scenario\.model_options: \['bogus'\] not accepted by 'DoubleIntegrator1D'"):
+        tb.Scenario(model_options={"bogus": 0}).make_model()
+    assert tb.Scenario(model_options={"b_form": "physical"}).make_model() is not None
+
+
 def test_planning_time_unit_says_per_trial_beside_the_bars_batched_step_rate(capsys):
     """tqdm's rate is per batched step (s/step); the postfix and the table give ms per step and trial: the
     labels must not both say "step" for numbers three orders apart at 500 trials."""

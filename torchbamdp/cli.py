@@ -501,15 +501,15 @@ def _plot(args: argparse.Namespace) -> int:
     from .plots import plot_profiles, plot_sweep
     from .recording import LogError, find_logs, load_runs, read_run
 
-    try:
-        paths = find_logs(args.paths)
-        table = load_runs(paths)
-    except LogError as e:
-        raise UsageError(str(e)) from None
     out = Path(args.out)
     written = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        try:  # an unreadable file is skipped with a warning (printed below); none readable: exit 2
+            table = load_runs(find_logs(args.paths))
+        except LogError as e:
+            raise UsageError(str(e)) from None
+        paths = list(table["path"])
         if "sweep.swept" in table.columns and table["sweep.swept"].notna().any():
             written += plot_sweep(table[table["sweep.swept"].notna()], out)
         single = [p for p, s in zip(paths, table.get("sweep.swept", [None] * len(paths))) if not isinstance(s, str)]

@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass, field, fields, replace
 import copy
 import inspect
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import torch
 
@@ -46,19 +46,29 @@ def resolve_model(spec: str) -> Any:
                      f"'package.module:Class', got {spec!r}")
 
 
-def _call_factory(factory: Callable[..., Model], kwargs: dict) -> Model:
-    """Call ``factory`` with the keywords it accepts (all of them if it takes ``**kwargs``)."""
+def _call_factory(factory: Callable[..., Model], kwargs: dict, *, required: Iterable[str] = ()) -> Model:
+    """Call ``factory`` with the keywords it accepts (all of them if it takes ``**kwargs``); the keys in
+    ``required`` (the scenario's ``model_options``) must be accepted, so a misspelt option is an error."""
     try:
         sig = inspect.signature(factory)
         params = sig.parameters.values()
         if not any(p.kind is p.VAR_KEYWORD for p in params):
             names = {p.name for p in params}
+            unknown = sorted(set(required) - names)
+            if unknown:
+                raise ValueError(f"scenario.model_options: {unknown} not accepted by "
+                                 f"{getattr(factory, '__name__', factory)!r} (its keywords: "
+                                 f"{sorted(n for n in names if n != 'self')})")
             kwargs = {k: v for k, v in kwargs.items() if k in names}
     except (TypeError, ValueError):  # builtins without a signature: pass everything
         pass
     try:
         model = factory(**kwargs)
     except TypeError as e:  # e.g. required constructor arguments: name the model, not an internal frame
+        bad = [k for k in required if f"unexpected keyword argument '{k}'" in str(e)]
+        if bad:
+            raise ValueError(f"scenario.model_options: {bad} not accepted by "
+                             f"{getattr(factory, '__name__', factory)!r} ({e})") from e
         raise ValueError(f"model: cannot build {getattr(factory, '__name__', factory)!r} from the scenario's "
                          f"keywords {sorted(kwargs)} ({e}); pass a Model instance or a factory whose arguments "
                          f"all have defaults") from e
@@ -220,7 +230,7 @@ class Scenario:
                     out.param_drift_std.zero_()
             return out
         factory = resolve_model(m) if isinstance(m, str) else m
-        model = _call_factory(factory, self._model_kwargs(dtype, for_filter))
+        model = _call_factory(factory, self._model_kwargs(dtype, for_filter), required=self.model_options)
         if for_filter and getattr(model, "param_form", "mass") not in ("mass", "direct"):
             # the physical drift in the model's coordinates (Model.drift_from_physical)
             model.param_drift_std = model.drift_from_physical(

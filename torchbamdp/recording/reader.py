@@ -302,20 +302,34 @@ def _flatten(prefix: str, d: Any, out: dict) -> None:
         out[prefix] = d
 
 
-def load_runs(paths_or_glob: str | Path | Iterable[str | Path]):
+def load_runs(paths_or_glob: str | Path | Iterable[str | Path], *, skip_unreadable: bool = True):
     """A pandas DataFrame with one row per trial file: configuration fields and outcome as columns.
 
     Reads only the metadata records through the summary index, never the step messages, so it is fast
     over thousands of files. Unfinished files appear with ``status == "unfinished"``.
+
+    Args:
+        skip_unreadable: a file that is not a readable torchbamdp log (a stray file, a header cut by a full
+            disk) is skipped with a ``UserWarning`` naming it, so one bad file does not hide a folder's good
+            logs; a :class:`LogError` is still raised when no file at all is readable. False: raise at the
+            first unreadable file.
     """
+    import warnings
+
     import pandas as pd
 
-    rows = []
+    rows, bad = [], []
     for p in find_logs(paths_or_glob):
-        _check_path(p)
-        meta, complete, _ = _summary_meta(p)
-        if "config" not in meta:
-            raise LogError(f"{p}: not a torchbamdp log (no config metadata)")
+        try:
+            _check_path(p)
+            meta, complete, _ = _summary_meta(p)
+            if "config" not in meta:
+                raise LogError(f"{p}: not a torchbamdp log (no config metadata)")
+        except LogError as e:
+            if not skip_unreadable:
+                raise
+            bad.append(e)
+            continue
         row: dict[str, Any] = {"path": str(p)}
         _flatten("", {k: v for k, v in meta["config"].items() if k != "model"}, row)
         run = meta.get("run", {})
@@ -328,6 +342,10 @@ def load_runs(paths_or_glob: str | Path | Iterable[str | Path]):
         uf = out.get("update_failures")  # steps whose update failed or was an NIS outlier (update_ok False)
         row["update_failures"] = int(uf) if uf is not None else None
         rows.append(row)
+    if bad and not rows:
+        raise bad[0]
+    for e in bad:
+        warnings.warn(f"skipped {e}", UserWarning, stacklevel=2)
     return pd.DataFrame(rows)
 
 
