@@ -336,6 +336,33 @@ def test_load_runs_and_plot_skip_an_unreadable_file_with_a_warning(tmp_path, cap
     assert main(["plot", str(bad), "--out", str(tmp_path / "fig2")]) == 2
 
 
+def test_a_full_disk_during_a_run_names_the_file_and_keeps_the_steps_on_disk(tmp_path, capsys, monkeypatch):
+    import errno
+
+    from torchbamdp.recording import writer
+
+    real = writer.TrialWriter.write_step
+
+    def write_step(self, step, rec):
+        if step >= 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, step, rec)
+
+    def close(self, *, status, total_reward=None, sync=False):
+        raise OSError(errno.ENOSPC, "No space left on device")  # the summary cannot be written either
+
+    monkeypatch.setattr(writer.TrialWriter, "write_step", write_step)
+    monkeypatch.setattr(writer.TrialWriter, "close", close)
+    assert main(["run", "--planner", "rollout", "--trials", "2", "--steps", "10", "--out", str(tmp_path),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trial_000.mcap: cannot write step 3 (No space left on device)" in err[0]
+    assert "torchbamdp recover" in err[0]
+    monkeypatch.undo()
+    logs = [read_run(p) for p in find_logs(tmp_path)]
+    assert [log.steps for log in logs] == [3, 3] and not any(log.complete for log in logs)
+
+
 def test_a_misspelt_model_option_is_an_error_naming_it():
     with pytest.raises(ValueError, match=r"scenario\.model_options: \['bogus'\] not accepted by 'DoubleIntegrator1D'"):
         tb.Scenario(model_options={"bogus": 0}).make_model()

@@ -259,7 +259,10 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                 on_step(t, rec)
     except BaseException as e:
         if recorder is not None:
-            recorder.close("interrupted" if isinstance(e, KeyboardInterrupt) else f"error: {type(e).__name__}")
+            try:
+                recorder.close("interrupted" if isinstance(e, KeyboardInterrupt) else f"error: {type(e).__name__}")
+            except OSError:  # e.g. the disk that failed the step cannot take the summary either: the original
+                pass         # error says more, and every flushed step stays readable (read_run, recover)
         raise
     if recorder is not None:
         recorder.close("complete")

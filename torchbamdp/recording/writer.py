@@ -310,9 +310,13 @@ class RunRecorder:
         timing = {"plan_s": rec["plan_time_s"], "plan_s_per_trial": rec["plan_time_s"] / B,
                   "step_wall_s": rec.get("step_wall_s", rec["plan_time_s"])}
         for i, w in enumerate(self.writers):
-            w.write_step(t, {"state": states[i], "mean": means[i], "cov": covs[i], "action": acts[i],
-                             "observation": obs[i], "reward": rew[i], "belief_reward": brew[i],
-                             "planner": stats[i], "timing": timing, "update_ok": ok[i], "physical": phys[i]})
+            try:
+                w.write_step(t, {"state": states[i], "mean": means[i], "cov": covs[i], "action": acts[i],
+                                 "observation": obs[i], "reward": rew[i], "belief_reward": brew[i],
+                                 "planner": stats[i], "timing": timing, "update_ok": ok[i], "physical": phys[i]})
+            except OSError as e:  # a full disk, a quota, a vanished folder: name the file, keep what is on disk
+                raise RecordingError(f"{w.path}: cannot write step {t} ({e.strerror or e}); the steps before it "
+                                     f"are on disk (`torchbamdp recover {w.path}` rewrites them)") from e
 
     def close(self, status: str) -> None:
         """Close every trial file with ``status``, even if closing one of them fails (that error is raised
