@@ -303,6 +303,82 @@ def test_inspect_prints_one_row_per_trial_and_json(tmp_path, capsys):
     assert len(infos) == 3 and all(i["run"]["seed"] == 9 and i["outcome"]["status"] == "complete" for i in infos)
 
 
+def test_inspect_lists_the_good_logs_beside_an_unreadable_file(tmp_path, capsys):
+    """A full disk can leave a headerless trial file; the folder's other logs stay listed, the bad one is named."""
+    sc = tb.default_scenario()
+    tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=3, record=tmp_path / "r")
+    (tmp_path / "r" / "trial_009.mcap").write_bytes(b"")  # what a full disk leaves
+    assert main(["inspect", str(tmp_path)]) == 0
+    cap = capsys.readouterr()
+    assert len(cap.out.strip().splitlines()) == 3 and "trial_009.mcap" not in cap.out
+    assert cap.err.strip().splitlines() == [f"torchbamdp: warning: skipped {tmp_path / 'r' / 'trial_009.mcap'}: "
+                                            "not an MCAP file (bad magic bytes)"]
+    assert main(["inspect", str(tmp_path / "r" / "trial_009.mcap")]) == 2  # nothing readable: an error
+
+
+def test_load_runs_and_plot_skip_an_unreadable_file_with_a_warning(tmp_path, capsys):
+    """The same full-disk leftover must not make ``load_runs`` or ``plot`` give up on the folder."""
+    sc = tb.default_scenario()
+    tb.simulate(sc, PositionController(sc.make_model()), trials=2, steps=3, record=tmp_path / "r")
+    bad = tmp_path / "r" / "trial_009.mcap"
+    bad.write_bytes(b"")
+    with pytest.warns(UserWarning, match=r"skipped .*trial_009\.mcap: not an MCAP file"):
+        table = load_runs(tmp_path)
+    assert sorted(Path(p).name for p in table["path"]) == ["trial_000.mcap", "trial_001.mcap"]
+    with pytest.raises(LogError, match="trial_009"):
+        load_runs(tmp_path, skip_unreadable=False)
+    with pytest.raises(LogError, match="not an MCAP file"):
+        load_runs(bad)  # nothing readable: still an error
+    assert main(["plot", str(tmp_path), "--out", str(tmp_path / "fig")]) == 0
+    cap = capsys.readouterr()
+    assert "torchbamdp: warning: skipped" in cap.err and "trial_009.mcap" in cap.err
+    assert (tmp_path / "fig" / "profile.png").is_file()
+    assert main(["plot", str(bad), "--out", str(tmp_path / "fig2")]) == 2
+
+
+def test_a_full_disk_during_a_run_names_the_file_and_keeps_the_steps_on_disk(tmp_path, capsys, monkeypatch):
+    import errno
+
+    from torchbamdp.recording import writer
+
+    real = writer.TrialWriter.write_step
+
+    def write_step(self, step, rec):
+        if step >= 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, step, rec)
+
+    def close(self, *, status, total_reward=None, sync=False):
+        raise OSError(errno.ENOSPC, "No space left on device")  # the summary cannot be written either
+
+    monkeypatch.setattr(writer.TrialWriter, "write_step", write_step)
+    monkeypatch.setattr(writer.TrialWriter, "close", close)
+    assert main(["run", "--planner", "rollout", "--trials", "2", "--steps", "10", "--out", str(tmp_path),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trial_000.mcap: cannot write step 3 (No space left on device)" in err[0]
+    assert "torchbamdp recover" in err[0]
+    monkeypatch.undo()
+    logs = [read_run(p) for p in find_logs(tmp_path)]
+    assert [log.steps for log in logs] == [3, 3] and not any(log.complete for log in logs)
+
+
+def test_a_misspelt_model_option_is_an_error_naming_it():
+    with pytest.raises(ValueError, match=r"scenario\.model_options: \['bogus'\] not accepted by 'DoubleIntegrator1D'"):
+        tb.Scenario(model_options={"bogus": 0}).make_model()
+    assert tb.Scenario(model_options={"b_form": "physical"}).make_model() is not None
+
+
+def test_planning_time_unit_says_per_trial_beside_the_bars_batched_step_rate(capsys):
+    """tqdm's rate is per batched step (s/step); the postfix and the table give ms per step and trial: the
+    labels must not both say "step" for numbers three orders apart at 500 trials."""
+    assert main(["run", "--planner", "rollout", "--trials", "3", "--steps", "2", "--no-record"]) == 0
+    cap = capsys.readouterr()
+    assert "ms/trial-step" in cap.err and " ms/step" not in cap.err
+    header, row = cap.out.strip().splitlines()[:2]
+    assert header.split()[-1] == "ms/trial-step" and float(row.split()[-1]) >= 0
+
+
 def test_interrupt_message_starts_on_its_own_line(tmp_path, capsys, monkeypatch):
     import torchbamdp.simulation as simulation
 
@@ -443,3 +519,46 @@ def test_profile_figure_labels_come_from_the_model(tmp_path):
     fig = profile_figure([read_run(p) for p in tr.log_paths])
     assert [a.get_ylabel() for a in fig.axes] == ["p (position)", "v (velocity)", "f (action)", "m estimate"]
     assert len(fig.axes[0].lines) == 2
+
+
+def test_physical_parameters_include_the_prior_at_k0(tmp_path):
+    """to_dataframe keeps t = 0 for the physical parameters too (the prior), and the profile's parameter
+    panel starts at t = 0 (it started one step late)."""
+    from torchbamdp.plots import profile_figure
+
+    sc = tb.default_scenario()  # the mass filter runs in 1/m: the physical m is the delta-method transform
+    tr = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=3, record=tmp_path / "r")
+    log = read_run(tr.log_paths[0])
+    df = log.to_dataframe()
+    assert len(df) == 4 and np.isfinite(df["physical_mean.m"]).all() and np.isfinite(df["physical_std.m"]).all()
+    m0, s0 = sc.make_model().physical_params(tr.means[:, 0], tr.covs[:, 0])
+    assert df["physical_mean.m"][0] == pytest.approx(float(m0[0, 0])) and df["physical_std.m"][0] == pytest.approx(
+        float(s0[0, 0]))
+    assert (df["physical_true.m"] == df["physical_true.m"][3]).all()  # the true mass is constant
+    assert df["physical_std.m"][0] > df["physical_std.m"][3]  # the prior is wider than the posterior
+    ax = profile_figure([log]).axes[3]
+    assert list(ax.lines[0].get_xdata()) == pytest.approx([0.0, 0.1, 0.2, 0.3])
+
+
+def test_recover_keeps_the_physical_parameters(tmp_path):
+    """A recovered file of a 1/m filter still reports the physical mass (its profile said inv_m before)."""
+    from torchbamdp.plots import profile_figure
+
+    sc = tb.default_scenario()
+    tr = tb.simulate(sc, PositionController(sc.make_model()), trials=1, steps=4, record=tmp_path / "r")
+    src = read_run(tr.log_paths[0])
+    got = read_run(recover(tr.log_paths[0]))
+    assert got.physical is not None and got.physical["names"] == ["m"]
+    for k in ("mean", "std", "true"):
+        np.testing.assert_allclose(got.physical[k], src.physical[k], rtol=1e-15)
+    assert profile_figure([got]).axes[3].get_ylabel() == "m estimate"
+
+
+def test_a_seed_that_disagrees_with_the_given_generator_is_refused():
+    """The logs must not record a seed the run did not use (seed=5 with a generator seeded 0 ran seed 0)."""
+    sc = tb.default_scenario()
+    pol = PositionController(sc.make_model())
+    with pytest.raises(ValueError, match="seed: 5 would be written"):
+        tb.simulate(sc, pol, trials=1, steps=1, seed=5, generator=torch.Generator().manual_seed(0), record=False)
+    tr = tb.simulate(sc, pol, trials=1, steps=1, seed=3, generator=torch.Generator().manual_seed(3), record=False)
+    assert tr.states.shape == (1, 2, 3)  # a matching pair (the tuning notebook passes both) still runs

@@ -255,7 +255,7 @@ def _run(args: argparse.Namespace) -> int:
 
     def progress(t: int, rec: dict) -> None:
         if bar is not None:
-            bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/step", refresh=False)
+            bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/trial-step", refresh=False)
             bar.update(1)
 
     from .simulation import _check_memory
@@ -280,9 +280,10 @@ def _run(args: argparse.Namespace) -> int:
     else:
         sem = "nan" if summary["sem"] is None else f"{summary['sem']:.1f}"
         name = sc.model_label
-        print(f"{'model':<20} {'planner':<8} {'trials':>6} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
-        print(f"{name:<20} {label:<8} {args.trials:>6} {tr.mean_total_reward:>18.1f} {sem:>9} "
-              f"{tr.ms_per_step:>9.2f}")
+        w = max(20, len(name))  # the planning time is per step and trial (the bar's s/step is per batched step)
+        print(f"{'model':<{w}} {'planner':<8} {'trials':>6} {'mean total reward':>18} {'sem':>9} {'ms/trial-step':>13}")
+        print(f"{name:<{w}} {label:<8} {args.trials:>6} {tr.mean_total_reward:>18.1f} {sem:>9} "
+              f"{tr.ms_per_step:>13.2f}")
         if files:
             print(f"logs: {os.path.dirname(files[0])}")
     return 0
@@ -366,10 +367,10 @@ def _sweep(args: argparse.Namespace) -> int:
             steps_bar.pop().close()
         cases.update(n_runs - cases.n)
     _close_bars()
-    print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/step':>9}")
+    print(f"{'swept':<18} {'x':>10} {'planner':<14} {'mean total reward':>18} {'sem':>9} {'ms/trial-step':>13}")
     for r in rows:
         print(f"{r['swept']:<18} {r['x']:>10.4g} {r['planner']:<14} {r['mean_total_reward']:>18.1f} "
-              f"{r['sem']:>9.1f} {r['ms_per_step']:>9.2f}")
+              f"{r['sem']:>9.1f} {r['ms_per_step']:>13.2f}")
     if csv_path is not None:
         print(f"table: {csv_path}")
     return 0
@@ -447,9 +448,19 @@ def _inspect(args: argparse.Namespace) -> int:
     from .recording import LogError, find_logs, inspect_log
 
     try:
-        infos = [inspect_log(p) for p in find_logs(args.paths)]
+        paths = find_logs(args.paths)
     except LogError as e:
         raise UsageError(str(e)) from None
+    infos, bad = [], []
+    for p in paths:  # one unreadable file (a full disk, a stray file) does not hide the folder's good logs
+        try:
+            infos.append(inspect_log(p))
+        except LogError as e:
+            bad.append(str(e))
+    if not infos:
+        raise UsageError(bad[0])
+    for msg in bad:
+        _message(f"torchbamdp: warning: skipped {msg}")
     if args.json:
         print(json.dumps(infos, allow_nan=False, default=str))
         return 0
@@ -490,15 +501,15 @@ def _plot(args: argparse.Namespace) -> int:
     from .plots import plot_profiles, plot_sweep
     from .recording import LogError, find_logs, load_runs, read_run
 
-    try:
-        paths = find_logs(args.paths)
-        table = load_runs(paths)
-    except LogError as e:
-        raise UsageError(str(e)) from None
     out = Path(args.out)
     written = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        try:  # an unreadable file is skipped with a warning (printed below); none readable: exit 2
+            table = load_runs(find_logs(args.paths))
+        except LogError as e:
+            raise UsageError(str(e)) from None
+        paths = list(table["path"])
         if "sweep.swept" in table.columns and table["sweep.swept"].notna().any():
             written += plot_sweep(table[table["sweep.swept"].notna()], out)
         single = [p for p, s in zip(paths, table.get("sweep.swept", [None] * len(paths))) if not isinstance(s, str)]

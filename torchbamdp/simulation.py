@@ -116,7 +116,8 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     environment (true parameters, process and measurement noise) draws from ``generator`` and the planner
     from ``planner_generator`` (default: a generator seeded from ``generator``), on per-trial streams: for
     one seed every planner meets the same true parameters and noise sequence (paired comparisons).
-    ``seed`` seeds every generator not given (``generator = Generator().manual_seed(seed)``; default seed 0),
+    ``seed`` seeds every generator not given (``generator = Generator().manual_seed(seed)``; default seed 0;
+    with a ``generator`` it must equal ``generator.initial_seed()``, else ValueError),
     and the logs record the seeds used: ``seed`` (None when a ``generator`` was passed without one) and
     ``planner_seed``.
 
@@ -165,6 +166,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     if trial_ids.shape != (B,):
         raise ValueError(f"trial_ids: expected shape ({B},), got {tuple(trial_ids.shape)}")
     model = scenario.make_model()
+    if generator is not None and seed is not None and generator.initial_seed() != seed:
+        raise ValueError(f"seed: {seed} would be written into the logs, but the run draws from the given "
+                         f"generator (seeded {generator.initial_seed()}); pass one of seed= and generator=")
     if generator is None:
         seed = 0 if seed is None else seed
         generator = torch.Generator().manual_seed(seed)
@@ -207,7 +211,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                                names={"state": list(model.augmented_names), "action": list(model.action_names),
                                       "observation": list(model.observation_names)},
                                scene=_is_planar(model),
-                               initial={"state": s, "mean": b.mean, "cov": b.cov})
+                               initial={"state": s, "mean": b.mean, "cov": b.cov,
+                                        "physical": (model.physical_params(b.mean, b.cov),
+                                                     model.physical_params(s, torch.zeros_like(b.cov))[0])})
     try:
         for t in range(T):
             t_step = time.perf_counter()
@@ -253,7 +259,10 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                 on_step(t, rec)
     except BaseException as e:
         if recorder is not None:
-            recorder.close("interrupted" if isinstance(e, KeyboardInterrupt) else f"error: {type(e).__name__}")
+            try:
+                recorder.close("interrupted" if isinstance(e, KeyboardInterrupt) else f"error: {type(e).__name__}")
+            except OSError:  # e.g. the disk that failed the step cannot take the summary either: the original
+                pass         # error says more, and every flushed step stays readable (read_run, recover)
         raise
     if recorder is not None:
         recorder.close("complete")
