@@ -469,3 +469,25 @@ def test_compiled_rollout_equals_eager(scenario, monkeypatch):
     pytest.importorskip("torch._inductor")
     eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=True)
     _assert_returns_match(eager, fused, scenario, planar_rtol=1e-7)
+
+
+def test_compiled_rollout_falls_back_to_eager_when_compiling_fails(monkeypatch):
+    # No working compiler: TORCHBAMDP_COMPILE=1 warns once and plans exactly as eager (no compile is run here).
+    from torchbamdp.planners import _compiled_rollout as cr
+
+    def broken(self, *a, **k):
+        raise RuntimeError("no C++ compiler")
+
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    cfg = DPWConfig.paper_1d(n_iterations=60, depth=4, simulations_in_flight=10)
+    b = sc.initial_belief(3)
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
+    eager = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(0))
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    monkeypatch.setattr(cr.CompiledRollout, "step", broken)
+    pl = MCTSDPW(model, cfg)
+    with pytest.warns(RuntimeWarning, match="compiled roll-out failed"):
+        res = pl.plan(b, generator=torch.Generator().manual_seed(0))
+    assert pl._compiled_rollout() is None
+    assert torch.equal(res.action, eager.action) and torch.equal(res.value, eager.value)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -232,12 +233,15 @@ class MCTSDPW:
         if not compile_requested() or not CompiledRollout.usable(self):
             return None
         comp = self.__dict__.get("_compiled")
+        if comp is False:  # compiling failed once in this planner
+            return None
         if comp is None:
             comp = self.__dict__["_compiled"] = CompiledRollout(self)
         return comp
 
     def _rollout(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int) -> Tensor:
-        """Discounted return (R,) of the roll-out policy for ``steps`` (R,) steps from each belief."""
+        """Discounted return (R,) of the roll-out policy for ``steps`` (R,) steps from each belief (each step
+        compiled when ``TORCHBAMDP_COMPILE=1``, see :meth:`_compiled_rollout`)."""
         if self.config.rollout_mode == "state":
             return self._rollout_state(mean, cov, steps, rng, wave)
         gamma = self.config.discount
@@ -249,8 +253,14 @@ class MCTSDPW:
         for t in range(horizon):
             fell_back = True
             if comp is not None:  # the compiled step; a rare eigh/LU fallback redoes the step eagerly
-                nm, nc, r, ok, fb = comp.step(mean, cov, rng, (_TAG_ROLLOUT, wave, t))
-                fell_back = bool(fb)
+                try:
+                    nm, nc, r, ok, fb = comp.step(mean, cov, rng, (_TAG_ROLLOUT, wave, t))
+                    fell_back = bool(fb)
+                except Exception as exc:  # no working compiler (inductor needs a C++ toolchain): eager from now on
+                    warnings.warn(f"TORCHBAMDP_COMPILE=1: the compiled roll-out failed ({type(exc).__name__}: "
+                                  f"{str(exc)[:200]}); using the eager roll-out", RuntimeWarning, stacklevel=2)
+                    self.__dict__["_compiled"] = False
+                    comp = None
             if fell_back:
                 with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
                     u = self.rollout_policy.action(mean, cov)
