@@ -15,7 +15,9 @@ innovation covariance that is not PD) are reported in one flag, and the caller r
 and must not recompile) and is called once per roll-out step, never unrolled. The eager
 ``MCTSDPW._rollout`` stays the reference and the fallback: ``TORCHBAMDP_COMPILE=0`` (the default), no
 working compiler, another filter than :class:`~torchbamdp.filters.EKF`, or a model whose tensors require
-grad all use it. Compiled and eager returns agree to rounding (tests/test_planner.py, 1e-10).
+grad all use it; a compile that fails warns once and the planner stays eager. Compiled and eager returns agree
+to 1e-10 on 1D and to 1e-7 relative on planar, where inductor's rounding meets an ill-conditioned update
+(tests/test_planner.py; uncompiled, the fused step is bit-identical to eager on both).
 
 Inductor's compiled code persists in its on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
 ``/tmp/torchinductor_$USER``; the FX graph cache is on by default in torch >= 2.4), so only the first process
