@@ -21,8 +21,8 @@ UNROLL = 4
 MIN_BATCH = 64
 
 
-def _small(a: Tensor, n: int) -> bool:
-    return n <= UNROLL and a.numel() >= MIN_BATCH * n * n
+def _small(a: Tensor, n: int, min_batch: int) -> bool:
+    return n <= UNROLL and a.numel() >= min_batch * n * n
 
 
 def mm(a: Tensor, b: Tensor) -> Tensor:
@@ -31,11 +31,13 @@ def mm(a: Tensor, b: Tensor) -> Tensor:
     return a @ b
 
 
-def cholesky(a: Tensor) -> tuple[Tensor, Tensor]:
+def cholesky(a: Tensor, *, min_batch: int = MIN_BATCH) -> tuple[Tensor, Tensor]:
     """(L (..., n, n) lower with L L^T = a, ok (...,) bool): rows that are not positive definite get NaN
-    (never an exception), like ``torch.linalg.cholesky_ex`` with its info."""
+    (never an exception), like ``torch.linalg.cholesky_ex`` with its info (a pivot that is not > 0).
+    ``min_batch``: the smallest batch that is unrolled (0: always, up to ``UNROLL``, as a compiled graph
+    wants: no data-dependent branch, elementwise operations the compiler fuses)."""
     n = a.shape[-1]
-    if not _small(a, n):
+    if not _small(a, n, min_batch):
         L, info = torch.linalg.cholesky_ex(a)
         ok = info == 0
         return torch.where(ok[..., None, None], L, torch.full_like(L, math.nan)), ok
@@ -59,10 +61,10 @@ def cholesky(a: Tensor) -> tuple[Tensor, Tensor]:
     return L, ok
 
 
-def solve_lower(L: Tensor, b: Tensor) -> Tensor:
-    """X with L X = b; L (..., n, n) lower, b (..., n, m)."""
+def solve_lower(L: Tensor, b: Tensor, *, min_batch: int = MIN_BATCH) -> Tensor:
+    """X with L X = b; L (..., n, n) lower, b (..., n, m); ``min_batch`` as in :func:`cholesky`."""
     n = L.shape[-1]
-    if not _small(L, n):
+    if not _small(L, n, min_batch):
         return torch.linalg.solve_triangular(L, b, upper=False)
     rows = []
     for i in range(n):
@@ -73,10 +75,10 @@ def solve_lower(L: Tensor, b: Tensor) -> Tensor:
     return torch.stack(rows, -2)
 
 
-def solve_upper_t(L: Tensor, b: Tensor) -> Tensor:
-    """X with L^T X = b; L (..., n, n) lower, b (..., n, m)."""
+def solve_upper_t(L: Tensor, b: Tensor, *, min_batch: int = MIN_BATCH) -> Tensor:
+    """X with L^T X = b; L (..., n, n) lower, b (..., n, m); ``min_batch`` as in :func:`cholesky`."""
     n = L.shape[-1]
-    if not _small(L, n):
+    if not _small(L, n, min_batch):
         return torch.linalg.solve_triangular(L.transpose(-1, -2), b, upper=True)
     rows = [None] * n
     for i in reversed(range(n)):

@@ -34,6 +34,7 @@ from torch import Tensor
 from ..belief import VALID_ATOL
 from ..filters.ekf import EKF
 from ..filters.gaussian import sym
+from ..filters import smallmat
 from ..filters.smallmat import UNROLL
 from .rollout import PositionController
 
@@ -54,60 +55,19 @@ def _mm(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _chol(a: Tensor) -> tuple[Tensor, Tensor]:
-    """(L (R, n, n) lower with L L^T = a, ok (R,)): the Cholesky factorisation unrolled into elementwise
-    operations (n is static); a row that is not positive definite gets ok False (LAPACK's criterion: a pivot
-    that is not > 0) and NaN in L."""
-    n = a.shape[-1]
-    if n > UNROLL:  # as smallmat: LAPACK beyond 4 x 4 (unrolled rounding differs where S is ill-conditioned)
-        L, info = torch.linalg.cholesky_ex(a)
-        ok = info == 0
-        return torch.where(ok[..., None, None], L, torch.full_like(L, float("nan"))), ok
-    Lc = [[None] * n for _ in range(n)]
-    ok = torch.ones_like(a[..., 0, 0], dtype=torch.bool)
-    for j in range(n):
-        d = a[..., j, j]
-        for k in range(j):
-            d = d - Lc[j][k] * Lc[j][k]
-        good = d > 0
-        ok = ok & good
-        ljj = torch.sqrt(torch.where(good, d, torch.full_like(d, float("nan"))))
-        Lc[j][j] = ljj
-        for i in range(j + 1, n):
-            v = a[..., i, j]
-            for k in range(j):
-                v = v - Lc[i][k] * Lc[j][k]
-            Lc[i][j] = v / ljj
-    zero = torch.zeros_like(a[..., 0, 0])
-    L = torch.stack([torch.stack([Lc[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
-    return L, ok
+    """(L (R, n, n), ok (R,)): :func:`~torchbamdp.filters.smallmat.cholesky` unrolled at every batch size (n is
+    static; LAPACK beyond ``UNROLL``); a row that is not positive definite gets ok False and NaN in L."""
+    return smallmat.cholesky(a, min_batch=0)
 
 
 def _solve_lower(L: Tensor, b: Tensor) -> Tensor:
-    """X with L X = b; L (R, n, n) lower, b (R, n, m), unrolled."""
-    n = L.shape[-1]
-    if n > UNROLL:
-        return torch.linalg.solve_triangular(L, b, upper=False)
-    rows = []
-    for i in range(n):
-        v = b[..., i, :]
-        for k in range(i):
-            v = v - L[..., i, k:k + 1] * rows[k]
-        rows.append(v / L[..., i, i:i + 1])
-    return torch.stack(rows, -2)
+    """X with L X = b, unrolled at every batch size (:func:`~torchbamdp.filters.smallmat.solve_lower`)."""
+    return smallmat.solve_lower(L, b, min_batch=0)
 
 
 def _solve_upper_t(L: Tensor, b: Tensor) -> Tensor:
-    """X with L^T X = b; L (R, n, n) lower, b (R, n, m), unrolled."""
-    n = L.shape[-1]
-    if n > UNROLL:
-        return torch.linalg.solve_triangular(L.transpose(-1, -2), b, upper=True)
-    rows = [None] * n
-    for i in reversed(range(n)):
-        v = b[..., i, :]
-        for k in range(i + 1, n):
-            v = v - L[..., k, i:i + 1] * rows[k]
-        rows[i] = v / L[..., i, i:i + 1]
-    return torch.stack(rows, -2)
+    """X with L^T X = b, unrolled at every batch size (:func:`~torchbamdp.filters.smallmat.solve_upper_t`)."""
+    return smallmat.solve_upper_t(L, b, min_batch=0)
 
 
 def _valid(mean: Tensor, cov: Tensor, atol: float = VALID_ATOL) -> Tensor:
