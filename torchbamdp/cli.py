@@ -60,7 +60,7 @@ _SEED_MAX = 2**63 - 1
 
 
 def _seed(name: str = "--seed"):
-    return _number(name, int, 0, f"an integer in [0, 2**63 - 1]", _SEED_MAX)
+    return _number(name, int, 0, "an integer in [0, 2**63 - 1]", _SEED_MAX)
 
 
 _PROGRESS: list = []  # open progress bars, closed before any message so that it starts on its own line

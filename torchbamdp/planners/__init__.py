@@ -6,7 +6,7 @@ from .dpw_config import DPWConfig
 from .mcts_dpw import MCTSDPW
 from .mpc import MPC, MPCConfig
 from .belief_feedback import BeliefFeedbackPolicy
-from .rollout import PositionController
+from .rollout import BeliefPolicy, PositionController
 from .tree import Tree
 
-__all__ = ["Planner", "PlanResult", "DPWConfig", "MCTSDPW", "MPC", "MPCConfig", "PositionController", "BeliefFeedbackPolicy", "Tree", "check_planner"]
+__all__ = ["Planner", "PlanResult", "DPWConfig", "MCTSDPW", "MPC", "MPCConfig", "BeliefPolicy", "PositionController", "BeliefFeedbackPolicy", "Tree", "check_planner"]

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import time
 
 import torch
 from torch import Tensor, nn
 
-from ..belief import Belief
 from ..models.base import Model
-from .base import PlanResult
-from .rollout import saturate
+from .rollout import BeliefPolicy, saturate
 
 __all__ = ["BeliefFeedbackPolicy"]
 
@@ -24,7 +21,7 @@ def _matrix(name: str, value, shape: tuple[int, ...], dtype: torch.dtype) -> Ten
     return t.clone()
 
 
-class BeliefFeedbackPolicy(nn.Module):
+class BeliefFeedbackPolicy(BeliefPolicy):
     """u = sat(K_x e + K_s sigma + sum_ij K_xs[:, i, j] e_i sigma_j), e = x_hat (the goal is x = 0).
 
     ``e`` (B, X) is the physical part of the belief mean and ``sigma`` (B, P) the standard deviations of the
@@ -77,19 +74,6 @@ class BeliefFeedbackPolicy(nn.Module):
             sigma = torch.sqrt(var.clamp_min(0) + 1e-30)
             u = u + sigma @ self.std_gain.T + torch.einsum("bx,bp,uxp->bu", e, sigma, self.cross_gain)
         return saturate(u, self.model.u_max, smooth=smooth)
-
-    def forward(self, mean: Tensor, cov: Tensor | None = None, *, smooth: bool = False) -> Tensor:
-        """Same as :meth:`action` (so ``torch.func.functional_call`` can swap the parameters)."""
-        return self.action(mean, cov, smooth=smooth)
-
-    def plan(self, belief: Belief, *, generator: torch.Generator | None = None,
-             row_ids: Tensor | None = None) -> PlanResult:
-        t0 = time.perf_counter()
-        belief.validate(s_dim=self.model.s_dim)
-        with torch.no_grad():
-            u = self.action(belief.mean, belief.cov)
-        nan = torch.full((belief.batch_size,), float("nan"), dtype=u.dtype, device=u.device)
-        return PlanResult(u, nan, {"plan_time_s": time.perf_counter() - t0})
 
     def gains(self) -> dict:
         """The parameters as plain data (keyword arguments of the constructor)."""

@@ -11,7 +11,7 @@ from ..belief import Belief
 from ..models.base import Model
 from .base import PlanResult
 
-__all__ = ["PositionController", "saturate"]
+__all__ = ["BeliefPolicy", "PositionController", "saturate"]
 
 
 def saturate(u: Tensor, u_max: Tensor, *, smooth: bool = False) -> Tensor:
@@ -33,7 +33,32 @@ def _gain_tensor(name: str, value, u: int, dtype: torch.dtype) -> Tensor:
     return t
 
 
-class PositionController(nn.Module):
+class BeliefPolicy(nn.Module):
+    """A tunable policy on beliefs that is also a :class:`~torchbamdp.planners.Planner`.
+
+    Contract for subclasses: ``self.model`` (the :class:`~torchbamdp.models.Model`) and ``action(mean (B, S),
+    cov (B, S, S) | None = None, *, smooth=False) -> (B, U)``, differentiable in the module's parameters
+    (``smooth``: the tanh surrogate of the saturation, for tuning only). This base class gives ``forward`` (=
+    ``action``, so ``torch.func.functional_call`` can swap the parameters) and ``plan`` (the action of the
+    validated belief, no gradient, value NaN).
+    """
+
+    def forward(self, mean: Tensor, cov: Tensor | None = None, *, smooth: bool = False) -> Tensor:
+        """Same as :meth:`action` (so ``torch.func.functional_call`` can swap the parameters)."""
+        return self.action(mean, cov, smooth=smooth)
+
+    def plan(self, belief: Belief, *, generator: torch.Generator | None = None,
+             row_ids: Tensor | None = None) -> PlanResult:
+        t0 = time.perf_counter()
+        belief.validate(s_dim=self.model.s_dim)
+        with torch.no_grad():
+            u = self.action(belief.mean, belief.cov)
+        nan = torch.full((belief.batch_size,), float("nan"), dtype=u.dtype, device=u.device)
+        return PlanResult(u, nan, {"plan_time_s": time.perf_counter() - t0})
+
+
+
+class PositionController(BeliefPolicy):
     """u_j = clip(-K_p,j * p_hat_j - K_d,j * v_hat_j, -u_max_j, u_max_j) for every action j.
 
     ``p_hat_j`` and ``v_hat_j`` are the belief-mean entries ``model.position_index[j]`` and
@@ -85,19 +110,6 @@ class PositionController(nn.Module):
         kp, kd = self._gains()
         u = -kp * mean[:, self._pos] - kd * mean[:, self._vel]
         return saturate(u, self.model.u_max, smooth=smooth)
-
-    def forward(self, mean: Tensor, cov: Tensor | None = None, *, smooth: bool = False) -> Tensor:
-        """Same as :meth:`action` (so ``torch.func.functional_call`` can swap the parameters)."""
-        return self.action(mean, cov, smooth=smooth)
-
-    def plan(self, belief: Belief, *, generator: torch.Generator | None = None,
-             row_ids: Tensor | None = None) -> PlanResult:
-        t0 = time.perf_counter()
-        belief.validate(s_dim=self.model.s_dim)
-        with torch.no_grad():
-            u = self.action(belief.mean, belief.cov)
-        nan = torch.full((belief.batch_size,), float("nan"), dtype=u.dtype, device=u.device)
-        return PlanResult(u, nan, {"plan_time_s": time.perf_counter() - t0})
 
     def gains(self) -> dict:
         """The gains as plain data: ``{"kp": [...], "kd": [...]}`` (what ``PositionController(model, **g)``
