@@ -285,3 +285,13 @@ def test_sweep_through_an_executor_gives_the_rows_of_the_plain_loop(tmp_path):
     keys = ("swept", "x", "planner", "trials", "mean_total_reward", "sem")
     assert [{k: r[k] for k in keys} for r in viaex] == [{k: r[k] for k in keys} for r in plain]
     assert len(list((tmp_path / "ex").glob("*.csv"))) == 1 and len(list((tmp_path / "ex").rglob("*.mcap"))) == 8
+    # a sweep-wide filter and parameter form reach the executor's runs as they reach the plain loop's
+    kw = dict(trials=2, steps=3, filter="ukf", param_form="mass")
+    plain_ukf = run_sweep(sw, out=tmp_path / "plain_ukf", **kw)
+    ex_ukf = run_sweep(sw, out=tmp_path / "ex_ukf", executor=LocalExecutor(), **kw)
+    assert [{k: r[k] for k in keys} for r in ex_ukf] == [{k: r[k] for k in keys} for r in plain_ukf]
+    assert [r["mean_total_reward"] for r in ex_ukf] != [r["mean_total_reward"] for r in viaex]
+    from torchbamdp.recording import load_runs
+
+    table = load_runs(tmp_path / "ex_ukf")
+    assert set(table["filter.class"]) == {"UKF"}

@@ -238,11 +238,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         root = Path(record) if not isinstance(record, bool) else (Path(out) if out is not None else default_runs_dir())
         folder = root / name
     for ci, case in enumerate(sweep.cases):
-        sc = case.scenario
-        if filter is not None:
-            sc = sc.replace(filter=filter)
-        if param_form is not None:
-            sc = sc.replace(model_options={**dict(sc.model_options), "param_form": param_form})
+        sc = _case_scenario(case, filter, param_form)
         model = sc.make_model()
         flt = sc.make_filter(model)
         for pname in sweep.planners:
@@ -279,6 +275,16 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
     return rows
 
 
+def _case_scenario(case, filter: str | None, param_form: str | None) -> Scenario:
+    """The case's scenario with a sweep-wide filter and parameter form applied (None: the case's own)."""
+    sc = case.scenario
+    if filter is not None:
+        sc = sc.replace(filter=filter)
+    if param_form is not None:
+        sc = sc.replace(model_options={**dict(sc.model_options), "param_form": param_form})
+    return sc
+
+
 def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight, record, progress,
                   run_name, filter=None, param_form=None) -> list[dict]:
     """run_sweep through an executor: one task per (case, planner), rows aggregated from its trials."""
@@ -290,11 +296,7 @@ def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight
     folder = root / name
     tasks, meta = [], []
     for ci, case in enumerate(sweep.cases):
-        sc = case.scenario
-        if filter is not None:
-            sc = sc.replace(filter=filter)
-        if param_form is not None:
-            sc = sc.replace(model_options={**dict(sc.model_options), "param_form": param_form})
+        sc = _case_scenario(case, filter, param_form)
         planar = sc.make_model().u_dim > 1
         for pname in sweep.planners:
             for n in (sweep.iterations if pname == "mcts" else (None,)):
