@@ -246,6 +246,8 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
             acts.append(u)
             obs.append(o)
             infos.append(res.info)
+            if recorder is None and on_step is None:
+                continue  # nobody reads the step record: do not build it
             pm_, ps_ = model.physical_params(b.mean, b.cov)
             phys = {"names": list(model.physical_param_names), "mean": pm_.tolist(), "std": ps_.tolist(),
                     "true": model.physical_params(s, torch.zeros_like(b.cov))[0].tolist()}
