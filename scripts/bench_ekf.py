@@ -49,20 +49,15 @@ def _filterpy_1d(b, u, o, model):
         filters.append(f)
     un, on = u.numpy(), o.numpy()
 
-    x0 = [f.x.copy() for f in filters]
-    P0 = [f.P.copy() for f in filters]
-
-    def step():  # every call steps from the same beliefs, as the torchbamdp side does
-        for i, f in enumerate(filters):
-            f.x, f.P = x0[i].copy(), P0[i].copy()
-            v, p, m = f.x
-            fu = un[i, 0]
-            a = dt / m
-            f.x = np.array([v + a * fu, p + dt * v + a * a * fu, m])
-            F = np.array([[1, 0, -dt * fu / m**2], [dt, 1, -2 * dt**2 * fu / m**3], [0, 0, 1]])
-            f.P = F @ f.P @ F.T + f.Q
-            f.update(on[i], lambda x: H, lambda x: H @ x)
-    return step
+    def advance(i, f):
+        v, p, m = f.x
+        fu = un[i, 0]
+        a = dt / m
+        f.x = np.array([v + a * fu, p + dt * v + a * a * fu, m])
+        F = np.array([[1, 0, -dt * fu / m**2], [dt, 1, -2 * dt**2 * fu / m**3], [0, 0, 1]])
+        f.P = F @ f.P @ F.T + f.Q
+        f.update(on[i], lambda x: H, lambda x: H @ x)
+    return _from_the_same_beliefs(filters, advance)
 
 
 def _filterpy_ukf_1d(b, u, o, model, cfg):
@@ -88,14 +83,22 @@ def _filterpy_ukf_1d(b, u, o, model, cfg):
         filters.append(f)
     un, on = u.numpy(), o.numpy()
 
+    def advance(i, f):
+        f.predict(u=un[i, 0])
+        f.update(on[i], u=un[i, 0])
+    return _from_the_same_beliefs(filters, advance)
+
+
+def _from_the_same_beliefs(filters, advance):
+    """A step function that resets every filterpy filter to its starting belief and calls advance(i, f):
+    every call steps from the same beliefs, as the torchbamdp side does."""
     x0 = [f.x.copy() for f in filters]
     P0 = [f.P.copy() for f in filters]
 
-    def step():  # every call steps from the same beliefs, as the torchbamdp side does
+    def step():
         for i, f in enumerate(filters):
             f.x, f.P = x0[i].copy(), P0[i].copy()
-            f.predict(u=un[i, 0])
-            f.update(on[i], u=un[i, 0])
+            advance(i, f)
     return step
 
 

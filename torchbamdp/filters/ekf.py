@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..models.base import Model
 from .gaussian import BOUND_MODES, FilterConfig, GaussianFilter, Innovation, innovation, sym
 from .jacobian import value_and_jacobian
 from .smallmat import cholesky, mm, solve_lower, solve_upper_t
@@ -41,9 +40,6 @@ class EKF(GaussianFilter):
     """
 
     config_class = EKFConfig
-
-    def __init__(self, model: Model, config: EKFConfig | None = None) -> None:
-        super().__init__(model, config)
 
     # ----- unchecked internals (used by the planners) ------------------------------------------------
     def _predict(self, mean: Tensor, cov: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:

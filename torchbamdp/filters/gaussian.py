@@ -278,11 +278,7 @@ class GaussianFilter(nn.Module):
 
     def update_with_innovation(self, belief: Belief, u: Tensor, o: Tensor) -> tuple[Belief, Innovation]:
         """As :meth:`update`, also returning the :class:`Innovation` (residual, S, log-likelihood, NIS)."""
-        mean, cov, u, o = self._inputs(belief, u, o)
-        if mean.shape[0] == 0:
-            return Belief(mean, cov), self._empty_innovation(mean)
-        mean, cov, inn = self._update(mean, cov, u, o, innovation=True)
-        return Belief(mean, cov), inn
+        return self._checked_update(belief, u, o, predict=False)
 
     def step(self, belief: Belief, u: Tensor, o: Tensor) -> Belief:
         """``update(predict(belief, u), u, o)``: o is the measurement of the propagated state."""
@@ -290,10 +286,15 @@ class GaussianFilter(nn.Module):
 
     def step_with_innovation(self, belief: Belief, u: Tensor, o: Tensor) -> tuple[Belief, Innovation]:
         """As :meth:`step`, also returning the :class:`Innovation` of the update."""
+        return self._checked_update(belief, u, o, predict=True)
+
+    def _checked_update(self, belief: Belief, u: Tensor, o: Tensor, *, predict: bool) -> tuple[Belief, Innovation]:
+        """Checked inputs, an optional time update, then the measurement update with its innovation."""
         mean, cov, u, o = self._inputs(belief, u, o)
         if mean.shape[0] == 0:
             return Belief(mean, cov), self._empty_innovation(mean)
-        mean, cov = self._predict(mean, cov, u)
+        if predict:
+            mean, cov = self._predict(mean, cov, u)
         mean, cov, inn = self._update(mean, cov, u, o, innovation=True)
         return Belief(mean, cov), inn
 

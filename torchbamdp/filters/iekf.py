@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..models.base import Model
 from .ekf import EKF, EKFConfig
 from .gaussian import innovation
 from .smallmat import mm
@@ -58,9 +57,6 @@ class IteratedEKF(EKF):
     """
 
     config_class = IEKFConfig
-
-    def __init__(self, model: Model, config: IEKFConfig | None = None) -> None:
-        super().__init__(model, config)
 
     def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
         cfg = self.config
