@@ -434,8 +434,8 @@ def _fused_vs_eager_returns(scenario: str, R: int, monkeypatch, *, compiled: boo
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
     comp = pl._compiled_rollout()
     assert isinstance(comp, cr.CompiledRollout)
-    if not compiled:
-        comp._fn = cr.rollout_step
+    if not compiled:  # the same step functions, run uncompiled
+        pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=False)
     fused = pl._rollout(b.mean, b.cov, steps, rng, 3)
     return eager, fused
 
@@ -485,7 +485,8 @@ def test_compiled_rollout_falls_back_to_eager_when_compiling_fails(monkeypatch):
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
     eager = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(0))
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
-    monkeypatch.setattr(cr.CompiledRollout, "step", broken)
+    monkeypatch.setattr(cr.CompiledRollout, "rollout", broken)
+    monkeypatch.setattr(cr.CompiledRollout, "expand", broken)
     pl = MCTSDPW(model, cfg)
     with pytest.warns(RuntimeWarning, match="compiled roll-out failed"):
         res = pl.plan(b, generator=torch.Generator().manual_seed(0))

@@ -1,31 +1,39 @@
-"""One compiled belief roll-out step for :class:`~torchbamdp.planners.MCTSDPW` (opt-in, ``TORCHBAMDP_COMPILE=1``).
+"""Compiled belief-MDP steps for :class:`~torchbamdp.planners.MCTSDPW` (``TORCHBAMDP_COMPILE=1``).
 
-:func:`rollout_step` is a single side-effect-free function of tensors: the roll-out policy's action (a
-:class:`PositionController`'s gains passed in, or an action computed outside), the reward, the transition
-sample from standard-normal draws passed in (drawn outside from the :class:`~torchbamdp.random.RowRNG` with
-the eager path's tags, so randomness is identical), the EKF predict and update with the Jacobians by
-reverse-mode autograd (``torch.func.jacrev`` of the batch sum of the model's ``dynamics``/``observe``: rows
-are independent, so the sum's Jacobian holds every row's), the bounds, and the
-validity of the new belief (:func:`~torchbamdp.belief.valid_moments`). It reads no Python cache (Q, R, the
-noise factors and the bounds come in as tensors) and has no data-dependent branch: the two rare fallbacks of
-the eager code (the eigenvalue factor of a covariance that is not PD to working precision, the LU gain of an
-innovation covariance that is not PD) are reported in one flag, and the caller redoes that step eagerly.
+Two side-effect-free step functions of tensors, each wrapped once in ``torch.compile(dynamic=True)`` and
+called once per step (never unrolled):
 
-:class:`CompiledRollout` wraps it with ``torch.compile(dynamic=True)`` (the row count varies with every wave
-and must not recompile) and is called once per roll-out step, never unrolled. The eager
-``MCTSDPW._rollout`` stays the reference and the fallback: ``TORCHBAMDP_COMPILE=0`` (the default), no
-working compiler, another filter than :class:`~torchbamdp.filters.EKF`, or a model whose tensors require
-grad all use it; a compile that fails warns once and the planner stays eager. Compiled and eager returns agree
-to 1e-10 on 1D and to 1e-7 relative on planar, where inductor's rounding meets an ill-conditioned update
-(tests/test_planner.py; uncompiled, the fused step is bit-identical to eager on both).
+* :meth:`CompiledRollout.belief_step` (the roll-out step and, with the action given, the expansion's G):
+  the roll-out policy's action (a :class:`PositionController`'s gains passed in, or an action computed
+  outside), the reward, the three standard-normal draws of the transition computed **inside the graph** from
+  the rows' :class:`~torchbamdp.random.RowRNG` keys and the tag keys passed as an int64 tensor (so no tag
+  value recompiles; bit-identical to ``RowRNG.normal``), the transition sample, the EKF predict and update
+  with Jacobians by reverse-mode autograd (``torch.func.jacrev`` of the batch sum of the model's
+  ``dynamics``/``observe``: rows are independent, so the sum's Jacobian holds every row's), the bounds, the
+  validity of the new belief (:func:`~torchbamdp.belief.valid_moments`' rule), and the roll-out's
+  bookkeeping (discounted return, alive rows, the pessimistic value of a roll-out that diverges).
+* :meth:`CompiledRollout.state_step` (``rollout_mode="state"``): policy, reward, dynamics with process noise
+  drawn in the graph, bookkeeping.
+
+No Python cache is read inside (Q, R, the noise factors and the bounds come in as tensors) and nothing
+branches on data: the two rare fallbacks of the eager code (the eigenvalue factor of a covariance that is
+not PD to working precision, the LU gain of an innovation covariance that is not PD) are OR-ed into one
+flag over the whole roll-out (one host read per roll-out, not per step), and a roll-out (or expansion) that
+needed one is redone eagerly, so results stay those of the eager reference.
+
+The eager ``MCTSDPW._rollout`` / ``_expand`` stay the reference and the fallback: ``TORCHBAMDP_COMPILE=0`` (the
+default), no working compiler, another filter than :class:`~torchbamdp.filters.EKF`, or a model whose
+tensors require grad all use it; a compile that fails warns once and the planner stays eager. Tolerances
+against eager: tests/test_planner.py (1D 1e-10 absolute; planar 1e-7 relative, inductor's rounding meets an
+ill-conditioned update; uncompiled, the fused steps are bit-identical to eager).
 
 Inductor's compiled code persists in its on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
-``/tmp/torchinductor_$USER``; the FX graph cache is on by default in torch >= 2.4), so only the first process
-pays the cold compile (docs/benchmarks.md).
+``/tmp/torchinductor_$USER``), so only the first process pays the cold compile (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
+import math
 import os
 
 import torch
@@ -36,170 +44,428 @@ from ..filters.ekf import EKF
 from ..filters.gaussian import sym
 from ..filters import smallmat
 from ..filters.smallmat import UNROLL
+from ..random import _GOLD, _mix, _srl, _tag_key
 from .rollout import PositionController
 
-__all__ = ["CompiledRollout", "rollout_step", "compile_requested"]
+__all__ = ["CompiledRollout", "compile_requested", "row_normal", "gold_table"]
 
 
 def compile_requested() -> bool:
-    """True when the environment asks for the compiled roll-out: ``TORCHBAMDP_COMPILE=1``."""
+    """True when the environment asks for the compiled steps: ``TORCHBAMDP_COMPILE=1``."""
     return os.environ.get("TORCHBAMDP_COMPILE", "0").strip() not in ("", "0", "false", "False", "no")
 
 
+def gold_table(n: int, device=None) -> Tensor:
+    """(n,) int64 j * golden-ratio constant (wrapping), the element offsets of :meth:`RowRNG._bits`. Passed into
+    the compiled graphs as data: written inside, inductor folds the product into a 64-bit index expression
+    that overflows its printer."""
+    return torch.arange(n, dtype=torch.int64, device=device) * _GOLD
+
+
+def row_normal(keys: Tensor, tag_key: Tensor, n: int, dtype: torch.dtype, gold: Tensor) -> Tensor:
+    """``RowRNG(keys).normal(tag, n)`` **transposed**, (n, R), with the tag's key ``_tag_key(tag)`` given as an
+    int64 0-d tensor (traceable: inside a compiled graph the tag is data, not a constant) and ``gold`` =
+    :func:`gold_table` of at least 2 n entries. The same integer hash and Box-Muller transform as
+    :meth:`RowRNG.normal`, bit for bit."""
+    base = _mix(keys + tag_key)  # (R,)
+    bits = _mix(base.unsqueeze(0) + gold[:2 * n].unsqueeze(1))  # (2n, R)
+    u1 = (_srl(bits[:n], 11).to(dtype) + 1.0) * (2.0 ** -53)  # (0, 1]
+    u2 = _srl(bits[n:], 11).to(dtype) * (2.0 ** -53)
+    return box_muller(u1, u2)
+
+
+@torch.library.custom_op("torchbamdp::box_muller", mutates_args=())
+def box_muller(u1: Tensor, u2: Tensor) -> Tensor:
+    """sqrt(-2 log u1) cos(2 pi u2) by ATen's kernels, as :meth:`RowRNG.normal` computes it. An opaque op inside
+    a compiled graph: inductor's own log/cos/sqrt (SLEEF) differ from ATen's by an ulp, so the transform
+    stays ATen's and the compiled draws are bit-identical to the eager ones (the integer hash before it is
+    compiled and fused)."""
+    return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)
+
+
+@box_muller.register_fake
+def _(u1: Tensor, u2: Tensor) -> Tensor:
+    return torch.empty_like(u1)
+
+
+# ---- batch-last ("structure of arrays") small-matrix algebra: a matrix batch is (n, m, R), a vector batch
+# (n, R), so that every elementwise operation of the compiled graph runs along the R rows (inductor vectorises
+# the innermost dimension; batch-first (R, 3, 3) tensors left it 3 of 16 lanes wide, ~5x slower).
+
 def _mm(a: Tensor, b: Tensor) -> Tensor:
-    """a (R, n, k) @ b (R, k, m) as a broadcast product and sum, which inductor fuses into one loop (a batched
-    ``bmm`` of tiny matrices stays a library call per row batch)."""
-    if a.shape[-1] > UNROLL:
-        return a @ b
-    return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+    """a (n, k, R) @ b (k, m, R) -> (n, m, R): a broadcast product and a sum over k (fused by inductor)."""
+    return (a.unsqueeze(2) * b.unsqueeze(0)).sum(1)
+
+
+def _tr(a: Tensor) -> Tensor:
+    return a.transpose(0, 1)
+
+
+def _sym(a: Tensor) -> Tensor:
+    """The symmetric part, as :func:`~torchbamdp.filters.gaussian.sym`."""
+    return 0.5 * (a + a.transpose(0, 1))
 
 
 def _chol(a: Tensor) -> tuple[Tensor, Tensor]:
-    """(L (R, n, n), ok (R,)): :func:`~torchbamdp.filters.smallmat.cholesky` unrolled at every batch size (n is
-    static; LAPACK beyond ``UNROLL``); a row that is not positive definite gets ok False and NaN in L."""
-    return smallmat.cholesky(a, min_batch=0)
+    """(L (n, n, R) lower with L L^T = a, ok (R,)), the unrolled recursion of
+    :func:`~torchbamdp.filters.smallmat.cholesky` (same operations) for n <= ``UNROLL``, LAPACK beyond; a row
+    that is not positive definite gets ok False and NaN in L."""
+    n = a.shape[0]
+    if n > UNROLL:
+        L, ok = smallmat.cholesky(a.permute(2, 0, 1), min_batch=0)
+        return L.permute(1, 2, 0), ok
+    Lc = [[None] * n for _ in range(n)]
+    ok = None
+    for j in range(n):
+        d = a[j, j]
+        for k in range(j):
+            d = d - Lc[j][k] * Lc[j][k]
+        good = d > 0
+        ok = good if ok is None else ok & good
+        ljj = torch.sqrt(torch.where(good, d, torch.full_like(d, math.nan)))
+        Lc[j][j] = ljj
+        for i in range(j + 1, n):
+            v = a[i, j]
+            for k in range(j):
+                v = v - Lc[i][k] * Lc[j][k]
+            Lc[i][j] = v / ljj
+    zero = torch.zeros_like(a[0, 0])
+    return torch.stack([torch.stack([Lc[i][j] if j <= i else zero for j in range(n)]) for i in range(n)]), ok
 
 
 def _solve_lower(L: Tensor, b: Tensor) -> Tensor:
-    """X with L X = b, unrolled at every batch size (:func:`~torchbamdp.filters.smallmat.solve_lower`)."""
-    return smallmat.solve_lower(L, b, min_batch=0)
+    """X (n, m, R) with L X = b (:func:`~torchbamdp.filters.smallmat.solve_lower`'s recursion)."""
+    n = L.shape[0]
+    if n > UNROLL:
+        return smallmat.solve_lower(L.permute(2, 0, 1), b.permute(2, 0, 1), min_batch=0).permute(1, 2, 0)
+    rows = []
+    for i in range(n):
+        v = b[i]
+        for k in range(i):
+            v = v - L[i, k].unsqueeze(0) * rows[k]
+        rows.append(v / L[i, i].unsqueeze(0))
+    return torch.stack(rows)
 
 
 def _solve_upper_t(L: Tensor, b: Tensor) -> Tensor:
-    """X with L^T X = b, unrolled at every batch size (:func:`~torchbamdp.filters.smallmat.solve_upper_t`)."""
-    return smallmat.solve_upper_t(L, b, min_batch=0)
+    """X (n, m, R) with L^T X = b (:func:`~torchbamdp.filters.smallmat.solve_upper_t`'s recursion)."""
+    n = L.shape[0]
+    if n > UNROLL:
+        return smallmat.solve_upper_t(L.permute(2, 0, 1), b.permute(2, 0, 1), min_batch=0).permute(1, 2, 0)
+    rows = [None] * n
+    for i in reversed(range(n)):
+        v = b[i]
+        for k in range(i + 1, n):
+            v = v - L[k, i].unsqueeze(0) * rows[k]
+        rows[i] = v / L[i, i].unsqueeze(0)
+    return torch.stack(rows)
+
+
+def _eye(n: int, like: Tensor) -> Tensor:
+    return torch.eye(n, dtype=like.dtype, device=like.device).unsqueeze(-1)  # (n, n, 1)
 
 
 def _valid(mean: Tensor, cov: Tensor, atol: float = VALID_ATOL) -> Tensor:
-    """:func:`~torchbamdp.belief.valid_moments` with the unrolled Cholesky (same criterion)."""
-    ok = torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(1).all(-1)
-    safe = torch.where(ok.view(-1, 1, 1), cov, torch.zeros_like(cov))
-    scale = safe.abs().amax(dim=(-1, -2)).clamp_min(1.0)
-    asym = (safe - safe.transpose(-1, -2)).abs().amax(dim=(-1, -2)) / scale
-    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
-    _, pd = _chol(0.5 * (safe + safe.transpose(-1, -2)) + (atol * scale).view(-1, 1, 1) * eye)
+    """:func:`~torchbamdp.belief.valid_moments` on mean (S, R), cov (S, S, R) (same criterion)."""
+    ok = torch.isfinite(mean).all(0) & torch.isfinite(cov).flatten(0, 1).all(0)
+    safe = torch.where(ok, cov, torch.zeros_like(cov))
+    scale = safe.abs().amax(dim=(0, 1)).clamp_min(1.0)
+    asym = (safe - _tr(safe)).abs().amax(dim=(0, 1)) / scale
+    _, pd = _chol(0.5 * (safe + _tr(safe)) + (atol * scale) * _eye(cov.shape[0], cov))
     return ok & (asym <= atol) & pd
 
 
 def _value_and_jac(fn, s: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-    """fn(s, u) (B, O) and its Jacobian (B, O, S) in s, by ``jacrev`` of the batch sum (exact because rows
-    are independent; reverse mode as :func:`~torchbamdp.filters.jacobian.value_and_jacobian`, which rounds
-    the same: forward mode (``jacfwd``) differed by 1e-8 relative on the ill-conditioned planar updates)."""
-    def g(x):
-        out = fn(x, u)
-        return out.sum(0), out
-
-    jac, val = torch.func.jacrev(g, has_aux=True)(s)  # (O, B, S)
-    return val, jac.permute(1, 0, 2)
-
-
-def rollout_step(model, mean: Tensor, cov: Tensor, u: Tensor | None, kp: Tensor | None, kd: Tensor | None,
-                 z1: Tensor, z2: Tensor, z3: Tensor | None, lq: Tensor, lr: Tensor | None, Q: Tensor, R: Tensor,
-                 lb: Tensor, ub: Tensor, *, pos: tuple[int, ...], vel: tuple[int, ...], bounded: tuple[int, ...],
-                 bound_mode: str) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """One belief roll-out step, as ``MCTSDPW._rollout`` does it eagerly.
-
-    Args:
-        model: the :class:`~torchbamdp.models.Model` (its ``dynamics``, ``observe``, ``reward``,
-            ``clamp_params``).
-        mean: Tensor  # (R, S)
-        cov: Tensor  # (R, S, S)
-        u: Tensor | None  # (R, U) the action, or None to compute the position controller's from kp, kd
-        kp, kd: Tensor | None  # (U,) the position controller's gains (when u is None)
-        z1, z2: Tensor  # (R, S) standard normal draws: the state sample and the process noise
-        z3: Tensor | None  # (R, Z) standard normal draws of the measurement noise (None when lr is None)
-        lq: Tensor  # (S, S) lower factor of Q;  lr: (Z, Z) of R, or None for no measurement noise
-        Q: Tensor  # (S, S);  R: (Z, Z) the floored measurement noise of the update
-        lb, ub: Tensor  # (S,) bounds of the augmented state
-        pos, vel: the position and velocity indices of the controller; bounded: the bounded state indices;
-        bound_mode: the filter's ``bound_mode``.
-
-    Returns:
-        (new mean (R, S), new cov (R, S, S), reward (R,), valid (R,) bool, fallback () bool: some row needed
-        an eager fallback (eigenvalue factor or LU gain), this step must be redone eagerly).
-    """
-    if u is None:
-        u = -kp * mean[:, list(pos)] - kd * mean[:, list(vel)]
-        u = torch.maximum(torch.minimum(u, model.u_max), -model.u_max)
-    r = model.reward(mean, u)
-    S = mean.shape[1]
-    eye = torch.eye(S, dtype=mean.dtype, device=mean.device)
-    # (1)-(3) the transition sample (belief_mdp.sample_transition with _chol_psd's Cholesky branch)
-    scale = torch.diagonal(cov, dim1=-2, dim2=-1).amax(-1).clamp_min(1.0)
-    Lc, pd = _chol(cov + (1e-12 * scale)[:, None, None] * eye)
-    fallback = (~pd).any()
-    s = model.clamp_params(mean + _mm(Lc, z1.unsqueeze(-1)).squeeze(-1))
-    s_next = model.clamp_params(model.dynamics(s, u) + z2 @ lq.T)
-    o = model.observe(s_next, u)
-    if lr is not None:
-        o = o + z3 @ lr.T
-    # EKF predict
-    fm, F = _value_and_jac(model.dynamics, mean, u)
-    pc = sym(_mm(_mm(F, cov), F.transpose(-1, -2)) + Q)
-    # EKF update (Joseph form), the gain by Cholesky of S
-    hm, H = _value_and_jac(model.observe, fm, u)
-    y = o - hm
-    PHt = _mm(pc, H.transpose(-1, -2))
-    Sv = sym(_mm(H, PHt) + R)
-    L, ok = _chol(Sv)
-    fallback = fallback | (~ok).any()
-    Kt = _solve_upper_t(L, _solve_lower(L, PHt.transpose(-1, -2)))
-    K = Kt.transpose(-1, -2)
-    IKH = eye - _mm(K, H)
-    nc = sym(_mm(_mm(IKH, pc), IKH.transpose(-1, -2)) + _mm(_mm(K, R), Kt))
-    nm = fm + _mm(K, y.unsqueeze(-1)).squeeze(-1)
-    if bound_mode != "none" and bounded:
-        if bound_mode == "project":
-            for i in bounded:
-                d = nm[:, i] - nm[:, i].clamp(lb[i], ub[i])
-                pii = nc[:, i, i]
-                coef = torch.where((d != 0) & (pii > 0), d / torch.where(pii > 0, pii, torch.ones_like(pii)),
-                                   torch.zeros_like(d))
-                nm = nm - nc[:, :, i] * coef.unsqueeze(-1)
-        nm = torch.minimum(torch.maximum(nm, lb), ub)
-    return nm, nc, r, _valid(nm, nc), fallback
+    """fn(s, u) (O, R) and its Jacobian (O, S, R) in s (S, R) by reverse-mode autograd: one ``torch.func.vjp``
+    of the batch-first model function and O pullbacks of the unit cotangents e_j (rows are independent, so
+    pulling e_j back through the batch gives every row's j-th Jacobian row; the arithmetic of
+    :func:`~torchbamdp.filters.jacobian.value_and_jacobian`). ``vjp`` rather than ``jacrev``: ``jacrev``'s
+    vmap specialises the row count in the graph."""
+    out, pull = torch.func.vjp(lambda x: fn(x, u), s.T)  # the model sees batch-first (R, S) views
+    O = out.shape[1]
+    cols = torch.arange(O, device=s.device)
+    rows = [pull((cols == j).to(out.dtype).expand_as(out))[0].T for j in range(O)]  # (S, R) each
+    return out.T, torch.stack(rows)
 
 
 class CompiledRollout:
-    """The compiled :func:`rollout_step` for one planner's model, filter and roll-out policy.
+    """The compiled belief and state steps for one planner's model, filter and roll-out policy.
 
     Args:
-        planner: the :class:`~torchbamdp.planners.MCTSDPW` whose ``_rollout`` calls :meth:`step`.
+        planner: the :class:`~torchbamdp.planners.MCTSDPW` whose ``_rollout`` / ``_expand`` call it.
+        compile: False runs the same step functions uncompiled (the tests' bit-identity check).
     """
 
-    def __init__(self, planner) -> None:
+    def __init__(self, planner, *, compile: bool = True) -> None:
         self.planner = planner
-        self._fn = torch.compile(rollout_step, dynamic=True)
+        m, f = planner.model, planner.mdp.filter
+        pol = planner.rollout_policy
+        self._pc = type(pol) is PositionController
+        self.pos = tuple(pol._pos) if self._pc else tuple(m.position_index)
+        self.vel = tuple(pol._vel) if self._pc else tuple(m.velocity_index)
+        self.bounded = tuple(f._bounded)
+        self.bound_mode = f.config.bound_mode
+        self.gamma = float(planner.config.discount)
+        self._t = {}
+        self._gold = gold_table(2 * max(m.s_dim, m.z_dim), m.device)
+        # Static shapes except the row dimension (and the step table's length), marked dynamic at the first call
+        # (``dynamic=True`` would also make the state size and the closure's indices symbolic: slower code)
+        wrap = (lambda fn: torch.compile(fn, dynamic=None)) if compile else (lambda fn: fn)
+        self._belief_fn = wrap(self._make_belief_step())
+        self._state_fn = wrap(self._make_state_step())
+        self._marked = set()
 
     @staticmethod
     def usable(planner) -> bool:
-        """True when the compiled step computes what the eager one does: an exact :class:`EKF` and a model
+        """True when the compiled steps compute what the eager ones do: an exact :class:`EKF` and a model
         whose tensors do not require grad."""
         f = planner.mdp.filter
         return type(f) is EKF and planner.model.cache_key() is not None
 
-    def step(self, mean: Tensor, cov: Tensor, rng, tag: tuple[int, ...]):
-        """(new mean, new cov, reward, valid, fallback) of one roll-out step from mean (R, S), cov (R, S, S),
-        the draws taken from ``rng`` at ``tag`` exactly as ``BeliefMDP.sample_transition`` takes them."""
-        p = self.planner
-        m, f = p.model, p.mdp.filter
-        lq, lr = p.mdp._noise_factors()
-        Q, R, _, lb, ub = f._noise()
-        pol = p.rollout_policy
-        if type(pol) is PositionController:
-            kp, kd = pol._gains()
-            u = None
-        else:
-            with torch.no_grad():
-                u = pol.action(mean, cov)
-            kp = kd = None
-        dt = mean.dtype
-        z1 = rng.normal(tag + (1,), m.s_dim, dtype=dt)
-        z2 = rng.normal(tag + (2,), m.s_dim, dtype=dt)
-        z3 = rng.normal(tag + (3,), m.z_dim, dtype=dt) if lr is not None else None
-        pos = tuple(pol._pos) if u is None else ()
-        vel = tuple(pol._vel) if u is None else ()
-        with torch.no_grad():
-            return self._fn(m, mean, cov, u, kp, kd, z1, z2, z3, lq, lr, Q, R, lb, ub, pos=pos, vel=vel,
-                            bounded=tuple(f._bounded), bound_mode=f.config.bound_mode)
+    # ---------------------------------------------------------------------------------------- graphs
+    def _pessimistic(self):
+        """fn(mean (S, R), k (R,) int) -> r_worst(mean) * (1 + gamma + ... + gamma^(k-1)), as
+        ``MCTSDPW._pessimistic`` computes it."""
+        m, g = self.planner.model, self.gamma
+        U = m.u_dim
+        bits = [[float((k >> j) & 1) for j in range(U)] for k in range(2 ** U)]
 
+        def pess(mean: Tensor, k: Tensor) -> Tensor:
+            corners = (2.0 * torch.tensor(bits, dtype=mean.dtype, device=mean.device) - 1.0) * m.u_max
+            R = mean.shape[1]
+            r = m.reward(mean.T.repeat_interleave(2 ** U, 0), corners.repeat(R, 1)).view(R, 2 ** U).amin(1)
+            kf = k.to(mean.dtype)
+            geo = kf if g == 1.0 else (1.0 - g ** kf) / (1.0 - g)
+            return r * geo
+        return pess
+
+    def _policy_graph(self):
+        """fn(mean (S, R), u_in (R, U), use_pol, kp, kd) -> u (R, U): the position controller's action from
+        the gains passed in where ``use_pol``, else ``u_in`` (an action computed outside)."""
+        m = self.planner.model
+        pos, vel = list(self.pos), list(self.vel)
+
+        def act(mean: Tensor, u_in: Tensor, use_pol: Tensor, kp: Tensor, kd: Tensor) -> Tensor:
+            u = -kp * mean[pos].T - kd * mean[vel].T
+            u = torch.maximum(torch.minimum(u, m.u_max), -m.u_max)
+            return torch.where(use_pol, u, u_in)
+        return act
+
+    def _make_belief_step(self):
+        m = self.planner.model
+        bounded, bound_mode, gamma = self.bounded, self.bound_mode, self.gamma
+        S, Z = m.s_dim, m.z_dim
+        pess, act = self._pessimistic(), self._policy_graph()
+
+        def belief_step(mean: Tensor, cov: Tensor, u_in: Tensor, use_pol: Tensor, kp: Tensor, kd: Tensor,
+                        keys: Tensor, tk: Tensor, t: Tensor, disc: Tensor, steps: Tensor, ret: Tensor,
+                        alive: Tensor, fb: Tensor, lq: Tensor, lr: Tensor | None, Q: Tensor, R: Tensor,
+                        lb: Tensor, ub: Tensor, gold: Tensor):
+            # mean (S, R), cov (S, S, R): batch-last; u_in (R, U); keys, steps, ret, alive (R,);
+            # tk (T, 3) the draws' tag keys per step, t () the step, disc () gamma^t; fb () the fallback flag
+            dt = mean.dtype
+            u = act(mean, u_in, use_pol, kp, kd)
+            uT = u.T
+            r = m.reward(mean.T, u)
+            eye = _eye(S, mean)
+            tk = tk.index_select(0, t.reshape(1))[0]  # (3,) this step's tag keys (no .item())
+            # (1)-(3) the transition sample (belief_mdp.sample_transition with _chol_psd's Cholesky branch)
+            z1 = row_normal(keys, tk[0], S, dt, gold)  # (S, R)
+            z2 = row_normal(keys, tk[1], S, dt, gold)
+            scale = torch.diagonal(cov, dim1=0, dim2=1).amax(-1).clamp_min(1.0)  # (R,)
+            Lc, pd = _chol(cov + (1e-12 * scale) * eye)
+            s = m.clamp_params((mean + _mm(Lc, z1.unsqueeze(1)).squeeze(1)).T)  # (R, S)
+            s_next = m.clamp_params(m.dynamics(s, u) + (lq @ z2).T)
+            o = m.observe(s_next, u).T  # (Z, R)
+            if lr is not None:
+                o = o + lr @ row_normal(keys, tk[2], Z, dt, gold)
+            # EKF predict
+            fm, F = _value_and_jac(m.dynamics, mean, u)  # (S, R), (S, S, R)
+            pc = _sym(_mm(_mm(F, cov), _tr(F)) + Q.unsqueeze(-1))
+            # EKF update (Joseph form), the gain by Cholesky of S
+            hm, H = _value_and_jac(m.observe, fm, u)  # (Z, R), (Z, S, R)
+            y = o - hm
+            PHt = _mm(pc, _tr(H))  # (S, Z, R)
+            Sv = _sym(_mm(H, PHt) + R.unsqueeze(-1))
+            L, ok_s = _chol(Sv)
+            Kt = _solve_upper_t(L, _solve_lower(L, _tr(PHt)))  # (Z, S, R)
+            K = _tr(Kt)
+            IKH = eye - _mm(K, H)
+            nc = _sym(_mm(_mm(IKH, pc), _tr(IKH)) + _mm(_mm(K, R.unsqueeze(-1).expand(Z, Z, 1)), Kt))
+            nm = fm + _mm(K, y.unsqueeze(1)).squeeze(1)
+            if bound_mode != "none" and bounded:
+                if bound_mode == "project":
+                    for i in bounded:
+                        d = nm[i] - nm[i].clamp(lb[i], ub[i])
+                        pii = nc[i, i]
+                        coef = torch.where((d != 0) & (pii > 0),
+                                           d / torch.where(pii > 0, pii, torch.ones_like(pii)), torch.zeros_like(d))
+                        nm = nm - nc[:, i] * coef
+                nm = torch.minimum(torch.maximum(nm, lb.unsqueeze(-1)), ub.unsqueeze(-1))
+            ok = _valid(nm, nc)
+            # the roll-out's bookkeeping (MCTSDPW._rollout)
+            live = (steps > t) & alive
+            zero = torch.zeros_like(r)
+            ret = ret + torch.where(live, disc * r, zero)
+            broke = live & ~ok & (steps > t + 1)
+            ret = ret + torch.where(broke, disc * gamma * pess(mean, steps - t - 1), zero)
+            fb = fb | (live & ~(pd & ok_s)).any()
+            alive = alive & ok
+            # contiguous batch-last outputs: the next step's inputs then match this graph's guards (a graph keeps
+            # the eager strides of its outputs, and the model's batch-first results make them batch-first)
+            mean = torch.where(alive, nm, mean).contiguous()
+            cov = torch.where(alive, nc, cov).contiguous()
+            return mean, cov, ret, alive, r, fb
+
+        return belief_step
+
+    def _make_state_step(self):
+        m = self.planner.model
+        gamma, S = self.gamma, m.s_dim
+        pess, act = self._pessimistic(), self._policy_graph()
+
+        def state_step(s: Tensor, u_in: Tensor, use_pol: Tensor, kp: Tensor, kd: Tensor, keys: Tensor,
+                       tk: Tensor, t: Tensor, disc: Tensor, steps: Tensor, ret: Tensor, alive: Tensor, lq: Tensor,
+                       gold: Tensor):
+            # s (S, R) batch-last sampled states; the rest as in belief_step (tk (T, 1))
+            u = act(s, u_in, use_pol, kp, kd)
+            r = m.reward(s.T, u)
+            live = (steps > t) & alive
+            zero = torch.zeros_like(r)
+            ret = ret + torch.where(live, disc * r, zero)
+            z = row_normal(keys, tk.index_select(0, t.reshape(1))[0, 0], S, s.dtype, gold)  # (S, R)
+            sn = m.clamp_params(m.dynamics(s.T, u) + (lq @ z).T).T
+            ok = torch.isfinite(sn).all(0)
+            broke = live & ~ok & (steps > t + 1)
+            ret = ret + torch.where(broke, disc * gamma * pess(s, steps - t - 1), zero)
+            alive = alive & ok
+            s = torch.where(alive, sn, s).contiguous()
+            return s, ret, alive
+
+        return state_step
+
+    # ---------------------------------------------------------------------------------------- calls
+    def _scalar(self, v, dtype):
+        """A cached 0-d tensor holding v (the step counter, the discount): data, never a recompile."""
+        key = (v, dtype)
+        x = self._t.get(key)
+        if x is None:
+            x = self._t[key] = torch.tensor(v, dtype=dtype, device=self.planner.model.device)
+        return x
+
+    def _policy(self, mean: Tensor, cov: Tensor | None, R: int):
+        """(u_in (R, U), use_pol () bool, kp, kd) for the graph: the controller's gains, or the action of any
+        other roll-out policy computed here from the batch-first mean (R, S) and cov (R, S, S)."""
+        p, dt = self.planner, mean.dtype
+        U = p.model.u_dim
+        if self._pc:
+            kp, kd = p.rollout_policy._gains()
+            z = self._t.get(("u0", R, U, dt))
+            if z is None:
+                if len(self._t) > 256:
+                    self._t.clear()
+                z = self._t[("u0", R, U, dt)] = torch.zeros(R, U, dtype=dt, device=mean.device)
+            return z, self._scalar(True, torch.bool), kp, kd
+        with torch.no_grad():
+            u = p.rollout_policy.action(mean) if cov is None else p.rollout_policy.action(mean, cov)
+        z = self._t.get(("zeros", U, dt))
+        if z is None:
+            z = self._t[("zeros", U, dt)] = torch.zeros(U, dtype=dt, device=mean.device)
+        return u, self._scalar(False, torch.bool), z, z
+
+    def _consts(self):
+        p = self.planner
+        lq, lr = p.mdp._noise_factors()
+        Q, R, _, lb, ub = p.mdp.filter._noise()
+        return lq, lr, Q, R, lb, ub, self._gold
+
+    def _call(self, name: str, fn, rows: tuple[int, ...], args: tuple):
+        """fn(*args); at the first call of each graph, the row dimension (the last of the arguments at
+        positions ``rows``) is marked dynamic, so one graph serves every row count (and step-table length)."""
+        with torch.no_grad():  # the search is not differentiated (a graph would compile a backward too)
+            if name not in self._marked:
+                for i in rows:
+                    torch._dynamo.mark_dynamic(args[i], args[i].ndim - 1 if i in self._last[name] else 0)
+                out = fn(*args)
+                self._marked.add(name)
+                return out
+            return fn(*args)
+
+    _last = {"belief": (0, 1), "state": (0,)}  # arguments whose row dimension is the last
+
+    def _belief(self, *args):
+        # rows: mean, cov (last dim), u_in, keys, tk (the step table), steps, ret, alive
+        return self._call("belief", self._belief_fn, (0, 1, 2, 6, 7, 10, 11, 12), args)
+
+    def _state(self, *args):
+        # rows: s (last dim), u_in, keys, tk, steps, ret, alive
+        return self._call("state", self._state_fn, (0, 1, 5, 6, 9, 10, 11), args)
+
+    @staticmethod
+    def _pad(*xs: Tensor) -> tuple[Tensor, ...]:
+        """Rows padded from 1 to 2 (a copy of row 0): dynamo specialises size 1, which would recompile."""
+        return tuple(torch.cat([x, x[:1]]) for x in xs)
+
+    @staticmethod
+    def _soa(mean: Tensor, cov: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """Batch-first (R, S), (R, S, S) -> contiguous batch-last (S, R), (S, S, R)."""
+        return mean.T.contiguous(), (cov.permute(1, 2, 0).contiguous() if cov is not None else None)
+
+    def expand(self, mean: Tensor, cov: Tensor, u: Tensor, keys: Tensor, tag: tuple[int, ...]):
+        """G(b, u) on R rows with the draws at ``tag``: (new mean (R, S) = mean where invalid, new cov, reward
+        (R,), valid (R,), needs_eager () bool: some row needed an eager fallback)."""
+        R, dt, dev = mean.shape[0], mean.dtype, mean.device
+        pad = R == 1
+        if pad:
+            mean, cov, u, keys = self._pad(mean, cov, u, keys)
+        Rp = mean.shape[0]
+        tk = torch.tensor([[_tag_key(tag + (j,)) for j in (1, 2, 3)]] * 2, dtype=torch.int64,
+                          device=dev)  # two rows: a table of one row would be specialised
+        _, _, kp, kd = self._policy(mean[:0], cov[:0], 0)  # the roll-out's gains (unused: the action is given)
+        mT, cT = self._soa(mean, cov)
+        nm, nc, _, ok, r, fb = self._belief(
+            mT, cT, u, self._scalar(False, torch.bool), kp, kd, keys, tk, self._scalar(0, torch.int64),
+            self._scalar(1.0, dt), torch.ones(Rp, dtype=torch.int64, device=dev),
+            torch.zeros(Rp, dtype=dt, device=dev), torch.ones(Rp, dtype=torch.bool, device=dev),
+            torch.zeros((), dtype=torch.bool, device=dev), *self._consts())
+        nm, nc = nm.T, nc.permute(2, 0, 1)
+        if pad:
+            nm, nc, ok, r = nm[:1], nc[:1], ok[:1], r[:1]
+        return nm.contiguous(), nc.contiguous(), r, ok, fb
+
+    def rollout(self, mean: Tensor, cov: Tensor | None, steps: Tensor, keys: Tensor, tag: tuple[int, ...],
+                horizon: int, state: bool = False) -> tuple[Tensor, Tensor]:
+        """(discounted return (R,), needs_eager () bool) of ``horizon`` compiled steps from mean (R, S), cov
+        (R, S, S) (``state``: mean holds the sampled states, cov is None), the draws at ``tag + (t, j)``."""
+        R, dt, dev = mean.shape[0], mean.dtype, mean.device
+        pad = R == 1
+        if pad:
+            mean, keys, steps = self._pad(mean, keys, steps)
+            cov = self._pad(cov)[0] if cov is not None else None
+        Rp = mean.shape[0]
+        ret = torch.zeros(Rp, dtype=dt, device=dev)
+        alive = torch.ones(Rp, dtype=torch.bool, device=dev)
+        fb = torch.zeros((), dtype=torch.bool, device=dev)  # OR of the steps' fallback flags
+        lq, lr, Q, Rm, lb, ub, gold = self._consts()
+        js = (-1,) if state else (1, 2, 3)
+        tks = torch.tensor([[_tag_key(tag + (t,) + ((j,) if j >= 0 else ())) for j in js]
+                            for t in range(max(horizon, 2))], dtype=torch.int64, device=dev)
+        # (max(horizon, 2), 1 or 3), indexed by t inside the graph (at least two rows: a size-1 dimension is
+        # specialised by dynamo and would compile again)
+        disc = 1.0
+        g = self.gamma
+        mT, cT = self._soa(mean, cov)
+        for t in range(horizon):
+            if self._pc:
+                u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
+            else:  # another roll-out policy acts outside the graph, on batch-first views
+                u_in, use_pol, kp, kd = self._policy(mT.T, None if state else cT.permute(2, 0, 1), Rp)
+            tt, dd = self._scalar(t, torch.int64), self._scalar(disc, dt)
+            if state:
+                mT, ret, alive = self._state(mT, u_in, use_pol, kp, kd, keys, tks, tt, dd, steps, ret, alive, lq,
+                                             gold)
+            else:
+                mT, cT, ret, alive, _, fb = self._belief(mT, cT, u_in, use_pol, kp, kd, keys, tks, tt, dd, steps,
+                                                         ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
+            disc *= g
+        return (ret[:1] if pad else ret), fb

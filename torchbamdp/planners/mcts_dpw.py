@@ -227,8 +227,8 @@ class MCTSDPW:
         return self._worst_reward(mean) * geo
 
     def _compiled_rollout(self):
-        """The compiled roll-out step (:mod:`._compiled_rollout`) when ``TORCHBAMDP_COMPILE=1`` asks for it and
-        it computes what the eager step does, else None (eager, the reference)."""
+        """The compiled steps (:mod:`._compiled_rollout`) when ``TORCHBAMDP_COMPILE=1`` asks for them and they
+        compute what the eager steps do, else None (eager, the reference)."""
         from ._compiled_rollout import CompiledRollout, compile_requested
         if not compile_requested() or not CompiledRollout.usable(self):
             return None
@@ -239,33 +239,50 @@ class MCTSDPW:
             comp = self.__dict__["_compiled"] = CompiledRollout(self)
         return comp
 
+    def _compiled_call(self, comp, fn, *args):
+        """fn(*args) of the compiled steps, or None after warning once and turning them off when compiling or
+        running them fails (no working compiler: inductor needs a C++ toolchain)."""
+        try:
+            return fn(*args)
+        except Exception as exc:
+            warnings.warn(f"TORCHBAMDP_COMPILE=1: the compiled roll-out failed ({type(exc).__name__}: "
+                          f"{str(exc)[:200]}); using the eager roll-out", RuntimeWarning, stacklevel=3)
+            self.__dict__["_compiled"] = False
+            return None
+
     def _rollout(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int) -> Tensor:
-        """Discounted return (R,) of the roll-out policy for ``steps`` (R,) steps from each belief (each step
-        compiled when ``TORCHBAMDP_COMPILE=1``, see :meth:`_compiled_rollout`)."""
+        """Discounted return (R,) of the roll-out policy for ``steps`` (R,) steps from each belief. With
+        ``TORCHBAMDP_COMPILE=1`` every step is one call of a compiled graph (:meth:`_compiled_rollout`); a
+        roll-out in which any live row needed an eager fallback (eigh factor, LU gain) is redone eagerly."""
+        horizon = int(steps.max()) if steps.numel() else 0
         if self.config.rollout_mode == "state":
-            return self._rollout_state(mean, cov, steps, rng, wave)
+            s = self.model.clamp_params(sample_gaussian(mean, cov, rng, (_TAG_ROLLOUT, wave, -1)))
+            comp = self._compiled_rollout() if horizon > 0 else None
+            if comp is not None:
+                out = self._compiled_call(comp, comp.rollout, s, None, steps, rng.keys, (_TAG_ROLLOUT, wave),
+                                          horizon, True)
+                if out is not None:
+                    return out[0]
+            return self._rollout_state(s, steps, rng, wave, horizon)
+        comp = self._compiled_rollout() if horizon > 0 else None
+        if comp is not None:
+            out = self._compiled_call(comp, comp.rollout, mean, cov, steps, rng.keys, (_TAG_ROLLOUT, wave), horizon)
+            if out is not None and not bool(out[1]):  # one host read per roll-out
+                return out[0]
+        return self._rollout_eager(mean, cov, steps, rng, wave, horizon)
+
+    def _rollout_eager(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int, horizon: int
+                       ) -> Tensor:
+        """The eager belief roll-out (the reference of the compiled one)."""
         gamma = self.config.discount
         ret = torch.zeros(mean.shape[0], dtype=mean.dtype, device=mean.device)
-        horizon = int(steps.max()) if steps.numel() else 0
         disc = 1.0
         alive = torch.ones_like(steps, dtype=torch.bool)
-        comp = self._compiled_rollout()
         for t in range(horizon):
-            fell_back = True
-            if comp is not None:  # the compiled step; a rare eigh/LU fallback redoes the step eagerly
-                try:
-                    nm, nc, r, ok, fb = comp.step(mean, cov, rng, (_TAG_ROLLOUT, wave, t))
-                    fell_back = bool(fb)
-                except Exception as exc:  # no working compiler (inductor needs a C++ toolchain): eager from now on
-                    warnings.warn(f"TORCHBAMDP_COMPILE=1: the compiled roll-out failed ({type(exc).__name__}: "
-                                  f"{str(exc)[:200]}); using the eager roll-out", RuntimeWarning, stacklevel=2)
-                    self.__dict__["_compiled"] = False
-                    comp = None
-            if fell_back:
-                with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
-                    u = self.rollout_policy.action(mean, cov)
-                nm, nc, r = self.mdp._generate(mean, cov, u, rng, (_TAG_ROLLOUT, wave, t))
-                ok = valid_moments(nm, nc)
+            with torch.no_grad():  # a tunable policy's parameters require grad: no graph inside the search
+                u = self.rollout_policy.action(mean, cov)
+            nm, nc, r = self.mdp._generate(mean, cov, u, rng, (_TAG_ROLLOUT, wave, t))
+            ok = valid_moments(nm, nc)
             live = (steps > t) & alive
             ret = ret + torch.where(live, disc * r, torch.zeros_like(r))
             broke = live & ~ok & (steps > t + 1)
@@ -278,14 +295,12 @@ class MCTSDPW:
             disc *= gamma
         return ret
 
-    def _rollout_state(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int) -> Tensor:
-        """``rollout_mode="state"``: one augmented state per row drawn from the belief, rolled forward with the
-        model's dynamics and process noise; policy and reward on that state."""
+    def _rollout_state(self, s: Tensor, steps: Tensor, rng: RowRNG, wave: int, horizon: int) -> Tensor:
+        """``rollout_mode="state"`` (eager): the augmented states s (R, S) drawn from the beliefs, rolled forward
+        with the model's dynamics and process noise; policy and reward on that state."""
         m, gamma = self.model, self.config.discount
-        s = m.clamp_params(sample_gaussian(mean, cov, rng, (_TAG_ROLLOUT, wave, -1)))
         lq, _ = self.mdp._noise_factors()
-        ret = torch.zeros(mean.shape[0], dtype=mean.dtype, device=mean.device)
-        horizon = int(steps.max()) if steps.numel() else 0
+        ret = torch.zeros(s.shape[0], dtype=s.dtype, device=s.device)
         disc = 1.0
         alive = torch.ones_like(steps, dtype=torch.bool)
         for t in range(horizon):
@@ -477,11 +492,8 @@ class MCTSDPW:
         rng = RowRNG(rng_w.keys.view(B, -1)[:, :w].reshape(-1)[idx])
         u = t.actions[ef, es]
         pm, pc = t.mean[ef], t.cov[ef]
-        m1, c1, r1 = self.mdp._generate(pm, pc, u, rng, (_TAG_EXPAND, wave_no))
-        ok = valid_moments(m1, c1)
+        m1, c1, r1, ok = self._generate_checked(pm, pc, u, rng, (_TAG_EXPAND, wave_no))
         left = D - el - 1  # tree depth left below the child
-        m1 = torch.where(ok.unsqueeze(1), m1, pm)
-        c1 = torch.where(ok.view(-1, 1, 1), c1, pc)
         t.mean[nf], t.cov[nf], t.reward[nf] = m1, c1, r1
         t.actions[nf] = self._propose(m1, c1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
         steps = left if cfg.rollout_depth is None else torch.full_like(left, cfg.rollout_depth)
@@ -499,6 +511,22 @@ class MCTSDPW:
         t.nchild_done.index_put_((ef, es), torch.ones_like(ef), accumulate=True)
         leaf[idx] = r1 + gamma * v
         return leaf.view(B, w)
+
+    def _generate_checked(self, pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
+                          ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """G on R rows with its validity: (mean (R, S), cov (R, S, S), reward (R,), valid (R,)), the parent's
+        moments kept where the new belief is not valid. One compiled graph call with ``TORCHBAMDP_COMPILE=1``
+        (the roll-out step's graph with the action given), redone eagerly when a row needed a fallback."""
+        comp = self._compiled_rollout()
+        if comp is not None:
+            out = self._compiled_call(comp, comp.expand, pm, pc, u, rng.keys, tag)
+            if out is not None and not bool(out[4]):
+                return out[:4]
+        m1, c1, r1 = self.mdp._generate(pm, pc, u, rng, tag)
+        ok = valid_moments(m1, c1)
+        m1 = torch.where(ok.unsqueeze(1), m1, pm)
+        c1 = torch.where(ok.view(-1, 1, 1), c1, pc)
+        return m1, c1, r1, ok
 
     def _backup(self, tree: SearchTree, wave: Wave, leaf_q: Tensor, in_flight: bool) -> None:
         """Discounted returns of every path, q_l = sum_{k >= l} gamma^(k-l) r'_k with the leaf return at the
