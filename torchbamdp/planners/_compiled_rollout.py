@@ -33,6 +33,7 @@ Inductor's compiled code persists in its on-disk cache (``TORCHINDUCTOR_CACHE_DI
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 
@@ -47,7 +48,7 @@ from ..filters.smallmat import UNROLL
 from ..random import _GOLD, _mix, _srl, _tag_key
 from .rollout import PositionController
 
-__all__ = ["CompiledRollout", "compile_requested", "row_normal", "gold_table"]
+__all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "gold_table"]
 
 
 def compile_requested() -> bool:
@@ -72,6 +73,18 @@ def row_normal(keys: Tensor, tag_key: Tensor, n: int, dtype: torch.dtype, gold: 
     u1 = (_srl(bits[:n], 11).to(dtype) + 1.0) * (2.0 ** -53)  # (0, 1]
     u2 = _srl(bits[n:], 11).to(dtype) * (2.0 ** -53)
     return box_muller(u1, u2)
+
+
+def row_normals(keys: Tensor, tag_keys: Tensor, ns: tuple[int, ...], dtype: torch.dtype, gold: Tensor
+                ) -> list[Tensor]:
+    """[:func:`row_normal`\ (keys, tag_keys[i], ns[i]) for each i], the Box-Muller transforms of all of them in
+    one :func:`box_muller` call (elementwise, so the same numbers)."""
+    u1s, u2s = [], []
+    for i, n in enumerate(ns):
+        bits = _mix(_mix(keys + tag_keys[i]).unsqueeze(0) + gold[:2 * n].unsqueeze(1))  # (2n, R)
+        u1s.append((_srl(bits[:n], 11).to(dtype) + 1.0) * (2.0 ** -53))
+        u2s.append(_srl(bits[n:], 11).to(dtype) * (2.0 ** -53))
+    return list(box_muller(torch.cat(u1s), torch.cat(u2s)).split(list(ns)))
 
 
 @torch.library.custom_op("torchbamdp::box_muller", mutates_args=())
@@ -198,6 +211,7 @@ class CompiledRollout:
 
     def __init__(self, planner, *, compile: bool = True) -> None:
         self.planner = planner
+        self.compiled = compile
         m, f = planner.model, planner.mdp.filter
         pol = planner.rollout_policy
         self._pc = type(pol) is PositionController
@@ -270,15 +284,15 @@ class CompiledRollout:
             eye = _eye(S, mean)
             tk = tk.index_select(0, t.reshape(1))[0]  # (3,) this step's tag keys (no .item())
             # (1)-(3) the transition sample (belief_mdp.sample_transition with _chol_psd's Cholesky branch)
-            z1 = row_normal(keys, tk[0], S, dt, gold)  # (S, R)
-            z2 = row_normal(keys, tk[1], S, dt, gold)
+            zs = row_normals(keys, tk, (S, S, Z) if lr is not None else (S, S), dt, gold)  # (S, R), (S, R), (Z, R)
+            z1, z2 = zs[0], zs[1]
             scale = torch.diagonal(cov, dim1=0, dim2=1).amax(-1).clamp_min(1.0)  # (R,)
             Lc, pd = _chol(cov + (1e-12 * scale) * eye)
             s = m.clamp_params((mean + _mm(Lc, z1.unsqueeze(1)).squeeze(1)).T)  # (R, S)
             s_next = m.clamp_params(m.dynamics(s, u) + (lq @ z2).T)
             o = m.observe(s_next, u).T  # (Z, R)
             if lr is not None:
-                o = o + lr @ row_normal(keys, tk[2], Z, dt, gold)
+                o = o + lr @ zs[2]
             # EKF predict
             fm, F = _value_and_jac(m.dynamics, mean, u)  # (S, R), (S, S, R)
             pc = _sym(_mm(_mm(F, cov), _tr(F)) + Q.unsqueeze(-1))
@@ -452,20 +466,36 @@ class CompiledRollout:
                             for t in range(max(horizon, 2))], dtype=torch.int64, device=dev)
         # (max(horizon, 2), 1 or 3), indexed by t inside the graph (at least two rows: a size-1 dimension is
         # specialised by dynamo and would compile again)
-        disc = 1.0
-        g = self.gamma
         mT, cT = self._soa(mean, cov)
-        for t in range(horizon):
-            if self._pc:
-                u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
-            else:  # another roll-out policy acts outside the graph, on batch-first views
-                u_in, use_pol, kp, kd = self._policy(mT.T, None if state else cT.permute(2, 0, 1), Rp)
-            tt, dd = self._scalar(t, torch.int64), self._scalar(disc, dt)
-            if state:
-                mT, ret, alive = self._state(mT, u_in, use_pol, kp, kd, keys, tks, tt, dd, steps, ret, alive, lq,
-                                             gold)
-            else:
-                mT, cT, ret, alive, _, fb = self._belief(mT, cT, u_in, use_pol, kp, kd, keys, tks, tt, dd, steps,
-                                                         ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
-            disc *= g
+        discs = self._discounts(horizon, dt)
+        with contextlib.ExitStack() as stack:
+            for t in range(horizon):
+                if t == 1 and self.compiled:
+                    # Steps 1.. take the previous step's outputs and the same constants: every guard the first
+                    # step passed holds again (same dtypes, devices, strides, model), so dynamo's per-call guard
+                    # evaluation (~0.15 ms, up to a quarter of a step) is skipped for them.
+                    stack.enter_context(torch.compiler.set_stance("default", skip_guard_eval_unsafe=True))
+                if self._pc:
+                    u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
+                else:  # another roll-out policy acts outside the graph, on batch-first views
+                    u_in, use_pol, kp, kd = self._policy(mT.T, None if state else cT.permute(2, 0, 1), Rp)
+                tt = self._scalar(t, torch.int64)
+                if state:
+                    mT, ret, alive = self._state(mT, u_in, use_pol, kp, kd, keys, tks, tt, discs[t], steps, ret,
+                                                 alive, lq, gold)
+                else:
+                    mT, cT, ret, alive, _, fb = self._belief(mT, cT, u_in, use_pol, kp, kd, keys, tks, tt, discs[t],
+                                                             steps, ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
         return (ret[:1] if pad else ret), fb
+
+    def _discounts(self, horizon: int, dtype) -> list[Tensor]:
+        """0-d tensors gamma^t for t < horizon, by repeated multiplication as the eager loop computes them."""
+        key = ("disc", dtype)
+        d = self._t.get(key)
+        if d is None or len(d) < horizon:
+            vals, x = [], 1.0
+            for _ in range(max(horizon, 64)):
+                vals.append(x)
+                x *= self.gamma
+            d = self._t[key] = [torch.tensor(v, dtype=dtype, device=self.planner.model.device) for v in vals]
+        return d

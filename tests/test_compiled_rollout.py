@@ -1,0 +1,134 @@
+"""The compiled belief-MDP steps of MCTS-DPW (torchbamdp/planners/_compiled_rollout.py, TORCHBAMDP_COMPILE=1).
+
+Fast tests run the same step functions uncompiled (``CompiledRollout(planner, compile=False)``): the fused
+arithmetic, the in-graph draws, the bookkeeping and the fallback rule against the eager reference. Tests that
+compile are ``slow`` (a cold inductor compile takes 10-90 s on this machine).
+"""
+
+import pytest
+import torch
+
+import torchbamdp as tb
+from torchbamdp.planners import DPWConfig, MCTSDPW
+from torchbamdp.planners import _compiled_rollout as cr
+from torchbamdp.random import RowRNG, _tag_key
+
+f64 = torch.float64
+
+
+def _setup(scenario: str, monkeypatch, *, compile: bool, **cfg):
+    sc = tb.default_scenario(scenario)
+    model = sc.make_model()
+    base = DPWConfig.paper_planar if model.u_dim > 1 else DPWConfig.paper_1d
+    pl = MCTSDPW(model, base(**cfg))
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    if not compile:
+        pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=False)
+    return sc, model, pl
+
+
+def _plans(pl, sc, monkeypatch, B, seed):
+    """(eager, compiled-path) PlanResults of the same call."""
+    b = sc.initial_belief(B)
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
+    eager = pl.plan(b, generator=torch.Generator().manual_seed(seed))
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    fused = pl.plan(b, generator=torch.Generator().manual_seed(seed))
+    return eager, fused
+
+
+def _assert_same_plan(eager, fused, *, atol, rtol=0.0):
+    assert torch.equal(eager.info["tree_size"], fused.info["tree_size"])
+    assert torch.equal(eager.info["root_n"], fused.info["root_n"])
+    assert torch.equal(eager.action, fused.action)
+    torch.testing.assert_close(fused.info["root_q"], eager.info["root_q"], rtol=rtol, atol=atol, equal_nan=True)
+
+
+def test_row_normals_are_rowrng_normals_transposed():
+    # The draws written for the graph (batch-last, one Box-Muller call for all three) are RowRNG's numbers.
+    gold = cr.gold_table(8)
+    for R in (2, 7, 33):
+        rng = RowRNG.from_generator(torch.Generator().manual_seed(R), R)
+        tags = [(15, 3, 9, 1), (15, 3, 9, 2), (13, -17, 3)]
+        tk = torch.tensor([_tag_key(t) for t in tags])
+        zs = cr.row_normals(rng.keys, tk, (3, 3, 2), f64, gold)
+        for z, tag, n in zip(zs, tags, (3, 3, 2)):
+            assert z.shape == (n, R)
+            assert torch.equal(z.T, rng.normal(tag, n))
+        assert torch.equal(cr.row_normal(rng.keys, tk[2], 2, f64, gold).T, rng.normal(tags[2], 2))
+
+
+@pytest.mark.parametrize("scenario,mode", [("double-integrator", "belief"), ("double-integrator", "state"),
+                                           ("planar-manipulation", "state")])
+def test_uncompiled_steps_plan_like_eager(scenario, mode, monkeypatch):
+    # Expansion G, belief or state roll-outs and their bookkeeping, run through the fused step functions
+    # uncompiled: the same trees as the eager planner (W = 1 and W > 1); root Q to 1e-9 in 1D, and to 1e-7
+    # relative on planar (the planar G's 9 x 9 products sum in another order than bmm: measured 1.6e-10).
+    for W in (1, 8):
+        sc, model, pl = _setup(scenario, monkeypatch, compile=False, n_iterations=48, simulations_in_flight=W,
+                               depth=6, rollout_mode=mode)
+        eager, fused = _plans(pl, sc, monkeypatch, 3, W)
+        _assert_same_plan(eager, fused, atol=1e-9, rtol=1e-7 if model.u_dim > 1 else 0.0)
+
+
+def test_fallback_redoes_the_rollout_eagerly(monkeypatch):
+    # A covariance that is not PD to working precision needs _chol_psd's eigenvalue factor: the fused roll-out
+    # flags it (one flag per roll-out, no host read per step) and MCTSDPW redoes that roll-out eagerly, so the
+    # returns are exactly the eager ones; a PD batch is not flagged.
+    sc, model, pl = _setup("double-integrator", monkeypatch, compile=False)
+    comp = pl._compiled_rollout()
+    R = 6
+    b = sc.initial_belief(R)
+    cov = b.cov.clone()
+    cov[2] = torch.diag(torch.tensor([1.0, 1.0, -1e-6], dtype=f64))  # slightly indefinite: Cholesky fails
+    rng = RowRNG.from_generator(torch.Generator().manual_seed(0), R)
+    steps = torch.full((R,), 5)
+    _, fb = comp.rollout(b.mean, cov, steps, rng.keys, (15, 0), 5)
+    assert bool(fb)
+    _, fb_ok = comp.rollout(b.mean, b.cov, steps, rng.keys, (15, 0), 5)
+    assert not bool(fb_ok)
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
+    eager = pl._rollout(b.mean, cov, steps, rng, 0)
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    assert torch.equal(pl._rollout(b.mean, cov, steps, rng, 0), eager)
+
+
+@pytest.mark.slow
+def test_compiled_draws_are_bit_identical_to_rowrng():
+    # Inside an inductor graph: the int64 hash (wrapping multiplication in C++) and the Box-Muller transform
+    # (an opaque ATen op: inductor's own log/cos differ by an ulp) give RowRNG's numbers bit for bit, for any
+    # row count and tag (the tag keys are data: one graph).
+    pytest.importorskip("torch._inductor")
+    from torch._dynamo.utils import counters
+    gold = cr.gold_table(8)
+    fn = torch.compile(lambda k, tk, g: cr.row_normals(k, tk, (3, 3, 2), f64, g))
+    graphs = None
+    for R in (5, 64, 3001):
+        rng = RowRNG.from_generator(torch.Generator().manual_seed(R), R)
+        torch._dynamo.mark_dynamic(rng.keys, 0)
+        for tag in [(15, R, 0), (13, -17), (15, 2, 19)]:
+            tags = [tag + (j,) for j in (1, 2, 3)]
+            zs = fn(rng.keys, torch.tensor([_tag_key(t) for t in tags]), gold)
+            for z, t, n in zip(zs, tags, (3, 3, 2)):
+                assert torch.equal(z.T, rng.normal(t, n))
+            graphs = counters["stats"]["unique_graphs"] if graphs is None else graphs
+    assert counters["stats"]["unique_graphs"] == graphs  # no recompile for another row count or tag
+
+
+@pytest.mark.slow
+def test_compiled_planner_equals_eager_without_recompiles(monkeypatch):
+    # torch.compile of the belief and state steps: 1D plans equal the eager ones (the same trees, root Q to
+    # 1e-10), and after the first compile no wave size, batch size, W or tag compiles again.
+    pytest.importorskip("torch._inductor")
+    from torch._dynamo.utils import counters
+    graphs = None
+    for mode in ("belief", "state"):
+        for B, W, seed in ((4, 10, 0), (1, 10, 1), (3, 1, 2), (5, 7, 3)):
+            sc, model, pl = _setup("double-integrator", monkeypatch, compile=True, n_iterations=60,
+                                   simulations_in_flight=W, rollout_mode=mode)
+            eager, fused = _plans(pl, sc, monkeypatch, B, seed)
+            _assert_same_plan(eager, fused, atol=1e-10)
+            assert pl.__dict__.get("_compiled") is not False  # it did run compiled
+            if graphs is None or (B, W, seed) == (4, 10, 0):
+                graphs = counters["stats"]["unique_graphs"]  # after each mode's first (compiling) call
+            assert counters["stats"]["unique_graphs"] == graphs
