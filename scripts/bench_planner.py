@@ -5,6 +5,8 @@
     python scripts/bench_planner.py --one 1d:2000:100:30                           # one configuration (a child)
     python scripts/bench_planner.py --one 1d:2000:100:30:torch:state               # ... descent kernel, roll-out mode
     python scripts/bench_planner.py --compile-times                                # numba kernel cold/warm load
+    python scripts/bench_planner.py --inductor-compile-times                       # compiled steps cold/warm
+    python scripts/bench_planner.py --one 1d:2000:100:30:numba:belief:compiled     # ... with TORCHBAMDP_COMPILE=1
     python scripts/bench_planner.py --seq 1d:200                                   # one sequential numpy config
     python scripts/bench_planner.py --split                                        # wave split only
     python scripts/bench_planner.py --compiled-rollout 1d:2000:100:30              # eager vs compiled roll-out
@@ -54,13 +56,15 @@ ROOT = HERE.parent
 
 PRESETS = {"1d": ("double-integrator", "paper_1d"), "planar": ("planar-manipulation", "paper_planar")}
 
-# (preset, n, W, B, descent, rollout_mode): W=1 is the exact semantics; W = n // 20 the default batched mode.
-CONFIGS = [("1d", 2000, 100, 30, "numba", "belief"), ("1d", 2000, 100, 30, "torch", "belief"),
-           ("1d", 2000, 100, 1, "numba", "belief"), ("1d", 2000, 100, 256, "numba", "belief"),
-           ("1d", 2000, 100, 30, "numba", "state"), ("1d", 200, 1, 30, "numba", "belief"),
-           ("1d", 200, 1, 30, "torch", "belief"), ("planar", 100, 5, 30, "numba", "belief"),
-           ("planar", 100, 5, 30, "numba", "state"), ("planar", 100, 5, 1, "numba", "belief"),
-           ("planar", 100, 1, 30, "numba", "belief")]
+# (preset, n, W, B, descent, rollout_mode, compiled): W=1 is the exact semantics; W = n // 20 the default batched
+# mode; compiled = TORCHBAMDP_COMPILE=1 in that row's process (the compiled expansion and roll-out steps).
+CONFIGS = [("1d", 2000, 100, 30, "numba", "belief", False), ("1d", 2000, 100, 30, "numba", "belief", True),
+           ("1d", 2000, 100, 1, "numba", "belief", False), ("1d", 2000, 100, 1, "numba", "belief", True),
+           ("1d", 200, 1, 30, "numba", "belief", False), ("1d", 200, 1, 30, "numba", "belief", True),
+           ("1d", 2000, 100, 256, "numba", "belief", True), ("1d", 2000, 100, 30, "numba", "state", True),
+           ("planar", 100, 5, 30, "numba", "belief", False), ("planar", 100, 5, 30, "numba", "belief", True),
+           ("planar", 100, 5, 30, "numba", "state", False), ("planar", 100, 5, 30, "numba", "state", True),
+           ("1d", 2000, 100, 30, "torch", "belief", False)]
 SEQ = [("1d", 200), ("1d", 2000), ("planar", 100)]
 
 
@@ -101,14 +105,18 @@ def run_one(spec: str, quick: bool, max_call_s: float) -> dict:
     preset, n, W, B = parts[:4]
     descent = parts[4] if len(parts) > 4 else "auto"
     mode = parts[5] if len(parts) > 5 else "belief"
+    compiled = len(parts) > 6 and parts[6] == "compiled"
+    os.environ["TORCHBAMDP_COMPILE"] = "1" if compiled else "0"
     n, W, B = int(n), int(W), int(B)
     torch, planner, belief, MCTSDPW, DPWConfig, model, cfg = _planner(preset, n, W, B, descent, mode)
     base_rss = _rss_mib()
-    out = dict(preset=preset, n=n, W=W, B=B, descent=descent, mode=mode)
-    # calibration: a few waves at the same B and W (also warms the kernels up)
+    out = dict(preset=preset, n=n, W=W, B=B, descent=descent, mode=mode, compiled=compiled)
+    # calibration: a few waves at the same B and W (also warms the kernels up, and compiles)
     n_cal = min(n, max(2 * W, 20))
     cal = MCTSDPW(model, cfg.replace(n_iterations=n_cal))
-    cal.plan(belief, generator=torch.Generator().manual_seed(999))  # first-call overheads
+    t = time.perf_counter()
+    cal.plan(belief, generator=torch.Generator().manual_seed(999))  # first-call overheads (the compile)
+    out["first_call_s"] = time.perf_counter() - t
     t = time.perf_counter()
     cal.plan(belief, generator=torch.Generator().manual_seed(998))
     est = (time.perf_counter() - t) / n_cal * n * 1.15  # per-iteration cost grows a little with tree size
@@ -171,6 +179,31 @@ def run_compile_times() -> dict:
         for k in ("cold", "warm"):
             p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
             out[k + "_s"] = float(p.stdout.strip().splitlines()[-1]) if p.returncode == 0 else None
+    return out
+
+
+def run_inductor_compile_times() -> dict:
+    """The compiled steps' first use in fresh processes (TORCHBAMDP_COMPILE=1): an empty inductor cache (cold:
+    trace, compile, write the cache), then the same cache (warm: dynamo still traces, inductor's code is
+    loaded). Times the first plan call of a small 1D belief planner (belief step graph), then of a planar
+    state-roll-out planner in the same process (planar belief graph for the expansion + state graph)."""
+    import tempfile
+    code = ("import time, os, torch; torch.set_num_threads(1); import torchbamdp as tb; "
+            "from torchbamdp.planners import DPWConfig, MCTSDPW; out = []\n"
+            "for name, mk, mode in (('double-integrator', DPWConfig.paper_1d, 'belief'), "
+            "('planar-manipulation', DPWConfig.paper_planar, 'state')):\n"
+            "    sc = tb.default_scenario(name); pl = MCTSDPW(sc.make_model(), mk(n_iterations=40, "
+            "simulations_in_flight=10, rollout_mode=mode))\n"
+            "    t = time.perf_counter(); pl.plan(sc.initial_belief(4), generator=torch.Generator().manual_seed(0))\n"
+            "    out.append(time.perf_counter() - t)\n"
+            "print(*out)")
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=d, TORCHBAMDP_COMPILE="1", PYTHONPATH=str(ROOT))
+        for k in ("cold", "warm"):
+            p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
+            vals = p.stdout.strip().splitlines()[-1].split() if p.returncode == 0 and p.stdout.strip() else []
+            out[k] = [float(v) for v in vals] if len(vals) == 2 else None
     return out
 
 
@@ -348,6 +381,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seq", help="preset:n, sequential numpy, print a RESULT line")
     ap.add_argument("--split", action="store_true", help="only the wave-split instrumentation")
     ap.add_argument("--compile-times", action="store_true", help="numba kernel cold / warm first use")
+    ap.add_argument("--inductor-compile-times", action="store_true",
+                    help="compiled steps (TORCHBAMDP_COMPILE=1): cold / warm first plan call in fresh processes")
     ap.add_argument("--quick", action="store_true", help="at most 1 timed call (+1 warm-up under 10 s)")
     ap.add_argument("--max-call-s", type=float, default=150.0, help="skip a configuration estimated above this")
     ap.add_argument("--budget-s", type=float, default=720.0, help="skip what would end past this total wall time")
@@ -366,6 +401,9 @@ def main(argv=None) -> int:
         return 0
     if args.compile_times:
         print(json.dumps(run_compile_times()))
+        return 0
+    if args.inductor_compile_times:
+        print(json.dumps(run_inductor_compile_times()))
         return 0
     if args.split:
         torch = _torch()
@@ -396,15 +434,22 @@ def main(argv=None) -> int:
     comp = run_compile_times()
     print(f"  numba descent kernel, first use in a fresh process: cold (empty cache) {comp['cold_s']} s, "
           f"warm (cached) {comp['warm_s']} s", flush=True)
+    ind = run_inductor_compile_times()
+    fmt = lambda v: "failed" if v is None else f"1D belief {v[0]:.1f} s, then planar state {v[1]:.1f} s"  # noqa: E731
+    print(f"  compiled steps (TORCHBAMDP_COMPILE=1), first plan call in a fresh process: cold (empty inductor "
+          f"cache) {fmt(ind['cold'])}; warm (cached) {fmt(ind['warm'])}  [{time.perf_counter() - t0:.0f} s]",
+          flush=True)
     rows = []
-    for preset, n, W, B, descent, mode in CONFIGS:
+    for preset, n, W, B, descent, mode, compiled in CONFIGS:
+        key = (preset, n, W, B, descent, mode, compiled)
         if left() < 20:
             r = {"skipped": "skipped: total budget spent"}
         else:
-            r = _child(["--one", f"{preset}:{n}:{W}:{B}:{descent}:{mode}"] + flags,
-                       timeout=max(20.0, min(left(), 500.0)))
-        rows.append(((preset, n, W, B, descent, mode), r))
-        print(f"  {preset} n={n} W={W} B={B} {descent} {mode}: {r}  [{time.perf_counter() - t0:.0f} s]", flush=True)
+            r = _child(["--one", f"{preset}:{n}:{W}:{B}:{descent}:{mode}:{'compiled' if compiled else 'eager'}"]
+                       + flags, timeout=max(20.0, min(left(), 500.0)))
+        rows.append((key, r))
+        print(f"  {preset} n={n} W={W} B={B} {descent} {mode} {'compiled' if compiled else 'eager'}: {r}  "
+              f"[{time.perf_counter() - t0:.0f} s]", flush=True)
 
     split_lines = []
     if left() > 60:
@@ -413,23 +458,23 @@ def main(argv=None) -> int:
         split_lines = p.stdout.strip().splitlines() or [f"split failed: {p.stderr.strip()[-300:]}"]
 
     print()
-    print("| preset | n | W | B | descent | roll-out | ms per tree-step (median) | total ms per call "
-          "| timed calls (+warm-up) | peak MiB | shares descents / roll-out / expansion / rest "
+    print("| preset | n | W | B | descent | roll-out | steps | ms per tree-step (median) | total ms per call "
+          "| timed calls (+warm-up) | first call s | peak MiB | shares descents / roll-out / expansion / rest "
           "| seq numpy ms per tree (B=1) | speed-up seq/batched |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for (preset, n, W, B, descent, mode), r in rows:
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (preset, n, W, B, descent, mode, compiled), r in rows:
         s = seq.get((preset, n), {})
         s_ms = s.get("call_ms")
         s_txt = _fmt(s_ms, ".1f") if s_ms is not None else s.get("skipped", "—")
-        head = f"| {preset} | {n} | {W} | {B} | {descent} | {mode} |"
+        head = f"| {preset} | {n} | {W} | {B} | {descent} | {mode} | {'compiled' if compiled else 'eager'} |"
         if "skipped" in r:
-            print(f"{head} {r['skipped']} | — | — | — | — | {s_txt} | — |")
+            print(f"{head} {r['skipped']} | — | — | — | — | — | {s_txt} | — |")
             continue
         ratio = f"{s_ms / r['tree_ms']:.1f}x" if s_ms is not None else "—"
         sh = ("{:.0f} / {:.0f} / {:.0f} / {:.0f} %".format(*(100 * r[k] for k in (
             "share_descend", "share_rollout", "share_expand", "share_rest"))) if "share_descend" in r else "—")
         print(f"{head} {r['tree_ms']:.2f} | {r['call_ms']:.0f} | {r['reps']} (+{r['warm']}) "
-              f"| {r['peak_mib']:.0f} | {sh} | {s_txt} | {ratio} |")
+              f"| {r.get('first_call_s', float('nan')):.1f} | {r['peak_mib']:.0f} | {sh} | {s_txt} | {ratio} |")
     print()
     print("sequential numpy (scripts/sequential_dpw.py, B=1): " + "; ".join(
         f"{p} n={n}: " + (f"{v['call_ms']:.0f} ms per call ({v['reps']} timed, +{v['warm']} warm-up)"

@@ -33,7 +33,6 @@ Inductor's compiled code persists in its on-disk cache (``TORCHINDUCTOR_CACHE_DI
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 
@@ -468,24 +467,19 @@ class CompiledRollout:
         # specialised by dynamo and would compile again)
         mT, cT = self._soa(mean, cov)
         discs = self._discounts(horizon, dt)
-        with contextlib.ExitStack() as stack:
-            for t in range(horizon):
-                if t == 1 and self.compiled:
-                    # Steps 1.. take the previous step's outputs and the same constants: every guard the first
-                    # step passed holds again (same dtypes, devices, strides, model), so dynamo's per-call guard
-                    # evaluation (~0.15 ms, up to a quarter of a step) is skipped for them.
-                    stack.enter_context(torch.compiler.set_stance("default", skip_guard_eval_unsafe=True))
-                if self._pc:
-                    u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
-                else:  # another roll-out policy acts outside the graph, on batch-first views
-                    u_in, use_pol, kp, kd = self._policy(mT.T, None if state else cT.permute(2, 0, 1), Rp)
-                tt = self._scalar(t, torch.int64)
-                if state:
-                    mT, ret, alive = self._state(mT, u_in, use_pol, kp, kd, keys, tks, tt, discs[t], steps, ret,
-                                                 alive, lq, gold)
-                else:
-                    mT, cT, ret, alive, _, fb = self._belief(mT, cT, u_in, use_pol, kp, kd, keys, tks, tt, discs[t],
-                                                             steps, ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
+        # (dynamo's skip_guard_eval_unsafe stance for steps 1.. was measured: no gain beyond noise, not used)
+        for t in range(horizon):
+            if self._pc:
+                u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
+            else:  # another roll-out policy acts outside the graph, on batch-first views
+                u_in, use_pol, kp, kd = self._policy(mT.T, None if state else cT.permute(2, 0, 1), Rp)
+            tt = self._scalar(t, torch.int64)
+            if state:
+                mT, ret, alive = self._state(mT, u_in, use_pol, kp, kd, keys, tks, tt, discs[t], steps, ret,
+                                             alive, lq, gold)
+            else:
+                mT, cT, ret, alive, _, fb = self._belief(mT, cT, u_in, use_pol, kp, kd, keys, tks, tt, discs[t],
+                                                         steps, ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
         return (ret[:1] if pad else ret), fb
 
     def _discounts(self, horizon: int, dtype) -> list[Tensor]:
