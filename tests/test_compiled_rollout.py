@@ -132,3 +132,16 @@ def test_compiled_planner_equals_eager_without_recompiles(monkeypatch):
             if graphs is None or (B, W, seed) == (4, 10, 0):
                 graphs = counters["stats"]["unique_graphs"]  # after each mode's first (compiling) call
             assert counters["stats"]["unique_graphs"] == graphs
+
+
+def test_uncompiled_steps_with_another_rollout_policy_plan_like_eager(monkeypatch):
+    # A roll-out policy other than the position controller acts outside the graph (its action passed in).
+    from torchbamdp.planners import BeliefFeedbackPolicy
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    pol = BeliefFeedbackPolicy(model, kp=3.0, kd=1.0)
+    pl = MCTSDPW(model, DPWConfig.paper_1d(n_iterations=48, simulations_in_flight=8, depth=6), rollout_policy=pol)
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=False)
+    eager, fused = _plans(pl, sc, monkeypatch, 3, 0)
+    _assert_same_plan(eager, fused, atol=1e-9)

@@ -366,6 +366,16 @@ class CompiledRollout:
             x = self._t[key] = torch.tensor(v, dtype=dtype, device=self.planner.model.device)
         return x
 
+    def _gains(self, dt) -> tuple[Tensor, Tensor]:
+        """(kp, kd) (U,): the position controller's gains, or zeros (unused) for another roll-out policy."""
+        if self._pc:
+            return self.planner.rollout_policy._gains()
+        U = self.planner.model.u_dim
+        z = self._t.get(("zeros", U, dt))
+        if z is None:
+            z = self._t[("zeros", U, dt)] = torch.zeros(U, dtype=dt, device=self.planner.model.device)
+        return z, z
+
     def _policy(self, mean: Tensor, cov: Tensor | None, R: int):
         """(u_in (R, U), use_pol () bool, kp, kd) for the graph: the controller's gains, or the action of any
         other roll-out policy computed here from the batch-first mean (R, S) and cov (R, S, S)."""
@@ -381,10 +391,7 @@ class CompiledRollout:
             return z, self._scalar(True, torch.bool), kp, kd
         with torch.no_grad():
             u = p.rollout_policy.action(mean) if cov is None else p.rollout_policy.action(mean, cov)
-        z = self._t.get(("zeros", U, dt))
-        if z is None:
-            z = self._t[("zeros", U, dt)] = torch.zeros(U, dtype=dt, device=mean.device)
-        return u, self._scalar(False, torch.bool), z, z
+        return u.contiguous(), self._scalar(False, torch.bool), *self._gains(dt)
 
     def _consts(self):
         p = self.planner
@@ -434,7 +441,7 @@ class CompiledRollout:
         Rp = mean.shape[0]
         tk = torch.tensor([[_tag_key(tag + (j,)) for j in (1, 2, 3)]] * 2, dtype=torch.int64,
                           device=dev)  # two rows: a table of one row would be specialised
-        _, _, kp, kd = self._policy(mean[:0], cov[:0], 0)  # the roll-out's gains (unused: the action is given)
+        kp, kd = self._gains(dt)  # the roll-out's gains (unused here: the action is given)
         mT, cT = self._soa(mean, cov)
         nm, nc, _, ok, r, fb = self._belief(
             mT, cT, u, self._scalar(False, torch.bool), kp, kd, keys, tk, self._scalar(0, torch.int64),
