@@ -1,7 +1,12 @@
+import os
+
 import pytest
 import torch
 
 torch.set_num_threads(1)
+# The CLI's long-running commands compile the planner's steps by default; tests stay eager (a cold compile per
+# test would cost 10-90 s). Tests of the compiled path set TORCHBAMDP_COMPILE=1 themselves.
+os.environ.setdefault("TORCHBAMDP_COMPILE", "0")
 
 
 @pytest.fixture(autouse=True)

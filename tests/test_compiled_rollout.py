@@ -145,3 +145,23 @@ def test_uncompiled_steps_with_another_rollout_policy_plan_like_eager(monkeypatc
     pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=False)
     eager, fused = _plans(pl, sc, monkeypatch, 3, 0)
     _assert_same_plan(eager, fused, atol=1e-9)
+
+
+def test_long_running_cli_commands_compile_by_default(monkeypatch):
+    # run / sweep / reproduce set TORCHBAMDP_COMPILE=1 unless the environment says otherwise; others do not.
+    import os
+    from torchbamdp import cli
+    seen = {}
+
+    def handler(args):
+        seen[args.command] = os.environ.get("TORCHBAMDP_COMPILE")
+        return 0
+
+    for name in ("run", "inspect"):
+        monkeypatch.setitem(cli.COMMANDS, name, cli.COMMANDS[name][:2] + (handler,))
+    monkeypatch.delenv("TORCHBAMDP_COMPILE", raising=False)
+    assert cli.main(["run"]) == 0 and seen["run"] == "1"
+    monkeypatch.delenv("TORCHBAMDP_COMPILE", raising=False)
+    assert cli.main(["inspect", "x"]) == 0 and seen["inspect"] is None
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
+    assert cli.main(["run"]) == 0 and seen["run"] == "0"

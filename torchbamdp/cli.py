@@ -659,10 +659,18 @@ def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
     raise KeyboardInterrupt
 
 
+# Long-running commands compile MCTS-DPW's expansion and roll-out steps unless TORCHBAMDP_COMPILE says otherwise:
+# a warm start costs ~10 s once per process and the 1D n = 2000 plan call runs ~5x faster (docs/benchmarks.md,
+# "Compiled steps"); the library itself stays eager by default.
+COMPILE_BY_DEFAULT = ("run", "sweep", "reproduce")
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
 
     args = build_parser().parse_args(argv)
+    if args.command in COMPILE_BY_DEFAULT:
+        os.environ.setdefault("TORCHBAMDP_COMPILE", "1")
     signal.signal(signal.SIGTERM, _sigterm)
     debug = bool(os.environ.get("TORCHBAMDP_DEBUG"))
     try:
