@@ -434,8 +434,8 @@ def _fused_vs_eager_returns(scenario: str, R: int, monkeypatch, *, compiled: boo
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
     comp = pl._compiled_rollout()
     assert isinstance(comp, cr.CompiledRollout)
-    if not compiled:  # the same step functions, run uncompiled
-        pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=False)
+    # the belief graph is used for S, Z <= 4 only (planar: eager, measured slower); forced here to check it
+    pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=compiled, belief_graph=True)
     fused = pl._rollout(b.mean, b.cov, steps, rng, 3)
     return eager, fused
 
@@ -460,12 +460,11 @@ def test_fused_rollout_step_equals_eager(scenario, monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["double-integrator", "planar-manipulation"])
+@pytest.mark.parametrize("scenario", ["double-integrator"])
 def test_compiled_rollout_equals_eager(scenario, monkeypatch):
-    # torch.compile of the fused step (cold compile 13-90 s: slow): returns equal the eager ones, 1D to 1e-10.
-    # Planar to 1e-7 relative only: inductor's fused kernels round differently (measured up to 9e-9 relative
-    # on 8 of 196 rows), and the planar EKF update with R ~ 0 (S's condition ~1e9) amplifies it; the
-    # uncompiled fused step above is bit-identical to the eager one there.
+    # torch.compile of the fused step (cold compile 30-95 s: slow): returns equal the eager ones, 1D to 1e-10.
+    # (Planar's belief graph is not used by default: slower than eager, 4-5 min cold compile; its fused
+    # arithmetic is checked uncompiled above.)
     pytest.importorskip("torch._inductor")
     eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=True)
     _assert_returns_match(eager, fused, scenario, planar_rtol=1e-7)

@@ -208,10 +208,15 @@ class CompiledRollout:
         compile: False runs the same step functions uncompiled (the tests' bit-identity check).
     """
 
-    def __init__(self, planner, *, compile: bool = True) -> None:
+    def __init__(self, planner, *, compile: bool = True, belief_graph: bool | None = None) -> None:
         self.planner = planner
         self.compiled = compile
         m, f = planner.model, planner.mdp.filter
+        # The belief graph (expansion G and belief roll-out) only for small states and observations (S, Z <=
+        # UNROLL, unrolled factorisations): measured at planar S = 9 (LAPACK calls inside) it was 0.75x eager
+        # and compiled cold in 4-5 min (docs/benchmarks.md); there the eager G runs and only the state step
+        # (rollout_mode="state") is compiled.
+        self.belief_graph = (m.s_dim <= UNROLL and m.z_dim <= UNROLL) if belief_graph is None else belief_graph
         pol = planner.rollout_policy
         self._pc = type(pol) is PositionController
         self.pos = tuple(pol._pos) if self._pc else tuple(m.position_index)

@@ -265,7 +265,7 @@ class MCTSDPW:
                     return out[0]
             return self._rollout_state(s, steps, rng, wave, horizon)
         comp = self._compiled_rollout() if horizon > 0 else None
-        if comp is not None:
+        if comp is not None and comp.belief_graph:
             out = self._compiled_call(comp, comp.rollout, mean, cov, steps, rng.keys, (_TAG_ROLLOUT, wave), horizon)
             if out is not None and not bool(out[1]):  # one host read per roll-out
                 return out[0]
@@ -518,7 +518,7 @@ class MCTSDPW:
         moments kept where the new belief is not valid. One compiled graph call with ``TORCHBAMDP_COMPILE=1``
         (the roll-out step's graph with the action given), redone eagerly when a row needed a fallback."""
         comp = self._compiled_rollout()
-        if comp is not None:
+        if comp is not None and comp.belief_graph:
             out = self._compiled_call(comp, comp.expand, pm, pc, u, rng.keys, tag)
             if out is not None and not bool(out[4]):
                 return out[:4]
