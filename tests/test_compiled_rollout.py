@@ -73,8 +73,8 @@ def test_uncompiled_steps_plan_like_eager(scenario, mode, monkeypatch):
 
 def test_fallback_redoes_the_rollout_eagerly(monkeypatch):
     # A covariance that is not PD to working precision needs _chol_psd's eigenvalue factor: the fused roll-out
-    # flags it (one flag per roll-out, no host read per step) and MCTSDPW redoes that roll-out eagerly, so the
-    # returns are exactly the eager ones; a PD batch is not flagged.
+    # flags that row (one flag per row over the roll-out, no host read per step) and MCTSDPW redoes it eagerly,
+    # so the returns are exactly the eager ones; a PD batch is not flagged. The expansion likewise.
     sc, model, pl = _setup("double-integrator", monkeypatch, compile=False)
     comp = pl._compiled_rollout()
     R = 6
@@ -84,13 +84,18 @@ def test_fallback_redoes_the_rollout_eagerly(monkeypatch):
     rng = RowRNG.from_generator(torch.Generator().manual_seed(0), R)
     steps = torch.full((R,), 5)
     _, fb = comp.rollout(b.mean, cov, steps, rng.keys, (15, 0), 5)
-    assert bool(fb)
+    assert fb.tolist() == [False, False, True, False, False, False]  # that row only
     _, fb_ok = comp.rollout(b.mean, b.cov, steps, rng.keys, (15, 0), 5)
-    assert not bool(fb_ok)
+    assert not bool(fb_ok.any())
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
     eager = pl._rollout(b.mean, cov, steps, rng, 0)
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
     assert torch.equal(pl._rollout(b.mean, cov, steps, rng, 0), eager)
+    u = torch.full((R, 1), 50.0, dtype=f64)
+    fused = pl._generate_checked(b.mean, cov, u, rng, (13, 0))
+    ref = pl._generate_eager(b.mean, cov, u, rng, (13, 0))
+    for x, y in zip(fused, ref):  # the fused rows to rounding (product-sums instead of bmm), the redone row eager
+        torch.testing.assert_close(x, y, rtol=0, atol=1e-10)
 
 
 @pytest.mark.slow

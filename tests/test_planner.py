@@ -434,8 +434,7 @@ def _fused_vs_eager_returns(scenario: str, R: int, monkeypatch, *, compiled: boo
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
     comp = pl._compiled_rollout()
     assert isinstance(comp, cr.CompiledRollout)
-    # the belief graph is used for S, Z <= 4 only (planar: eager, measured slower); forced here to check it
-    pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=compiled, belief_graph=True)
+    pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=compiled)
     fused = pl._rollout(b.mean, b.cov, steps, rng, 3)
     return eager, fused
 
@@ -456,15 +455,17 @@ def test_fused_rollout_step_equals_eager(scenario, monkeypatch):
     # The fused, side-effect-free step (draws passed in, jacfwd Jacobians, no data-dependent branch), run
     # uncompiled: the same returns as the eager roll-out (fast; no compile).
     eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=False)
-    _assert_returns_match(eager, fused, scenario)
+    # planar to 1e-7 relative (measured 3e-9 on 8 of 196 rows): the rows that needed an eager fallback are redone
+    # eagerly as a smaller batch, and the planar eager EKF rounds differently at another batch size
+    _assert_returns_match(eager, fused, scenario, planar_rtol=1e-7)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["double-integrator"])
+@pytest.mark.parametrize("scenario", ["double-integrator", "planar-manipulation"])
 def test_compiled_rollout_equals_eager(scenario, monkeypatch):
-    # torch.compile of the fused step (cold compile 30-95 s: slow): returns equal the eager ones, 1D to 1e-10.
-    # (Planar's belief graph is not used by default: slower than eager, 4-5 min cold compile; its fused
-    # arithmetic is checked uncompiled above.)
+    # torch.compile of the fused step (cold compile 30-95 s in 1D, 1.5-5 min planar: slow): returns equal the
+    # eager ones, 1D to 1e-10. Planar to 1e-7 relative only: inductor's fused kernels round differently, and
+    # the planar EKF update with R ~ 0 (S's condition ~1e9) amplifies it.
     pytest.importorskip("torch._inductor")
     eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=True)
     _assert_returns_match(eager, fused, scenario, planar_rtol=1e-7)

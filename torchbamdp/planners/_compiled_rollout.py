@@ -18,8 +18,8 @@ called once per step (never unrolled):
 No Python cache is read inside (Q, R, the noise factors and the bounds come in as tensors) and nothing
 branches on data: the two rare fallbacks of the eager code (the eigenvalue factor of a covariance that is
 not PD to working precision, the LU gain of an innovation covariance that is not PD) are OR-ed into one
-flag over the whole roll-out (one host read per roll-out, not per step), and a roll-out (or expansion) that
-needed one is redone eagerly, so results stay those of the eager reference.
+flag per row over the whole roll-out (one host read per roll-out, not per step), and the rows that needed one
+are redone eagerly (rows are independent), so results stay those of the eager reference.
 
 The eager ``MCTSDPW._rollout`` / ``_expand`` stay the reference and the fallback: ``TORCHBAMDP_COMPILE=0`` (the
 default), no working compiler, another filter than :class:`~torchbamdp.filters.EKF`, or a model whose
@@ -212,11 +212,7 @@ class CompiledRollout:
         self.planner = planner
         self.compiled = compile
         m, f = planner.model, planner.mdp.filter
-        # The belief graph (expansion G and belief roll-out) only for small states and observations (S, Z <=
-        # UNROLL, unrolled factorisations): measured at planar S = 9 (LAPACK calls inside) it was 0.75x eager
-        # and compiled cold in 4-5 min (docs/benchmarks.md); there the eager G runs and only the state step
-        # (rollout_mode="state") is compiled.
-        self.belief_graph = (m.s_dim <= UNROLL and m.z_dim <= UNROLL) if belief_graph is None else belief_graph
+        self.belief_graph = True if belief_graph is None else belief_graph
         pol = planner.rollout_policy
         self._pc = type(pol) is PositionController
         self.pos = tuple(pol._pos) if self._pc else tuple(m.position_index)
@@ -280,7 +276,8 @@ class CompiledRollout:
                         alive: Tensor, fb: Tensor, lq: Tensor, lr: Tensor | None, Q: Tensor, R: Tensor,
                         lb: Tensor, ub: Tensor, gold: Tensor):
             # mean (S, R), cov (S, S, R): batch-last; u_in (R, U); keys, steps, ret, alive (R,);
-            # tk (T, 3) the draws' tag keys per step, t () the step, disc () gamma^t; fb () the fallback flag
+            # tk (T, 3) the draws' tag keys per step, t () the step, disc () gamma^t; fb (R,) the rows that
+            # needed an eager fallback so far
             dt = mean.dtype
             u = act(mean, u_in, use_pol, kp, kd)
             uT = u.T
@@ -327,7 +324,7 @@ class CompiledRollout:
             ret = ret + torch.where(live, disc * r, zero)
             broke = live & ~ok & (steps > t + 1)
             ret = ret + torch.where(broke, disc * gamma * pess(mean, steps - t - 1), zero)
-            fb = fb | (live & ~(pd & ok_s)).any()
+            fb = fb | (live & ~(pd & ok_s))
             alive = alive & ok
             # contiguous batch-last outputs: the next step's inputs then match this graph's guards (a graph keeps
             # the eager strides of its outputs, and the model's batch-first results make them batch-first)
@@ -419,8 +416,8 @@ class CompiledRollout:
     _last = {"belief": (0, 1), "state": (0,)}  # arguments whose row dimension is the last
 
     def _belief(self, *args):
-        # rows: mean, cov (last dim), u_in, keys, tk (the step table), steps, ret, alive
-        return self._call("belief", self._belief_fn, (0, 1, 2, 6, 7, 10, 11, 12), args)
+        # rows: mean, cov (last dim), u_in, keys, tk (the step table), steps, ret, alive, fb
+        return self._call("belief", self._belief_fn, (0, 1, 2, 6, 7, 10, 11, 12, 13), args)
 
     def _state(self, *args):
         # rows: s (last dim), u_in, keys, tk, steps, ret, alive
@@ -438,7 +435,7 @@ class CompiledRollout:
 
     def expand(self, mean: Tensor, cov: Tensor, u: Tensor, keys: Tensor, tag: tuple[int, ...]):
         """G(b, u) on R rows with the draws at ``tag``: (new mean (R, S) = mean where invalid, new cov, reward
-        (R,), valid (R,), needs_eager () bool: some row needed an eager fallback)."""
+        (R,), valid (R,), needs_eager (R,) bool: the rows that needed an eager fallback)."""
         R, dt, dev = mean.shape[0], mean.dtype, mean.device
         pad = R == 1
         if pad:
@@ -452,15 +449,16 @@ class CompiledRollout:
             mT, cT, u, self._scalar(False, torch.bool), kp, kd, keys, tk, self._scalar(0, torch.int64),
             self._scalar(1.0, dt), torch.ones(Rp, dtype=torch.int64, device=dev),
             torch.zeros(Rp, dtype=dt, device=dev), torch.ones(Rp, dtype=torch.bool, device=dev),
-            torch.zeros((), dtype=torch.bool, device=dev), *self._consts())
+            torch.zeros(Rp, dtype=torch.bool, device=dev), *self._consts())
         nm, nc = nm.T, nc.permute(2, 0, 1)
         if pad:
-            nm, nc, ok, r = nm[:1], nc[:1], ok[:1], r[:1]
+            nm, nc, ok, r, fb = nm[:1], nc[:1], ok[:1], r[:1], fb[:1]
         return nm.contiguous(), nc.contiguous(), r, ok, fb
 
     def rollout(self, mean: Tensor, cov: Tensor | None, steps: Tensor, keys: Tensor, tag: tuple[int, ...],
                 horizon: int, state: bool = False) -> tuple[Tensor, Tensor]:
-        """(discounted return (R,), needs_eager () bool) of ``horizon`` compiled steps from mean (R, S), cov
+        """(discounted return (R,), needs_eager (R,) bool: rows that needed an eager fallback in some live step)
+        of ``horizon`` compiled steps from mean (R, S), cov
         (R, S, S) (``state``: mean holds the sampled states, cov is None), the draws at ``tag + (t, j)``."""
         R, dt, dev = mean.shape[0], mean.dtype, mean.device
         pad = R == 1
@@ -470,7 +468,7 @@ class CompiledRollout:
         Rp = mean.shape[0]
         ret = torch.zeros(Rp, dtype=dt, device=dev)
         alive = torch.ones(Rp, dtype=torch.bool, device=dev)
-        fb = torch.zeros((), dtype=torch.bool, device=dev)  # OR of the steps' fallback flags
+        fb = torch.zeros(Rp, dtype=torch.bool, device=dev)  # rows that needed a fallback in some step
         lq, lr, Q, Rm, lb, ub, gold = self._consts()
         js = (-1,) if state else (1, 2, 3)
         tks = torch.tensor([[_tag_key(tag + (t,) + ((j,) if j >= 0 else ())) for j in js]
@@ -492,7 +490,7 @@ class CompiledRollout:
             else:
                 mT, cT, ret, alive, _, fb = self._belief(mT, cT, u_in, use_pol, kp, kd, keys, tks, tt, discs[t],
                                                          steps, ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
-        return (ret[:1] if pad else ret), fb
+        return (ret[:1] if pad else ret), (fb[:1] if pad else fb)
 
     def _discounts(self, horizon: int, dtype) -> list[Tensor]:
         """0-d tensors gamma^t for t < horizon, by repeated multiplication as the eager loop computes them."""

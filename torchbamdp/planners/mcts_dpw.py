@@ -252,8 +252,8 @@ class MCTSDPW:
 
     def _rollout(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int) -> Tensor:
         """Discounted return (R,) of the roll-out policy for ``steps`` (R,) steps from each belief. With
-        ``TORCHBAMDP_COMPILE=1`` every step is one call of a compiled graph (:meth:`_compiled_rollout`); a
-        roll-out in which any live row needed an eager fallback (eigh factor, LU gain) is redone eagerly."""
+        ``TORCHBAMDP_COMPILE=1`` every step is one call of a compiled graph (:meth:`_compiled_rollout`); the rows
+        that needed an eager fallback (eigh factor, LU gain) in some live step are redone eagerly."""
         horizon = int(steps.max()) if steps.numel() else 0
         if self.config.rollout_mode == "state":
             s = self.model.clamp_params(sample_gaussian(mean, cov, rng, (_TAG_ROLLOUT, wave, -1)))
@@ -267,8 +267,13 @@ class MCTSDPW:
         comp = self._compiled_rollout() if horizon > 0 else None
         if comp is not None and comp.belief_graph:
             out = self._compiled_call(comp, comp.rollout, mean, cov, steps, rng.keys, (_TAG_ROLLOUT, wave), horizon)
-            if out is not None and not bool(out[1]):  # one host read per roll-out
-                return out[0]
+            if out is not None:
+                ret, redo = out
+                if bool(redo.any()):  # one host read per roll-out; the rows that needed a fallback, eagerly
+                    i = redo.nonzero().squeeze(1)
+                    ret = ret.clone()
+                    ret[i] = self._rollout_eager(mean[i], cov[i], steps[i], rng[i], wave, int(steps[i].max()))
+                return ret
         return self._rollout_eager(mean, cov, steps, rng, wave, horizon)
 
     def _rollout_eager(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int, horizon: int
@@ -520,8 +525,18 @@ class MCTSDPW:
         comp = self._compiled_rollout()
         if comp is not None and comp.belief_graph:
             out = self._compiled_call(comp, comp.expand, pm, pc, u, rng.keys, tag)
-            if out is not None and not bool(out[4]):
-                return out[:4]
+            if out is not None:
+                m1, c1, r1, ok, redo = out
+                if bool(redo.any()):  # the rows that needed a fallback, eagerly
+                    i = redo.nonzero().squeeze(1)
+                    m1, c1, r1, ok = m1.clone(), c1.clone(), r1.clone(), ok.clone()
+                    m1[i], c1[i], r1[i], ok[i] = self._generate_eager(pm[i], pc[i], u[i], rng[i], tag)
+                return m1, c1, r1, ok
+        return self._generate_eager(pm, pc, u, rng, tag)
+
+    def _generate_eager(self, pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
+                        ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The eager reference of :meth:`_generate_checked`."""
         m1, c1, r1 = self.mdp._generate(pm, pc, u, rng, tag)
         ok = valid_moments(m1, c1)
         m1 = torch.where(ok.unsqueeze(1), m1, pm)
