@@ -143,6 +143,46 @@ def _read(path: Path, drop=TIMING) -> list[dict]:
         return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(fh)]
 
 
+def test_named_sweeps_and_the_reproduction_use_the_x_values_and_settings_of_the_papers_table():
+    import pandas as pd
+
+    from torchbamdp.experiments import SWEEPS
+    from torchbamdp.plots import data_file
+
+    paper = pd.read_csv(data_file("paper_results.csv"))
+    figures = {"1d-process-noise": "process1D", "1d-mass-uncertainty": "mass1D", "pm-process-noise": "process2D",
+               "pm-mass-uncertainty": "mass2D"}
+    for name, fig in figures.items():
+        want = sorted(set(pd.to_numeric(paper.loc[paper.figure == fig, "x"]).round(6)))
+        assert sorted(round(c.x, 6) for c in SWEEPS[name]().cases) == want, name
+        assert sorted(round(c.x, 6) for c in experiment(name).cases) == want, name
+    # the text's settings: mass1D at process noise variance 3.0, mass2D at process noise std 0.1
+    for sweep_or_exp in (SWEEPS["1d-mass-uncertainty"](), experiment("1d-mass-uncertainty")):
+        assert [c.scenario.process_noise_std for c in sweep_or_exp.cases] == pytest.approx([math.sqrt(3.0)] * 6)
+    for sweep_or_exp in (SWEEPS["pm-mass-uncertainty"](), experiment("pm-mass-uncertainty")):
+        assert [c.scenario.process_noise_std for c in sweep_or_exp.cases] == pytest.approx([0.1] * 7)
+
+
+def test_experiment_figures_are_plain_figures_saved_as_png_and_pdf(tmp_path):
+    from matplotlib.figure import Figure
+
+    from torchbamdp.plots import experiment_figure, save_figure
+
+    e = experiment("1d-l1-vs-l2")
+    summary = [{"planner": s.label, "case": ci, "x": c.x, "mean_total_reward": -100.0 * (ci + 1), "sem": 5.0,
+                "paper_mean": -90.0, "paper_sem": 1.0} for ci, c in enumerate(e.cases) for s in e.planners]
+    fig = experiment_figure(e, summary, [])
+    assert isinstance(fig, Figure) and len(fig.axes[0].patches) == 2 * len(summary)  # ours + the paper's outline
+    paths = save_figure(fig, tmp_path / "figs", "rewardcomp")
+    assert [p.suffix for p in paths] == [".png", ".pdf"] and all(p.stat().st_size > 1000 for p in paths)
+    voi = experiment("value-of-information")
+    paired = [{**c.extra, "diff": float(i), "p_value": 0.01 if i % 2 else 0.5} for i, c in enumerate(voi.cases)]
+    hm = experiment_figure(voi, [], paired)
+    assert len(hm.axes) == 4  # three measurement-noise panels and the colour bar
+    texts = [t.get_text() for t in hm.axes[0].texts]
+    assert len(texts) == 9 and sum("*" in t for t in texts) == 4  # p < 0.05 cells starred
+
+
 def test_reproduce_resumes_chunks_do_not_change_rows_and_no_partial_logs_remain(tmp_path):
     exp = _tiny_experiment((1.0,), mpc=False)  # (MPC's cvxpy compile is slow; MPC rows are checked with Ray)
     a = reproduce(tmp_path / "a", only=[exp], trials=3, steps=3, figures=False)

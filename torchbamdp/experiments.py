@@ -21,9 +21,18 @@ from .planners.rollout import PositionController
 from .scenarios import Scenario, default_scenario
 from .simulation import Trajectory, simulate
 
-__all__ = ["PLANNERS", "make_planner", "Case", "Sweep", "SWEEPS", "run_sweep", "load_sweep"]
+__all__ = ["PLANNERS", "PAPER_X", "make_planner", "Case", "Sweep", "SWEEPS", "run_sweep", "load_sweep"]
 
 PLANNERS = ("mcts", "mpc", "rollout")
+
+#: The swept values of the paper's figures (its published table, ``torchbamdp/data/paper_results.csv``), the one
+#: source of the named sweeps here and of ``torchbamdp reproduce``'s catalogue.
+PAPER_X: dict[str, tuple[float, ...]] = {
+    "process1D": (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 5 ** 0.5),  # process noise sigma
+    "mass1D": (0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0, 1000 ** 0.5, 100.0),  # initial mass std (noise variance 3.0)
+    "process2D": (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0),  # process noise sigma
+    "mass2D": (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0, 1000 ** 0.5),  # initial mass std (sigma 0.1)
+}
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 
 
@@ -116,21 +125,22 @@ def _mass_sweep(name: str, model: str, stds: Sequence[float], noise_var: float, 
 
 
 SWEEPS: dict[str, Callable[[], Sweep]] = {
+    # The paper's figures at its x values (PAPER_X) and settings, on the library's default scenarios (1D: the
+    # filter on 1/m); ``torchbamdp reproduce`` runs the same grids with the paper's literal 1D filter (on m).
     # Fig. process1D: sigma on a log axis
-    "1d-process-noise": lambda: _noise_sweep("1d-process-noise", "double-integrator",
-                                             [0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 5 ** 0.5]),
+    "1d-process-noise": lambda: _noise_sweep("1d-process-noise", "double-integrator", PAPER_X["process1D"]),
     # Fig. mass1D: process noise variance 3.0, initial mass std swept
-    "1d-mass-uncertainty": lambda: _mass_sweep("1d-mass-uncertainty", "double-integrator",
-                                               [0.1, 0.3, 1.0, 3.0, 10.0, 30.0], 3.0),
+    "1d-mass-uncertainty": lambda: _mass_sweep("1d-mass-uncertainty", "double-integrator", PAPER_X["mass1D"], 3.0),
     # Fig. rewardcomp: process noise variance 1.0, initial mass variance 10, L1 and L2
     "1d-l1-vs-l2": lambda: Sweep("1d-l1-vs-l2", tuple(
         Case(default_scenario().replace(process_noise_std=1.0, reward=r), "reward_function", i)
         for i, r in enumerate(("l1", "l2")))),
-    "pm-process-noise": lambda: _noise_sweep("pm-process-noise", "planar-manipulation",
-                                             [0.01, 0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 5 ** 0.5],
+    # Fig. process2D, with MCTS n = 10 and 100
+    "pm-process-noise": lambda: _noise_sweep("pm-process-noise", "planar-manipulation", PAPER_X["process2D"],
                                              iterations=(10, 100)),
-    "pm-mass-uncertainty": lambda: _mass_sweep("pm-mass-uncertainty", "planar-manipulation",
-                                               [0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0], 1.0, iterations=(10, 100)),
+    # Fig. mass2D: process noise std 0.1 (variance 0.01), initial mass std swept
+    "pm-mass-uncertainty": lambda: _mass_sweep("pm-mass-uncertainty", "planar-manipulation", PAPER_X["mass2D"],
+                                               0.01, iterations=(10, 100)),
 }
 
 

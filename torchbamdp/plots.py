@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Sequence
 
 __all__ = ["plot_sweep", "plot_profiles", "sweep_figures", "profile_figure", "profile_labels", "paper_results",
-           "paper_points", "summarize", "data_file", "PAPER_STEPS"]
+           "paper_points", "summarize", "data_file", "PAPER_STEPS", "experiment_figure", "heatmap_figure",
+           "save_figure"]
 
 _SWEPT_TO_PAPER = {"process_noise_std": "process_noise_std", "initial_mass_std": "initial_mass_std",
                    "reward_function": "reward_function"}
@@ -109,7 +110,7 @@ def plot_sweep(table, out_dir: str | Path, *, name: str = "sweep") -> list[Path]
     """:func:`sweep_figures`, written as ``<name>_<model>_<swept>.png`` and ``.pdf`` under ``out_dir``."""
     paths = []
     for stem, fig in sweep_figures(table).items():
-        paths += _save(fig, Path(out_dir), f"{name}_{stem}")
+        paths += save_figure(fig, Path(out_dir), f"{name}_{stem}")
     return paths
 
 
@@ -176,13 +177,15 @@ def profile_figure(logs: Iterable):
 
 def plot_profiles(logs: Iterable, out_dir: str | Path, *, name: str = "profile") -> list[Path]:
     """:func:`profile_figure`, written as ``<name>.png`` and ``<name>.pdf`` under ``out_dir``."""
-    return _save(profile_figure(logs), Path(out_dir), name)
+    return save_figure(profile_figure(logs), Path(out_dir), name)
 
 
-def _save(fig, out_dir: Path, stem: str) -> list[Path]:
-    """Write ``fig`` as <stem>.png and <stem>.pdf under ``out_dir`` (a pyplot figure is closed after)."""
+def save_figure(fig, out_dir: str | Path, stem: str) -> list[Path]:
+    """Write ``fig`` as ``<stem>.png`` and ``<stem>.pdf`` under ``out_dir`` (created); returns both paths. A
+    figure made through pyplot is closed after (the figures of this module are plain ``Figure`` objects)."""
     import sys
 
+    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for ext in ("png", "pdf"):
@@ -192,3 +195,110 @@ def _save(fig, out_dir: Path, stem: str) -> list[Path]:
     if "matplotlib.pyplot" in sys.modules:  # figures made through pyplot (callers elsewhere) are released
         sys.modules["matplotlib.pyplot"].close(fig)
     return paths
+
+
+def _fmt_p(v: float | None) -> str:
+    if v is None or not math.isfinite(v):
+        return "-"
+    return f"{v:.2g}" if v >= 1e-4 else f"{v:.1e}"
+
+
+def experiment_figure(exp, summary: Sequence[dict], paired: Sequence[dict]):
+    """The figure of one :class:`~torchbamdp.reproduce.Experiment` (a ``matplotlib.figure.Figure``).
+
+    ``kind="line"``: total reward against the (log-scaled) swept value, ours solid with standard-error bars,
+    the paper's values dashed; ``"bar"``: one group per case, ours solid, the paper's as dashed outlines;
+    ``"heatmap"``: :func:`heatmap_figure` of the paired differences.
+
+    Args:
+        exp: the experiment (its cases, planner labels, kind and labels).
+        summary: rows with ``planner``, ``case``, ``x``, ``mean_total_reward``, ``sem``, ``paper_mean``,
+            ``paper_sem`` (:func:`torchbamdp.reproduce.write_outputs`'s summary).
+        paired: rows of paired differences (``diff``, ``p_value`` and the grid's coordinates), for heat maps.
+    """
+    from matplotlib.figure import Figure
+
+    if exp.kind == "heatmap":
+        return heatmap_figure(exp, paired)
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
+    planners = [s.label for s in exp.planners]
+    if exp.kind == "line":
+        for k, lab in enumerate(planners):
+            rs = sorted((r for r in summary if r["planner"] == lab), key=lambda r: r["x"])
+            if not rs:
+                continue
+            line = ax.errorbar([r["x"] for r in rs], [r["mean_total_reward"] for r in rs],
+                               yerr=[0 if not math.isfinite(r["sem"]) else r["sem"] for r in rs], marker="o",
+                               capsize=3, label=f"ours {lab}")
+            pr = [r for r in rs if math.isfinite(r["paper_mean"])]
+            if pr:
+                ax.errorbar([r["x"] for r in pr], [r["paper_mean"] for r in pr], yerr=[r["paper_sem"] for r in pr],
+                            ls="--", marker="x", capsize=2, alpha=0.7, color=line[0].get_color(),
+                            label=f"paper {next(s.paper_label for s in exp.planners if s.label == lab)}")
+        ax.set_xscale("log")
+    else:  # bars: one group per case, ours solid, the paper's dashed outline
+        n = len(planners)
+        width = 0.8 / max(1, n)
+        labels = [c.label or f"{c.x:g}" for c in exp.cases]
+        for k, lab in enumerate(planners):
+            for ci in range(len(exp.cases)):
+                rs = [r for r in summary if r["planner"] == lab and r["case"] == ci]
+                if not rs:
+                    continue
+                r = rs[0]
+                xpos = ci + (k - (n - 1) / 2) * width
+                ax.bar(xpos, r["mean_total_reward"], width * 0.9, yerr=0 if not math.isfinite(r["sem"]) else r["sem"],
+                       color=f"C{k}", capsize=2, label=f"ours {lab}" if ci == 0 else None)
+                if math.isfinite(r["paper_mean"]):
+                    ax.bar(xpos, r["paper_mean"], width * 0.9, fill=False, ls="--", edgecolor=f"C{k}",
+                           label=f"paper {lab}" if ci == 0 else None)
+        ax.set_xticks(range(len(exp.cases)))
+        ax.set_xticklabels(labels)
+    ax.set_xlabel(exp.xlabel)
+    ax.set_ylabel("total reward")
+    ax.set_title(exp.name + (f" (Fig. {exp.figure})" if exp.figure else ""))
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    return fig
+
+
+def heatmap_figure(exp, paired: Sequence[dict]):
+    """One heat-map panel per measurement noise level of the paired difference (``exp.comparisons[0]``) over
+    u_max x prior mass std, significant cells (p < 0.05) starred (the ``value-of-information`` experiment)."""
+    import numpy as np
+    from matplotlib.colors import TwoSlopeNorm
+    from matplotlib.figure import Figure
+
+    rs = [r for r in paired if "measurement_noise_std" in r]
+    meas = sorted({r["measurement_noise_std"] for r in rs})
+    umax = sorted({r["u_max"] for r in rs})
+    mstd = sorted({r["initial_mass_std"] for r in rs})
+    vmax = max([abs(r["diff"]) for r in rs] + [1.0])
+    k_panels = max(1, len(meas))
+    fig = Figure(figsize=(4 * k_panels + 0.6, 3.6))
+    axes = fig.subplots(1, k_panels + 1, squeeze=False, gridspec_kw={"width_ratios": [1.0] * k_panels + [0.06]})
+    im = None
+    for k, r_std in enumerate(meas):
+        ax = axes[0][k]
+        grid = np.full((len(umax), len(mstd)), np.nan)
+        for r in rs:
+            if r["measurement_noise_std"] != r_std:
+                continue
+            i, j = umax.index(r["u_max"]), mstd.index(r["initial_mass_std"])
+            grid[i, j] = r["diff"]
+            sig = math.isfinite(r["p_value"]) and r["p_value"] < 0.05
+            ax.text(j, i, f"{r['diff']:.0f}{'*' if sig else ''}\np={_fmt_p(r['p_value'])}", ha="center", va="center",
+                    fontsize=7, fontweight="bold" if sig else "normal")
+        im = ax.imshow(grid, cmap="RdBu", norm=TwoSlopeNorm(0.0, -vmax, vmax), origin="lower", aspect="auto")
+        ax.set_xticks(range(len(mstd)))
+        ax.set_xticklabels([f"{v:g}" for v in mstd])
+        ax.set_yticks(range(len(umax)))
+        ax.set_yticklabels([f"{v:g}" for v in umax])
+        ax.set_xlabel("prior mass std")
+        ax.set_ylabel("u_max")
+        ax.set_title(f"measurement noise std {r_std:g}", fontsize=9)
+    if im is not None:
+        fig.colorbar(im, cax=axes[0][-1], label=f"{exp.comparisons[0][0]} - {exp.comparisons[0][1]}")
+    fig.suptitle("paired difference (blue: MCTS better; * p < 0.05)", fontsize=9)
+    return fig

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from .experiments import PAPER_X
 from .executors import PARTIAL, Executor, LocalExecutor, PlannerSpec, Task, done_rows
 
 __all__ = ["Experiment", "EXPERIMENTS", "PAPER_EXPERIMENTS", "ABLATIONS", "VOI", "experiment",
@@ -78,10 +79,7 @@ class Experiment:
 
 # ----- the catalogue ---------------------------------------------------------------------------------------
 
-_S1 = (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 5 ** 0.5)  # Fig. process1D's sigma values (the paper's table)
-_M1 = (0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0, 1000 ** 0.5, 100.0)  # Fig. mass1D's initial mass std values
-_S2 = (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0)  # Fig. process2D
-_M2 = (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0, 1000 ** 0.5)  # Fig. mass2D
+_S1, _M1, _S2, _M2 = (PAPER_X[k] for k in ("process1D", "mass1D", "process2D", "mass2D"))  # the paper's x values
 
 
 def _mpc(label="MPC", **kw) -> PlannerSpec:
@@ -432,96 +430,11 @@ def render_report(sections: Sequence[str], *, settings: Mapping[str, Any], wall_
 
 
 def plot_experiment(exp: Experiment, summary: Sequence[dict], paired: Sequence[dict], out_dir: Path) -> list[Path]:
-    """One figure per experiment: ours solid with SE bars, the paper's values dashed (PNG and PDF)."""
-    import matplotlib
+    """One figure per experiment (:func:`torchbamdp.plots.experiment_figure`): ours solid with SE bars, the
+    paper's values dashed, written as PNG and PDF."""
+    from .plots import experiment_figure, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .plots import _save
-
-    if exp.kind == "heatmap":
-        return _plot_heatmap(exp, paired, out_dir)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    planners = [s.label for s in exp.planners]
-    if exp.kind == "line":
-        for k, lab in enumerate(planners):
-            rs = sorted((r for r in summary if r["planner"] == lab), key=lambda r: r["x"])
-            if not rs:
-                continue
-            line = ax.errorbar([r["x"] for r in rs], [r["mean_total_reward"] for r in rs],
-                               yerr=[0 if not math.isfinite(r["sem"]) else r["sem"] for r in rs], marker="o",
-                               capsize=3, label=f"ours {lab}")
-            pr = [r for r in rs if math.isfinite(r["paper_mean"])]
-            if pr:
-                ax.errorbar([r["x"] for r in pr], [r["paper_mean"] for r in pr], yerr=[r["paper_sem"] for r in pr],
-                            ls="--", marker="x", capsize=2, alpha=0.7, color=line[0].get_color(),
-                            label=f"paper {next(s.paper_label for s in exp.planners if s.label == lab)}")
-        ax.set_xscale("log")
-    else:  # bars: one group per case, ours solid, the paper's dashed outline
-        n = len(planners)
-        width = 0.8 / max(1, n)
-        labels = [c.label or f"{c.x:g}" for c in exp.cases]
-        for k, lab in enumerate(planners):
-            for ci in range(len(exp.cases)):
-                rs = [r for r in summary if r["planner"] == lab and r["case"] == ci]
-                if not rs:
-                    continue
-                r = rs[0]
-                xpos = ci + (k - (n - 1) / 2) * width
-                ax.bar(xpos, r["mean_total_reward"], width * 0.9, yerr=0 if not math.isfinite(r["sem"]) else r["sem"],
-                       color=f"C{k}", capsize=2, label=f"ours {lab}" if ci == 0 else None)
-                if math.isfinite(r["paper_mean"]):
-                    ax.bar(xpos, r["paper_mean"], width * 0.9, fill=False, ls="--", edgecolor=f"C{k}",
-                           label=f"paper {lab}" if ci == 0 else None)
-        ax.set_xticks(range(len(exp.cases)))
-        ax.set_xticklabels(labels)
-    ax.set_xlabel(exp.xlabel)
-    ax.set_ylabel("total reward")
-    ax.set_title(exp.name + (f" (Fig. {exp.figure})" if exp.figure else ""))
-    ax.legend(fontsize=6)
-    return _save(fig, out_dir, exp.name)
-
-
-def _plot_heatmap(exp: Experiment, paired: Sequence[dict], out_dir: Path) -> list[Path]:
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from matplotlib.colors import TwoSlopeNorm
-
-    from .plots import _save
-
-    rs = [r for r in paired if "measurement_noise_std" in r]
-    meas = sorted({r["measurement_noise_std"] for r in rs})
-    umax = sorted({r["u_max"] for r in rs})
-    mstd = sorted({r["initial_mass_std"] for r in rs})
-    vmax = max([abs(r["diff"]) for r in rs] + [1.0])
-    k_panels = max(1, len(meas))
-    fig, axes = plt.subplots(1, k_panels + 1, figsize=(4 * k_panels + 0.6, 3.6), squeeze=False,
-                             gridspec_kw={"width_ratios": [1.0] * k_panels + [0.06]})
-    im = None
-    for k, r_std in enumerate(meas):
-        ax = axes[0][k]
-        grid = np.full((len(umax), len(mstd)), np.nan)
-        for r in rs:
-            if r["measurement_noise_std"] != r_std:
-                continue
-            i, j = umax.index(r["u_max"]), mstd.index(r["initial_mass_std"])
-            grid[i, j] = r["diff"]
-            sig = math.isfinite(r["p_value"]) and r["p_value"] < 0.05
-            ax.text(j, i, f"{r['diff']:.0f}{'*' if sig else ''}\np={_p(r['p_value'])}", ha="center", va="center",
-                    fontsize=7, fontweight="bold" if sig else "normal")
-        im = ax.imshow(grid, cmap="RdBu", norm=TwoSlopeNorm(0.0, -vmax, vmax), origin="lower", aspect="auto")
-        ax.set_xticks(range(len(mstd)))
-        ax.set_xticklabels([f"{v:g}" for v in mstd])
-        ax.set_yticks(range(len(umax)))
-        ax.set_yticklabels([f"{v:g}" for v in umax])
-        ax.set_xlabel("prior mass std")
-        ax.set_ylabel("u_max")
-        ax.set_title(f"measurement noise std {r_std:g}", fontsize=9)
-    if im is not None:
-        fig.colorbar(im, cax=axes[0][-1], label=f"{exp.comparisons[0][0]} - {exp.comparisons[0][1]}")
-    fig.suptitle("paired difference (blue: MCTS better; * p < 0.05)", fontsize=9)
-    return _save(fig, out_dir, exp.name)
+    return save_figure(experiment_figure(exp, summary, paired), out_dir, exp.name)
 
 
 def write_outputs(out: Path, exp: Experiment, rows: Sequence[dict], *, seed: int = 0,
