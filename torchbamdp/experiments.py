@@ -18,6 +18,7 @@ from .planners.dpw_config import DPWConfig
 from .planners.mcts_dpw import MCTSDPW
 from .planners.mpc import MPC, MPCConfig
 from .planners.rollout import PositionController
+from .paper import PAPER_X
 from .scenarios import Scenario, default_scenario
 from .simulation import Trajectory, simulate
 
@@ -25,14 +26,6 @@ __all__ = ["PLANNERS", "PAPER_X", "make_planner", "Case", "Sweep", "SWEEPS", "ru
 
 PLANNERS = ("mcts", "mpc", "rollout")
 
-#: The swept values of the paper's figures (its published table, ``torchbamdp/data/paper_results.csv``), the one
-#: source of the named sweeps here and of ``torchbamdp reproduce``'s catalogue.
-PAPER_X: dict[str, tuple[float, ...]] = {
-    "process1D": (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 5 ** 0.5),  # process noise sigma
-    "mass1D": (0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0, 1000 ** 0.5, 100.0),  # initial mass std (noise variance 3.0)
-    "process2D": (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0),  # process noise sigma
-    "mass2D": (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 10 ** 0.5, 10.0, 1000 ** 0.5),  # initial mass std (sigma 0.1)
-}
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 
 

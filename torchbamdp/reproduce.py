@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from .experiments import PAPER_X
+from .paper import PAPER_X
 from .executors import PARTIAL, Executor, LocalExecutor, PlannerSpec, Task, done_rows
 
 __all__ = ["Experiment", "EXPERIMENTS", "PAPER_EXPERIMENTS", "ABLATIONS", "VOI", "experiment",
