@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .gaussian import BOUND_MODES, FilterConfig, GaussianFilter, Innovation, innovation, sym
-from .jacobian import value_and_jacobian
-from .smallmat import cholesky, mm, solve_lower, solve_upper_t
+from .gaussian import BOUND_MODES, FilterConfig, GaussianFilter, Innovation, innovation
+from .jacobian import dynamics_and_jacobian, value_and_jacobian
+from .smallmat import cho_solve, cholesky_all, mm, sym
 
 __all__ = ["EKF", "EKFConfig", "Innovation", "BOUND_MODES"]
 
@@ -43,22 +43,16 @@ class EKF(GaussianFilter):
 
     # ----- unchecked internals (used by the planners) ------------------------------------------------
     def _predict(self, mean: Tensor, cov: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-        m = self.model
-        graph = self._needs_graph(mean, cov, u)
-        fm, F = value_and_jacobian(m.dynamics, mean, u, m.s_dim, create_graph=graph)
-        cov = sym(mm(mm(F, cov), F.transpose(-1, -2)) + self._noise()[0])
-        return fm, cov
+        (Q, *_), graph, _ = self._prepare(mean, cov, u)
+        fm, F = dynamics_and_jacobian(self.model, mean, u, create_graph=graph)
+        return fm, sym(mm(mm(F, cov), F.transpose(-1, -2)) + Q)
 
     def _obs_jacobian(self, mean: Tensor, u: Tensor, graph: bool) -> tuple[Tensor, Tensor]:
         m = self.model
         if m.constant_observation_jacobian and not graph:
-            self._noise()  # validates the caches against the model's current tensors
-            key = (mean.dtype, mean.device)
-            H = self._H_cache.get(key)
-            if H is None:
-                _, H1 = value_and_jacobian(m.observe, mean[:1], u[:1], m.z_dim)
-                H = self._H_cache[key] = H1[0]
-            return m.observe(mean, u), H.expand(mean.shape[0], -1, -1)
+            hit = self._selection(mean, u, self._prepare()[2])
+            if hit is not None:
+                return m.observe(mean, u), hit[0].expand(mean.shape[0], -1, -1)
         return value_and_jacobian(m.observe, mean, u, m.z_dim, create_graph=graph)
 
     def _gain(self, cov: Tensor, H: Tensor, R: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -67,32 +61,64 @@ class EKF(GaussianFilter):
         exception for the batch)."""
         PHt = mm(cov, H.transpose(-1, -2))  # (B, S, Z)
         S = sym(mm(H, PHt) + R)  # (B, Z, Z)
-        L, ok = cholesky(S)
-        Kt = solve_upper_t(L, solve_lower(L, PHt.transpose(-1, -2)))  # (B, Z, S): K^T = S^-1 H P
-        if not bool(ok.all()):  # S not PD to rounding (a huge P, R ~ 0): the gain by LU in those rows, as
-            # before (the Joseph form keeps the covariance PSD for any gain); their innovation stays NaN
-            Klu, _ = torch.linalg.solve_ex(S, PHt.transpose(-1, -2))
-            Kt = torch.where(ok.view(-1, 1, 1), Kt, Klu)
-        return Kt.transpose(-1, -2), Kt, S, L, ok
+        K, Kt, L, ok, _ = _gain_from(PHt, S)
+        return K, Kt, S, L, ok
 
-    def _joseph(self, cov: Tensor, K: Tensor, Kt: Tensor, H: Tensor) -> Tensor:
-        """(I - KH) P (I - KH)^T + K R K^T, symmetrised."""
-        _, R, rdiag, _, _ = self._noise()
-        eye = torch.eye(cov.shape[1], dtype=cov.dtype, device=cov.device)
-        IKH = eye - mm(K, H)
+    def _joseph(self, cov: Tensor, K: Tensor, Kt: Tensor, H: Tensor | None, noise: tuple | None = None, *,
+                IKH: Tensor | None = None) -> Tensor:
+        """(I - KH) P (I - KH)^T + K R K^T, symmetrised (``IKH``: I - KH when the caller has it)."""
+        _, R, rdiag, _, _ = noise if noise is not None else self._noise()
+        if IKH is None:
+            IKH = torch.eye(cov.shape[1], dtype=cov.dtype, device=cov.device) - mm(K, H)
         KRKt = mm(K * rdiag, Kt) if rdiag is not None else mm(mm(K, R), Kt)
         return sym(mm(mm(IKH, cov), IKH.transpose(-1, -2)) + KRKt)
 
     def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
-        graph = self._needs_graph(mean, cov, u, o)
-        hm, H = self._obs_jacobian(mean, u, graph)
-        R = self._noise()[1]
+        noise, graph, cacheable = self._prepare(mean, cov, u, o)
+        hit = self._selection(mean, u, cacheable)
+        if hit is not None and hit[1] is not None:
+            return self._update_selected(mean, cov, u, o, hit[1], noise, innovation)
+        m = self.model
+        if hit is not None and not graph:
+            hm, H = m.observe(mean, u), hit[0].expand(mean.shape[0], -1, -1)
+        else:
+            hm, H = value_and_jacobian(m.observe, mean, u, m.z_dim, create_graph=graph)
+        R = noise[1]
         y = o - hm  # (B, Z)
         K, Kt, S, L, ok = self._gain(cov, H, R)
         new_mean = mean + mm(K, y.unsqueeze(-1)).squeeze(-1)
-        new_cov = self._joseph(cov, K, Kt, H)
-        new_mean = self.apply_bounds(new_mean, new_cov)
+        new_cov = self._joseph(cov, K, Kt, H, noise)
+        new_mean = self.apply_bounds(new_mean, new_cov, noise)
         return new_mean, new_cov, (_innovation(y, S, L, ok) if innovation else None)
+
+    def _update_selected(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, sel, noise: tuple,
+                         innovation: bool):
+        """The update for an observation Jacobian that picks states (H = I[sel]): the products with H become
+        indexing (P H^T = P[:, sel], H P H^T = P[sel, sel], K H = K placed in the columns sel), exact, so the
+        result has the bits of the general update (the Joseph form's own products are kept)."""
+        y = o - self.model.observe(mean, u)  # (B, Z)
+        PHt = cov[:, :, sel]  # (B, S, Z)
+        S = sym(PHt[:, sel, :] + noise[1])  # (B, Z, Z) H P H^T + R
+        K, Kt, L, ok, all_ok = _gain_from(PHt, S)
+        new_mean = mean + mm(K, y.unsqueeze(-1)).squeeze(-1)
+        b, n = cov.shape[0], cov.shape[1]
+        IKH = torch.eye(n, dtype=cov.dtype, device=cov.device).expand(b, n, n).clone()
+        IKH[:, :, sel] -= K  # I - K H
+        new_cov = self._joseph(cov, K, Kt, None, noise, IKH=IKH)
+        new_mean = self.apply_bounds(new_mean, new_cov, noise)
+        return new_mean, new_cov, (_innovation(y, S, L, ok, all_ok=all_ok) if innovation else None)
+
+
+def _gain_from(PHt: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, bool]:
+    """(K (B, S, Z), K^T, L, ok (B,), all ok) from P H^T (B, S, Z) and S (B, Z, Z): K^T = S^-1 (P H^T)^T by
+    two triangular solves on the Cholesky factor L of S; rows whose S is not PD to rounding (a huge P, R ~ 0)
+    take the gain by LU (the Joseph form keeps the covariance PSD for any gain; their innovation stays NaN)."""
+    L, ok, all_ok = cholesky_all(S)
+    Kt = cho_solve(L, PHt.transpose(-1, -2))  # (B, Z, S)
+    if not all_ok:
+        Klu, _ = torch.linalg.solve_ex(S, PHt.transpose(-1, -2))
+        Kt = torch.where(ok.view(-1, 1, 1), Kt, Klu)
+    return Kt.transpose(-1, -2), Kt, L, ok, all_ok
 
 
 _innovation = innovation

@@ -18,6 +18,7 @@ from ..belief import Belief
 from ..models.base import Model
 from ..shapes import check_finite, check_symmetric_psd, check_tensor
 from . import smallmat
+from .jacobian import value_and_jacobian
 
 __all__ = ["GaussianFilter", "FilterConfig", "Innovation", "BOUND_MODES", "nis_threshold"]
 
@@ -86,30 +87,64 @@ def sym(a: Tensor) -> Tensor:
     return 0.5 * (a + a.transpose(-1, -2))
 
 
-def innovation(y: Tensor, S: Tensor, L: Tensor | None = None, ok: Tensor | None = None) -> Innovation:
+def innovation(y: Tensor, S: Tensor, L: Tensor | None = None, ok: Tensor | None = None, *,
+               all_ok: bool | None = None) -> Innovation:
     """The :class:`Innovation` of residuals y (B, Z) with covariances S (B, Z, Z), never raising; ``L``, ``ok``:
-    a Cholesky factor of S already computed (:func:`~torchbamdp.filters.smallmat.cholesky`)."""
+    a Cholesky factor of S already computed (:func:`~torchbamdp.filters.smallmat.cholesky`); ``all_ok``:
+    ``bool(ok.all())`` when the caller knows it."""
     if L is None:
         L, ok = smallmat.cholesky(S)  # a row whose S is not PD gets NaN below
     w = smallmat.solve_lower(L, y.unsqueeze(-1)).squeeze(-1)
     nis = (w * w).sum(-1)
     logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
     ll = -0.5 * (nis + logdet + y.shape[1] * math.log(2 * math.pi))
+    if all_ok if all_ok is not None else bool(ok.all()):
+        return Innovation(y, S, ll, nis)
     bad = ~ok
     nan = torch.full_like(ll, math.nan)
     return Innovation(y, S, torch.where(bad, nan, ll), torch.where(bad, nan, nis))
+
+
+def _as(t: Tensor, dtype: torch.dtype) -> Tensor:
+    return t if t.dtype == dtype else t.to(dtype)
+
+
+def _selection_of(H: Tensor):
+    """A slice (contiguous) or index tensor sel with H = I[sel] (each row of H (Z, S) picks one state,
+    no state twice), else None."""
+    if not bool(((H == 0) | (H == 1)).all()) or not bool(((H == 1).sum(1) == 1).all()):
+        return None
+    cols = [int(c) for c in (H == 1).to(torch.int64).argmax(1).tolist()]
+    if len(set(cols)) != len(cols):
+        return None
+    if cols == list(range(cols[0], cols[0] + len(cols))):
+        return slice(cols[0], cols[0] + len(cols))
+    return torch.tensor(cols, device=H.device)
 
 
 def _psd_fast(cov: Tensor, atol: float) -> bool:
     """True when every cov (B, S, S) is symmetric and PSD within ``atol`` of its scale (the criterion of
     :func:`~torchbamdp.shapes.check_symmetric_psd`), by one Cholesky of cov + atol * scale * I; False means
     "maybe not", and the exact check (eigenvalues) then decides and words the error."""
-    scale = cov.abs().amax(dim=(-1, -2)).clamp_min(1.0)
-    if bool(((cov - cov.transpose(-1, -2)).abs().amax(dim=(-1, -2)) > atol * scale).any()):
-        return False
-    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
-    _, ok = smallmat.cholesky(cov + (0.5 * atol * scale)[:, None, None] * eye)
-    return bool(ok.all())
+    return bool(_psd_fast_rows(cov, atol).all())
+
+
+def _psd_fast_rows(cov: Tensor, atol: float) -> Tensor:
+    """(B,) the rows of :func:`_psd_fast`: symmetric to atol * scale (scale = max |entry|, at least 1) and
+    cov + atol/2 * scale * I has a Cholesky factor; False for a row with a non-finite entry."""
+    b, n = cov.shape[0], cov.shape[-1]
+    key = (n, cov.dtype, cov.device)
+    M = _SCALE_ASYM.get(key)
+    if M is None:  # M @ cov^T = [cov | cov - cov^T]^T: one product, the same bits as the entries
+        eye = torch.eye(n * n, dtype=cov.dtype, device=cov.device)
+        M = _SCALE_ASYM[key] = torch.cat([eye, eye - eye[torch.arange(n * n).view(n, n).T.reshape(-1)]], 0)
+    # (2, B): max |entry|, max asymmetry; batch-last, so the reductions run along B (fast on CPU)
+    stats = (M @ cov.reshape(b, n * n).T).abs().view(2, n * n, b).amax(1)
+    scale = stats[0].clamp_min(1.0)
+    return (stats[1] <= atol * scale) & smallmat.is_pd(cov, shift=scale, shift_scale=0.5 * atol)
+
+
+_SCALE_ASYM: dict = {}
 
 
 class GaussianFilter(nn.Module):
@@ -147,9 +182,20 @@ class GaussianFilter(nn.Module):
 
     # ----- helpers ------------------------------------------------------------------------------------
     def _needs_graph(self, *tensors: Tensor) -> bool:
-        if not torch.is_grad_enabled():
-            return False
-        return any(t.requires_grad for t in tensors) or any(b.requires_grad for b in self.model.state_tensors())
+        return self._prepare(*tensors)[1]
+
+    def _prepare(self, *tensors: Tensor) -> tuple[tuple, bool, bool]:
+        """(the :meth:`_noise` tuple, graph: whether the outputs must stay differentiable (grad enabled and
+        an input or a model tensor requires grad), cacheable: whether the model's tensors allow caches),
+        with one ``model.cache_key()``: what every unchecked ``_predict``/``_update`` call reads first."""
+        key = self.model.cache_key()
+        hit = self.__dict__.get("_noise_cache")
+        if key is not None and hit is not None and hit[0] == key:
+            noise = hit[1]
+        else:
+            noise = self._fresh_noise(key)
+        graph = torch.is_grad_enabled() and (key is None or any(t.requires_grad for t in tensors))
+        return noise, graph, key is not None
 
     def lower_bounds(self) -> Tensor:
         """(S,) lower bounds of the augmented state: -inf on x, ``model.param_lower`` on p."""
@@ -168,11 +214,12 @@ class GaussianFilter(nn.Module):
     def _noise(self) -> tuple[Tensor, Tensor, Tensor | None, Tensor, Tensor]:
         """(Q, R_floored, diag(R) or None if R is not diagonal, lower (S,), upper (S,) bounds), cached while
         ``model.cache_key()`` is unchanged."""
-        key = self.model.cache_key()
-        hit = self.__dict__.get("_noise_cache")
-        if key is not None and hit is not None and hit[0] == key:
-            return hit[1]
+        return self._prepare()[0]
+
+    def _fresh_noise(self, key) -> tuple[Tensor, Tensor, Tensor | None, Tensor, Tensor]:
         self._H_cache.clear()  # the model changed: a cached observation Jacobian may be stale too
+        self.__dict__.pop("_check_cache", None)
+        self.__dict__.pop("_bound_floats_cache", None)
         q = self.model.process_noise_cov()
         r = self.model.measurement_noise_cov()
         d = torch.diagonal(r)
@@ -183,24 +230,54 @@ class GaussianFilter(nn.Module):
         self.__dict__["_noise_cache"] = (key, val)
         return val
 
-    def apply_bounds(self, mean: Tensor, cov: Tensor) -> Tensor:
-        """Return the mean (B, S) with bounded parameters brought back inside their bounds (``bound_mode``)."""
+    def _selection(self, mean: Tensor, u: Tensor, cacheable: bool) -> tuple[Tensor, object] | None:
+        """(H (Z, S), sel) for a model with ``constant_observation_jacobian``: H taken once from autograd and
+        cached (under ``model.cache_key()``, so ``cacheable`` must hold), and ``sel`` a slice or index tensor
+        where every row of H picks one state (H = I[sel], the 1D H = [I, 0]), else None; None when the
+        Jacobian is not declared constant, nothing may be cached, or the batch is empty."""
+        m = self.model
+        if not (m.constant_observation_jacobian and cacheable) or mean.shape[0] == 0:
+            return None
+        key = (mean.dtype, mean.device)
+        hit = self._H_cache.get(key)
+        if hit is None:
+            _, H1 = value_and_jacobian(m.observe, mean[:1].detach(), u[:1].detach(), m.z_dim)
+            H = H1[0]
+            hit = self._H_cache[key] = (H, _selection_of(H))
+        return hit
+
+    def apply_bounds(self, mean: Tensor, cov: Tensor, noise: tuple | None = None) -> Tensor:
+        """Return the mean (B, S) with bounded parameters brought back inside their bounds (``bound_mode``);
+        ``noise``: the :meth:`_noise` tuple when the caller has it."""
         mode = self.config.bound_mode
         if mode == "none" or not self._bounded or mean.shape[0] == 0:
             return mean
-        _, _, _, lb, ub = self._noise()
-        idx = self._bounded
-        sub = mean[:, idx]
-        if not bool(((sub < lb[idx]) | (sub > ub[idx])).any()):
+        _, _, _, lb, ub = noise if noise is not None else self._noise()
+        m = self.model
+        sub = mean[:, m.x_dim:]  # unbounded parameters have infinite bounds
+        if not bool(((sub < m.param_lower) | (sub > m.param_upper)).any()):
             return mean
         if mode == "project":
-            for i in idx:
-                d = mean[:, i] - mean[:, i].clamp(lb[i], ub[i])  # > 0 above, < 0 below, 0 inside
+            for i, lo, hi in self._bound_floats():
+                mi = mean[:, i]
+                d = mi - mi.clamp(lo, hi)  # > 0 above, < 0 below, 0 inside
                 pii = cov[:, i, i]
-                coef = torch.where((d != 0) & (pii > 0), d / torch.where(pii > 0, pii, torch.ones_like(pii)),
-                                   torch.zeros_like(d))
+                pos = pii > 0
+                coef = torch.where(pos, d / torch.where(pos, pii, 1.0), 0.0)  # 0 where d = 0 or P_ii <= 0
                 mean = mean - cov[:, :, i] * coef.unsqueeze(-1)
-        return torch.minimum(torch.maximum(mean, lb), ub)
+        return torch.clamp(mean, lb, ub)
+
+    def _bound_floats(self) -> list[tuple[int, float, float]]:
+        """(state index, lower, upper) of every bounded state, as Python numbers (cached with the noise
+        matrices, which the callers have just validated)."""
+        hit = self.__dict__.get("_bound_floats_cache")
+        if hit is None:
+            m = self.model
+            lo, hi = m.param_lower.tolist(), m.param_upper.tolist()
+            hit = [(i, lo[i - m.x_dim], hi[i - m.x_dim]) for i in self._bounded]
+            if m.cache_key() is not None:
+                self.__dict__["_bound_floats_cache"] = hit
+        return hit
 
     def clamp_state(self, s: Tensor) -> Tensor:
         """(..., S) -> the same with the parameter block held inside its bounds (no covariance involved)."""
@@ -234,21 +311,64 @@ class GaussianFilter(nn.Module):
             if not (t.dtype.is_floating_point or t.dtype in (torch.int32, torch.int64, torch.int16, torch.int8,
                                                              torch.uint8)):
                 raise ValueError(f"{name}: expected a real tensor (promoted to the model's {dt}), got {t.dtype}")
-        mean, cov = belief.mean.to(dt), belief.cov.to(dt)
-        u = u.to(dt)
-        o = o.to(dt) if o is not None else None
+        mean, cov = _as(belief.mean, dt), _as(belief.cov, dt)
+        u = _as(u, dt)
+        o = _as(o, dt) if o is not None else None
         if not self.config.validate:
             return mean, cov, u, o
         if mean.shape[1] != m.s_dim:
             raise ValueError(f"belief.mean: expected shape (B, {m.s_dim}), got {tuple(mean.shape)}")
-        check_finite("belief.mean", mean)
-        check_finite("belief.cov", cov)
-        if b and not _psd_fast(cov, 1e-9):
-            check_symmetric_psd("belief.cov", cov)
         check_tensor("u", u, (b, m.u_dim))
-        check_finite("u", u)
         if o is not None:
             check_tensor("o", o, (b, m.z_dim))
+        if b and not self._values_ok(mean, cov, u, o):
+            self._explain(mean, cov, u, o)  # raises, naming the argument (or finds a false alarm)
+        return mean, cov, u, o
+
+    def _values_ok(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor | None) -> bool:
+        """One fused validity pass over the inputs (one sync): every entry finite, cov symmetric PSD (the
+        :func:`_psd_fast` criterion), the parameter estimates within their bounds (1e-12 relative). True
+        means all hold; False means "maybe not" and :meth:`_explain` decides (a sum that overflows reads
+        as non-finite: a false alarm, never a miss)."""
+        total = mean.sum() + cov.sum() + u.sum()
+        if o is not None:
+            total = total + o.sum()
+        if not bool(torch.isfinite(total) & _psd_fast_rows(cov, 1e-9).all()):
+            return False
+        if self.config.bound_mode != "none" and self._bounded:
+            lo, hi = self._bound_tolerances()
+            p = mean[:, self.model.x_dim:]
+            return torch.equal(torch.clamp(p, lo, hi), p)
+        return True
+
+    def _bound_tolerances(self) -> tuple[Tensor, Tensor]:
+        """(lower (P,), upper (P,)) of the fast input check, cached with the noise matrices: the bounds
+        widened by 1e-12 (1 + |bound|) and rounded inwards, so that p >= lower implies p - bound >= -tol,
+        the exact check of :meth:`_explain` (near the bound p - bound is exact): never looser than it."""
+        self._noise()  # drops the cache when the model changed
+        hit = self.__dict__.get("_check_cache")
+        if hit is None:
+            m = self.model
+            lo, hi = m.param_lower, m.param_upper
+            lo_w = lo - 1e-12 * (1 + lo.abs().nan_to_num(posinf=0, neginf=0))
+            hi_w = hi + 1e-12 * (1 + hi.abs().nan_to_num(posinf=0, neginf=0))
+            hit = (torch.nextafter(lo_w, torch.full_like(lo_w, math.inf)),
+                   torch.nextafter(hi_w, torch.full_like(hi_w, -math.inf)))
+            if m.cache_key() is not None:
+                self.__dict__["_check_cache"] = hit
+        return hit
+
+    def _explain(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor | None) -> None:
+        """The input checks one by one, raising ``ValueError`` at the first that fails (the words of the
+        error); returns when all pass (a false alarm of :meth:`_values_ok`)."""
+        m = self.model
+        b = mean.shape[0]
+        check_finite("belief.mean", mean)
+        check_finite("belief.cov", cov)
+        if not _psd_fast(cov, 1e-9):
+            check_symmetric_psd("belief.cov", cov)
+        check_finite("u", u)
+        if o is not None:
             check_finite("o", o)
         if self.config.bound_mode != "none" and self._bounded and b:
             # a projected estimate sits on its bound up to rounding: accept a relative 1e-12
@@ -259,7 +379,6 @@ class GaussianFilter(nn.Module):
                     r, j = (int(i) for i in out.nonzero()[0])
                     raise ValueError(f"belief.mean: parameter {m.param_names[j]!r} must be {word} bound "
                                      f"{float(bound[j])}, got {float(mean[r, m.x_dim + j])} in row {r}")
-        return mean, cov, u, o
 
     def _empty_innovation(self, like: Tensor) -> Innovation:
         z = self.model.z_dim
@@ -274,7 +393,7 @@ class GaussianFilter(nn.Module):
 
     def update(self, belief: Belief, u: Tensor, o: Tensor) -> Belief:
         """Measurement update with o: (B, Z) = h(s, u) + w at the state of ``belief``."""
-        return self.update_with_innovation(belief, u, o)[0]
+        return self._checked_update(belief, u, o, predict=False, with_innovation=False)[0]
 
     def update_with_innovation(self, belief: Belief, u: Tensor, o: Tensor) -> tuple[Belief, Innovation]:
         """As :meth:`update`, also returning the :class:`Innovation` (residual, S, log-likelihood, NIS)."""
@@ -282,20 +401,22 @@ class GaussianFilter(nn.Module):
 
     def step(self, belief: Belief, u: Tensor, o: Tensor) -> Belief:
         """``update(predict(belief, u), u, o)``: o is the measurement of the propagated state."""
-        return self.step_with_innovation(belief, u, o)[0]
+        return self._checked_update(belief, u, o, predict=True, with_innovation=False)[0]
 
     def step_with_innovation(self, belief: Belief, u: Tensor, o: Tensor) -> tuple[Belief, Innovation]:
         """As :meth:`step`, also returning the :class:`Innovation` of the update."""
         return self._checked_update(belief, u, o, predict=True)
 
-    def _checked_update(self, belief: Belief, u: Tensor, o: Tensor, *, predict: bool) -> tuple[Belief, Innovation]:
-        """Checked inputs, an optional time update, then the measurement update with its innovation."""
+    def _checked_update(self, belief: Belief, u: Tensor, o: Tensor, *, predict: bool, with_innovation: bool = True
+                        ) -> tuple[Belief, Innovation | None]:
+        """Checked inputs, an optional time update, then the measurement update with its innovation (None
+        unless ``with_innovation``)."""
         mean, cov, u, o = self._inputs(belief, u, o)
         if mean.shape[0] == 0:
             return Belief(mean, cov), self._empty_innovation(mean)
         if predict:
             mean, cov = self._predict(mean, cov, u)
-        mean, cov, inn = self._update(mean, cov, u, o, innovation=True)
+        mean, cov, inn = self._update(mean, cov, u, o, innovation=with_innovation)
         return Belief(mean, cov), inn
 
     def config_dict(self) -> dict:

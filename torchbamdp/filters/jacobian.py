@@ -1,4 +1,5 @@
-"""Batched Jacobians by reverse-mode autograd, the one place the package differentiates a model."""
+"""Batched Jacobians by reverse-mode autograd, the one place the package differentiates a model, and the
+dispatch to a model's optional closed-form dynamics Jacobian (``Model.dynamics_and_jacobian``)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-__all__ = ["value_and_jacobian"]
+__all__ = ["value_and_jacobian", "dynamics_and_jacobian"]
 
 _EYES: dict = {}
 
@@ -61,3 +62,24 @@ def value_and_jacobian(fn: Callable[[Tensor, Tensor], Tensor], s: Tensor, u: Ten
     if not create_graph:
         value = value.detach()
     return value, g.view(b, out_dim, sd)
+
+
+def dynamics_and_jacobian(model, s: Tensor, u: Tensor, *, create_graph: bool = False) -> tuple[Tensor, Tensor]:
+    """``model.dynamics(s, u)`` (B, S) and its Jacobian in s (B, S, S): the model's closed form
+    (``Model.dynamics_and_jacobian``) where it has one, else :func:`value_and_jacobian` (autograd).
+
+    Raises:
+        ValueError: naming ``<Model>.dynamics_and_jacobian`` when the closed form returns anything but a
+            pair of tensors of shapes (B, S) and (B, S, S).
+    """
+    out = model.dynamics_and_jacobian(s, u)
+    if out is None:
+        return value_and_jacobian(model.dynamics, s, u, model.s_dim, create_graph=create_graph)
+    b, sd = s.shape
+    if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[0], Tensor) and isinstance(out[1], Tensor)
+            and out[0].shape == (b, sd) and out[1].shape == (b, sd, sd)):
+        got = tuple(tuple(o.shape) if isinstance(o, Tensor) else type(o).__name__ for o in out) \
+            if isinstance(out, tuple) else type(out).__name__
+        raise ValueError(f"{type(model).__name__}.dynamics_and_jacobian(s, u): expected (value, jacobian) of "
+                         f"shapes ({b}, {sd}) and ({b}, {sd}, {sd}) for s of shape {tuple(s.shape)}, got {got}")
+    return out

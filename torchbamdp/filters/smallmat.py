@@ -15,7 +15,8 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["mm", "cholesky", "solve_lower", "solve_upper_t", "UNROLL", "MIN_BATCH"]
+__all__ = ["mm", "sym", "cholesky", "cholesky_all", "is_pd", "solve_lower", "solve_upper_t", "cho_solve", "UNROLL",
+           "MIN_BATCH"]
 
 UNROLL = 4
 MIN_BATCH = 64
@@ -29,6 +30,34 @@ def mm(a: Tensor, b: Tensor) -> Tensor:
     """a (..., n, k) @ b (..., k, m). torch's batched matmul (measured: unrolling the products over k was
     7x slower at B = 16384, 3 x 3, strided elementwise operations being slow on CPU)."""
     return a @ b
+
+
+_SYM: dict = {}
+_EYE: dict = {}
+
+
+def _eye(n: int, like: Tensor) -> Tensor:
+    key = (n, like.dtype, like.device)
+    e = _EYE.get(key)
+    if e is None:
+        e = _EYE[key] = torch.eye(n, dtype=like.dtype, device=like.device)
+    return e
+
+
+def sym(a: Tensor) -> Tensor:
+    """(B, n, n) -> its symmetric part (a + a^T) / 2 as one matrix product of the rows a.view(B, n^2) with the
+    constant (n^2, n^2) matrix (I + T) / 2 (T the transposition): measured 5-8x faster than the elementwise
+    form at B = 16384 (elementwise operations on transposed 2 x 2 and 3 x 3 views are slow on CPU) and the
+    same bits for finite entries (each output adds two exact halves and exact zeros); a row with a
+    non-finite entry comes back all NaN or infinite (0 * inf), as invalid as before."""
+    b, n = a.shape[0], a.shape[-1]
+    key = (n, a.dtype, a.device)
+    M = _SYM.get(key)
+    if M is None:
+        perm = torch.arange(n * n, device=a.device).view(n, n).T.reshape(-1)
+        eye = torch.eye(n * n, dtype=a.dtype, device=a.device)
+        M = _SYM[key] = 0.5 * (eye + eye[perm])
+    return (a.reshape(b, n * n) @ M).view(b, n, n)
 
 
 def cholesky(a: Tensor, *, min_batch: int = MIN_BATCH) -> tuple[Tensor, Tensor]:
@@ -57,8 +86,61 @@ def cholesky(a: Tensor, *, min_batch: int = MIN_BATCH) -> tuple[Tensor, Tensor]:
                 v = v - Lc[i][k] * Lc[j][k]
             Lc[i][j] = v / ljj
     zero = torch.zeros_like(a[..., 0, 0])
-    L = torch.stack([torch.stack([Lc[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
-    return L, ok
+    L = torch.stack([Lc[i][j] if j <= i else zero for i in range(n) for j in range(n)], -1)
+    return L.view(*a.shape), ok
+
+
+def cholesky_all(a: Tensor) -> tuple[Tensor, Tensor, bool]:
+    """(L, ok, bool(ok.all())): :func:`cholesky` at the default ``min_batch``, which also says whether every
+    row factored (one test; at small B the NaN fill is skipped when all did)."""
+    n = a.shape[-1]
+    if _small(a, n, MIN_BATCH):
+        L, ok = cholesky(a)
+        return L, ok, bool(ok.all())
+    L, info = torch.linalg.cholesky_ex(a)
+    ok = info == 0
+    if bool(ok.all()):
+        return L, ok, True
+    return torch.where(ok[..., None, None], L, torch.full_like(L, math.nan)), ok, False
+
+
+def cho_solve(L: Tensor, b: Tensor) -> Tensor:
+    """X with L L^T X = b (L from :func:`cholesky`): :func:`solve_lower` then :func:`solve_upper_t`, or one
+    ``torch.cholesky_solve`` where those go to torch."""
+    n = L.shape[-1]
+    if _small(L, n, MIN_BATCH):
+        return solve_upper_t(L, solve_lower(L, b))
+    return torch.cholesky_solve(b, L)
+
+
+def is_pd(a: Tensor, *, shift: Tensor | None = None, shift_scale: float = 1.0, min_batch: int = MIN_BATCH
+          ) -> Tensor:
+    """(...,) bool: the ``ok`` of :func:`cholesky` of a + shift_scale * shift I (every pivot > 0; False for a
+    non-finite entry), without assembling the factor; ``shift`` (B,) or None."""
+    n = a.shape[-1]
+    if not _small(a, n, min_batch):
+        if shift is not None:
+            a = torch.addcmul(a, shift.view(-1, 1, 1), _eye(n, a), value=shift_scale)
+        return torch.linalg.cholesky_ex(a)[1] == 0
+    if shift is not None:
+        shift = shift_scale * shift
+    Lc = [[None] * n for _ in range(n)]
+    ok = None
+    for j in range(n):
+        d = a[..., j, j] if shift is None else a[..., j, j] + shift
+        for k in range(j):
+            d = d - Lc[j][k] * Lc[j][k]
+        good = d > 0
+        ok = good if ok is None else ok & good
+        if j == n - 1:
+            break
+        ljj = torch.sqrt(torch.where(good, d, torch.full_like(d, math.nan)))
+        for i in range(j + 1, n):
+            v = a[..., i, j]
+            for k in range(j):
+                v = v - Lc[i][k] * Lc[j][k]
+            Lc[i][j] = v / ljj
+    return ok
 
 
 def solve_lower(L: Tensor, b: Tensor, *, min_batch: int = MIN_BATCH) -> Tensor:

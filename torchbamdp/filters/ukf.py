@@ -9,8 +9,8 @@ import torch
 from torch import Tensor
 
 from ..models.base import Model
-from .gaussian import FilterConfig, GaussianFilter, innovation, sym
-from .smallmat import cholesky, solve_lower, solve_upper_t
+from .gaussian import FilterConfig, GaussianFilter, innovation
+from .smallmat import cholesky, cholesky_all, solve_lower, solve_upper_t, sym
 
 __all__ = ["UKF", "UKFConfig", "merwe_weights", "sigma_points"]
 
@@ -64,10 +64,10 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[floa
 def _sqrt_psd(cov: Tensor) -> Tensor:
     """(B, n, n) PSD -> a lower factor L, L L^T = cov: Cholesky; rows that fail (singular, e.g. a state
     known exactly) retry with a jitter of 1e-12 times their largest variance, then an eigenvalue square root."""
-    L, ok = cholesky(cov)
-    bad = ~ok
-    if not bool(bad.any()):
+    L, ok, all_ok = cholesky_all(cov)
+    if all_ok:
         return L
+    bad = ~ok
     n = cov.shape[-1]
     eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
     scale = torch.diagonal(cov, dim1=-2, dim2=-1).amax(-1).clamp_min(1e-300)
@@ -90,10 +90,31 @@ def _sqrt_psd(cov: Tensor) -> Tensor:
 
 
 def sigma_points(mean: Tensor, cov: Tensor, c: float) -> Tensor:
-    """(B, 2n+1, n) points mean, mean + sqrt(c) L_i, mean - sqrt(c) L_i (L_i the columns of chol(cov))."""
-    d = math.sqrt(c) * _sqrt_psd(cov).transpose(-1, -2)  # (B, n, n): row i = sqrt(c) L_i
-    m = mean.unsqueeze(1)
-    return torch.cat([m, m + d, m - d], dim=1)
+    """(B, 2n+1, n) points mean, mean + sqrt(c) L_i, mean - sqrt(c) L_i (L_i the columns of chol(cov)).
+
+    The points are linear in (mean, L): one product of the rows [mean, vec L] (B, n + n^2) with a constant
+    (n + n^2, (2n+1) n) matrix (broadcast additions over the tiny trailing dimensions are slow on CPU)."""
+    b, n = mean.shape
+    L = _sqrt_psd(cov)
+    key = (n, float(c), mean.dtype, mean.device)
+    G = _SIGMA.get(key)
+    if G is None:
+        if len(_SIGMA) > 64:
+            _SIGMA.clear()
+        k = 2 * n + 1
+        G = torch.zeros(n + n * n, k * n, dtype=mean.dtype, device=mean.device)
+        sc = math.sqrt(c)
+        for j in range(n):
+            G[j, j::n] = 1.0  # coordinate j of every point starts at mean_j
+        for r in range(n):
+            for i in range(n):  # L[r, i]: coordinate r of the points 1 + i (+) and 1 + n + i (-)
+                G[n + r * n + i, (1 + i) * n + r] = sc
+                G[n + r * n + i, (1 + n + i) * n + r] = -sc
+        _SIGMA[key] = G
+    return (torch.cat([mean, L.reshape(b, n * n)], 1) @ G).view(b, 2 * n + 1, n)
+
+
+_SIGMA: dict = {}
 
 
 class UKF(GaussianFilter):
@@ -136,52 +157,97 @@ class UKF(GaussianFilter):
                                       torch.tensor(self._wc_list, dtype=like.dtype, device=like.device))
         return w
 
+    def _mats(self, n: int, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Constant matrices of the weighted sums over the K = 2S + 1 points of an n-vector, rows (B, K n):
+        (Wm kron I_n (K n, n): the weighted mean, the tiling (n, K n) of a mean over the K points,
+        Wc repeated (K n,)), cached per n, dtype and device. As products of the rows with constant matrices
+        these are single GEMMs (broadcasting over the tiny trailing dimensions is slow on CPU)."""
+        key = (n, like.dtype, like.device)
+        hit = self._w_cache.get(key)
+        if hit is None:
+            wm, wc = self.weights(like)
+            eye = torch.eye(n, dtype=like.dtype, device=like.device)
+            hit = self._w_cache[key] = (torch.kron(wm.view(-1, 1), eye), eye.repeat(1, wm.shape[0]),
+                                        wc.repeat_interleave(n))
+        return hit
+
+    def _moments(self, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(mean sum_k Wm_k y_k (B, n), deviations y_k - mean (B, K, n), Wc-weighted deviations (B, K, n)) of
+        y (B, K, n)."""
+        b, k, n = y.shape
+        wmat, tile, wcr = self._mats(n, y)
+        flat = y.reshape(b, k * n)
+        mean = flat @ wmat
+        d = flat - mean @ tile
+        return mean, d.view(b, k, n), (d * wcr).view(b, k, n)
+
     def _through(self, fn, pts: Tensor, u: Tensor, keep_params: bool) -> Tensor:
         """fn at every sigma point (B, K, S) with the action of its row: (B, K, out)."""
         b, k, s = pts.shape
         flat = pts.reshape(b * k, s)
-        bounded = bool(self._bounded) and self.config.bound_mode != "none"
-        if bounded:  # clamp only when some point is outside (cheap test on the bounded columns)
-            _, _, _, lb, ub = self._noise()
-            idx = self._bounded
-            sub = flat[:, idx]
-            bounded = bool(((sub < lb[idx]) | (sub > ub[idx])).any())
-        arg = self.clamp_state(flat) if bounded else flat
+        m = self.model
+        x = m.x_dim
+        clamp = bool(self._bounded) and self.config.bound_mode != "none"
+        if clamp:  # clamp only when some point is outside (one test on the parameter columns; NaN: clamped)
+            sub = flat[:, x:]
+            held = torch.clamp(sub, m.param_lower, m.param_upper)
+            clamp = not torch.equal(held, sub)
+        arg = torch.cat([flat[:, :x], held], -1) if clamp else flat
         out = fn(arg, u.repeat_interleave(k, 0))
-        if keep_params and bounded:  # the parameters themselves are carried unclamped
-            x = self.model.x_dim
-            out = torch.cat([out[:, :x], flat[:, x:]], dim=-1)
+        if keep_params and clamp:  # the parameters themselves are carried unclamped
+            if out.requires_grad:
+                out = torch.cat([out[:, :x], sub], dim=-1)
+            else:  # no graph to keep: overwrite in place (out is this call's own, or arg itself)
+                out[:, x:] = sub
         return out.reshape(b, k, -1)
 
     def _predict(self, mean: Tensor, cov: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-        wm, wc = self.weights(mean)
+        Q = self._noise()[0]
         pts = sigma_points(mean, cov, self._c)
         y = self._through(self.model.dynamics, pts, u, keep_params=True)  # (B, K, S)
-        m = (wm.view(1, -1, 1) * y).sum(1)
-        d = y - m.unsqueeze(1)
-        P = (d * wc.view(1, -1, 1)).transpose(1, 2) @ d + self._noise()[0]
-        return m, sym(P)
+        m, d, dw = self._moments(y)
+        return m, sym(dw.transpose(1, 2) @ d + Q)
 
     def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
-        wm, wc = self.weights(mean)
-        R = self._noise()[1]
-        pts = sigma_points(mean, cov, self._c)
-        zs = self._through(self.model.observe, pts, u, keep_params=False)  # (B, K, Z)
-        z = (wm.view(1, -1, 1) * zs).sum(1)
-        dz = zs - z.unsqueeze(1)
-        dx = pts - mean.unsqueeze(1)
-        dzw = (dz * wc.view(1, -1, 1)).transpose(1, 2)  # (B, Z, K)
-        S = sym(dzw @ dz + R)  # (B, Z, Z)
-        Ct = dzw @ dx  # (B, Z, S): C^T
-        L, ok = cholesky(S)  # a row whose S is not PD gets NaN, never an exception for the batch
+        noise, _, cacheable = self._prepare(mean, cov, u, o)
+        R = noise[1]
+        sel = self._linear_selection(mean, u, cacheable)
+        if sel is not None:
+            # h picks states that are never clamped: the sigma points reproduce the Gaussian's first two
+            # moments exactly, so z = H m, S = H P H^T + R and C = P H^T (equal to the points' sums to
+            # rounding): the update is the Kalman filter's, no points needed
+            y = o - self.model.observe(mean, u)
+            Ct = cov[:, sel, :]  # (B, Z, S): C^T = H P
+            S = sym(Ct[:, :, sel] + R)
+        else:
+            pts = sigma_points(mean, cov, self._c)
+            zs = self._through(self.model.observe, pts, u, keep_params=False)  # (B, K, Z)
+            z, dz, dzw = self._moments(zs)
+            dx = pts - mean.unsqueeze(1)
+            dzw = dzw.transpose(1, 2)  # (B, Z, K)
+            S = sym(dzw @ dz + R)  # (B, Z, Z)
+            Ct = dzw @ dx  # (B, Z, S): C^T
+            y = o - z
+        L, ok, all_ok = cholesky_all(S)  # a row whose S is not PD gets NaN, never an exception for the batch
         W = solve_lower(L, Ct)  # (B, Z, S); K S K^T = C S^-1 C^T = W^T W
         Kt = solve_upper_t(L, W)  # (B, Z, S): K^T = S^-1 C^T
-        K = Kt.transpose(-1, -2)
-        y = o - z
-        new_mean = mean + (K @ y.unsqueeze(-1)).squeeze(-1)
+        new_mean = mean + (y.unsqueeze(1) @ Kt).squeeze(1)
         new_cov = sym(cov - W.transpose(-1, -2) @ W)
-        new_mean = self.apply_bounds(new_mean, new_cov)
-        return new_mean, new_cov, (_innov(y, S, L, ok) if innovation else None)
+        new_mean = self.apply_bounds(new_mean, new_cov, noise)
+        return new_mean, new_cov, (_innov(y, S, L, ok, all_ok=all_ok) if innovation else None)
+
+    def _linear_selection(self, mean: Tensor, u: Tensor, cacheable: bool):
+        """``sel`` of :meth:`_selection` when the observation picks states and none of them is a bounded
+        parameter that the sigma points would clamp; else None."""
+        hit = self._selection(mean, u, cacheable)
+        if hit is None or hit[1] is None:
+            return None
+        sel = hit[1]
+        if self.config.bound_mode != "none" and self._bounded:
+            cols = range(mean.shape[1])[sel] if isinstance(sel, slice) else sel.tolist()
+            if set(cols) & set(self._bounded):
+                return None
+        return sel
 
 
 _innov = innovation

@@ -57,7 +57,12 @@ class Model(nn.Module, abc.ABC):
     * ``position_index``/``velocity_index`` (one per action) say which state each action moves; the
       position roll-out controller of the paper uses them.
     * ``constant_observation_jacobian = True`` declares that ``observe`` is affine in s with a constant
-      matrix; the EKF then takes that Jacobian once from autograd and caches it.
+      matrix; the EKF then takes that Jacobian once from autograd and caches it (and, when it picks states,
+      as the 1D H = [I, 0] does, the filters index instead of multiplying).
+    * Optional: ``dynamics_and_jacobian(s, u)`` may return ``(dynamics(s, u) (B, S), d dynamics / ds (B, S, S))``
+      computed in closed form; the default returns ``None`` and the EKF and IEKF take the Jacobian from
+      autograd. A model writes it only where autograd's per-call overhead matters (the 1D double
+      integrator, measured in docs/benchmarks.md); ``check_model`` compares it with autograd to 1e-12.
 
     Subclasses set the name tuples, ``dt`` and the reward weights, and call ``super().__init__``.
     All numeric fields are buffers, so ``model.to(device, dtype)`` moves them. Noise levels may be set to
@@ -182,18 +187,30 @@ class Model(nn.Module, abc.ABC):
         """(Z, Z): diag(measurement_noise_std**2)."""
         return torch.diag(self.measurement_noise_std ** 2)
 
+    def dynamics_and_jacobian(self, s: Tensor, u: Tensor) -> tuple[Tensor, Tensor] | None:
+        """Optional closed-form linearisation: ``(dynamics(s, u) (B, S), jacobian (B, S, S))`` with
+        ``jacobian[b, i, j] = d dynamics(s, u)[b, i] / d s[b, j]``, differentiable like ``dynamics``; or
+        ``None`` (the default): the filters then differentiate ``dynamics`` by autograd. s: (B, S), u: (B, U).
+        ``check_model`` checks both outputs against ``dynamics`` and autograd (1e-12)."""
+        return None
+
     def state_tensors(self) -> tuple[Tensor, ...]:
         """Every buffer and parameter of the model: what matrices derived from it depend on."""
+        if not self._modules:  # no submodules (the models here): the module's own dicts, without the walk
+            return tuple(t for t in self._buffers.values() if t is not None) + \
+                tuple(t for t in self._parameters.values() if t is not None)
         return tuple(self.buffers()) + tuple(self.parameters())
 
     def cache_key(self) -> tuple | None:
         """A key that changes whenever a buffer or parameter is replaced or modified in place, for caching
         matrices derived from the model (noise factors, bounds); ``None`` while any of them requires grad,
         when nothing may be cached (the derived matrices must stay in the autograd graph)."""
-        tensors = self.state_tensors()
-        if any(t.requires_grad for t in tensors):
-            return None
-        return tuple((id(t), t._version) for t in tensors)
+        key = []
+        for t in self.state_tensors():
+            if t.requires_grad:
+                return None
+            key.append((id(t), t._version))
+        return tuple(key)
 
     def split(self, s: Tensor) -> tuple[Tensor, Tensor]:
         """(B, S) -> x (B, X), p (B, P)."""

@@ -75,6 +75,45 @@ class DoubleIntegrator1D(InverseParams, Model):
         b2 = a * a if self.b_form == "paper" else self.dt * a / 2
         return torch.stack([v + a * f, p + self.dt * v + b2 * f, m], dim=-1)
 
+    def dynamics_and_jacobian(self, s: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """The dynamics and their Jacobian in closed form (the filters' fast path: autograd's forward and
+        backward cost ~4x as much at B = 1, docs/benchmarks.md). With q the parameter (m or theta),
+        a = dt/m or dt theta and b2 = a^2 or dt a / 2: value = A s + (a f, b2 f, 0) and
+        F = A + f (da/dq, db2/dq, 0) e_q^T, A = [[1, 0, 0], [dt, 1, 0], [0, 0, 1]]; both as one product of
+        the four varying terms with a constant matrix (few operations: what B = 1 costs)."""
+        q, f = s[:, 2], u[:, 0]
+        dt = self.dt
+        if self.param_form == "inverse":
+            a = dt * q
+            fda = dt * f
+        else:
+            a = dt / q
+            fda = -(a / q) * f
+        if self.b_form == "paper":
+            b2 = a * a
+            fdb2 = (2 * a) * fda
+        else:
+            b2 = (0.5 * dt) * a
+            fdb2 = (0.5 * dt) * fda
+        A, E = self._linear_parts(s)
+        out = torch.stack([a * f, b2 * f, fda, fdb2], dim=-1) @ E  # (B, 12): value terms, then F - A
+        value = s @ A.T + out[:, :3]
+        return value, (out[:, 3:] + A.view(1, 9)).view(-1, 3, 3)
+
+    def _linear_parts(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """(A (3, 3), E (4, 12)): E places (a f, b2 f, f da/dq, f db2/dq) at value[0], value[1], F[0, 2],
+        F[1, 2]; cached per dtype and device."""
+        key = (like.dtype, like.device)
+        cache = self.__dict__.setdefault("_jac_cache", {})
+        hit = cache.get(key)
+        if hit is None:
+            A = torch.tensor([[1.0, 0.0, 0.0], [self.dt, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=like.dtype,
+                             device=like.device)
+            E = torch.zeros(4, 12, dtype=like.dtype, device=like.device)
+            E[0, 0] = E[1, 1] = E[2, 3 + 2] = E[3, 3 + 5] = 1.0
+            hit = cache[key] = (A, E)
+        return hit
+
     def observe(self, s: Tensor, u: Tensor) -> Tensor:
         return s[:, :2]
 
