@@ -8,7 +8,9 @@ EKF, the iterated EKF and the UKF on the 1D model in its default form (1/m) and 
 planar model. filterpy loops over the same beliefs: ``ExtendedKalmanFilter`` with the analytic Jacobians
 (as filterpy users write them) next to the EKF and IEKF rows (the 1D observation is linear, so the IEKF
 is the EKF there), ``UnscentedKalmanFilter`` with the same Merwe sigma points next to the UKF rows.
-Medians over the repeats; the ratio is torchbamdp's public step against filterpy in the same run.
+Medians over the repeats; the ratio is torchbamdp's public step against filterpy in the same run. The
+``ekf/ag`` rows run the EKF on the same 1D model without its closed-form dynamics Jacobian
+(``Model.dynamics_and_jacobian``), i.e. on autograd's.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ def _median_time(fn, repeats: int) -> float:
 def _filterpy_1d(b, u, o, model):
     from filterpy.kalman import ExtendedKalmanFilter
     dt = model.dt
+    inv = model.param_form == "inverse"
     Q = model.process_noise_cov().numpy()
     R = EKF(model).measurement_cov().numpy()
     H = np.eye(2, 3)
@@ -52,9 +55,10 @@ def _filterpy_1d(b, u, o, model):
     def advance(i, f):
         v, p, m = f.x
         fu = un[i, 0]
-        a = dt / m
+        a = dt * m if inv else dt / m  # m holds theta = 1/m in the inverse form
+        da = dt if inv else -a / m
         f.x = np.array([v + a * fu, p + dt * v + a * a * fu, m])
-        F = np.array([[1, 0, -dt * fu / m**2], [dt, 1, -2 * dt**2 * fu / m**3], [0, 0, 1]])
+        F = np.array([[1, 0, fu * da], [dt, 1, 2 * a * fu * da], [0, 0, 1]])
         f.P = F @ f.P @ F.T + f.Q
         f.update(on[i], lambda x: H, lambda x: H @ x)
     return _from_the_same_beliefs(filters, advance)
@@ -89,6 +93,15 @@ def _filterpy_ukf_1d(b, u, o, model, cfg):
     return _from_the_same_beliefs(filters, advance)
 
 
+def _autograd_variant(model):
+    """A copy of the model without its closed-form ``dynamics_and_jacobian``: the filters use autograd."""
+    import copy
+    variant = copy.deepcopy(model)
+    variant.__class__ = type(f"Autograd{type(model).__name__}", (type(model),),
+                             {"dynamics_and_jacobian": lambda self, s, u: None})
+    return variant
+
+
 def _from_the_same_beliefs(filters, advance):
     """A step function that resets every filterpy filter to its starting belief and calls advance(i, f):
     every call steps from the same beliefs, as the torchbamdp side does."""
@@ -118,9 +131,12 @@ def main() -> None:
     for name, form in cases:
         sc = tb.default_scenario(name).replace(model_options={"param_form": form})
         model = sc.make_model()
-        for fname in args.filters:
-            public = make_filter(fname, model)
-            fast = make_filter(fname, model, validate=False)
+        variants = [(f, model, f) for f in args.filters]
+        if name == "double-integrator":  # the EKF on autograd's Jacobian: the model without its closed form
+            variants.append(("ekf", _autograd_variant(model), "ekf/ag"))
+        for fname, fmodel, flabel in variants:
+            public = make_filter(fname, fmodel)
+            fast = make_filter(fname, fmodel, validate=False)
             for B in args.batches:
                 gen = torch.Generator().manual_seed(0)
                 b = sc.initial_belief(B)
@@ -140,7 +156,7 @@ def main() -> None:
                 if name == "double-integrator":
                     nfp = min(B, args.filterpy_rows)
                     step = (_filterpy_ukf_1d(b[:nfp], u[:nfp], o[:nfp], model, public.config) if fname == "ukf"
-                            else _filterpy_1d(b[:nfp], u[:nfp], o[:nfp], model) if form == "mass" else None)
+                            else _filterpy_1d(b[:nfp], u[:nfp], o[:nfp], model))
                     if step is not None:
                         try:
                             tf = _median_time(step, 3) / nfp  # per belief
@@ -149,7 +165,7 @@ def main() -> None:
                         except np.linalg.LinAlgError:  # filterpy's UKF on m: sigma points cross m <= 0
                             fp = "fails"
                 label = f"{name} ({form})"
-                print(f"{label:<26} {fname:<6} {B:>6} {tc * 1e6:>10.0f} {B / tc:>13.3g} {t * 1e6:>13.0f} {fp:>15} "
+                print(f"{label:<26} {flabel:<6} {B:>6} {tc * 1e6:>10.0f} {B / tc:>13.3g} {t * 1e6:>13.0f} {fp:>15} "
                       f"{ratio:>7}", flush=True)
 
 

@@ -16,13 +16,36 @@ def _fail(model: Model, what: str) -> None:
     raise AssertionError(f"{type(model).__name__}: {what}")
 
 
+def _check_jacobian_hook(model: Model, s: torch.Tensor, u: torch.Tensor, fs: torch.Tensor, F: torch.Tensor) -> None:
+    """A closed-form ``dynamics_and_jacobian`` (when the model has one) returns (B, S) and (B, S, S) tensors
+    equal to ``dynamics`` and to autograd's Jacobian within 1e-12 (relative and absolute)."""
+    out = model.dynamics_and_jacobian(s, u)
+    if out is None:
+        return
+    b, S = s.shape
+    if not (isinstance(out, tuple) and len(out) == 2 and all(isinstance(t, torch.Tensor) for t in out)
+            and out[0].shape == (b, S) and out[1].shape == (b, S, S)):
+        got = tuple(tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__ for t in out) \
+            if isinstance(out, tuple) else type(out).__name__
+        _fail(model, f"dynamics_and_jacobian(s, u) must return (value ({b}, {S}), jacobian ({b}, {S}, {S})) or "
+                     f"None, got {got}")
+    value, jac = (t.detach() for t in out)
+    if not torch.allclose(value, fs, rtol=1e-12, atol=1e-12):
+        _fail(model, f"dynamics_and_jacobian's value differs from dynamics(s, u) by up to "
+                     f"{float((value - fs).abs().max()):.3g}")
+    if not torch.allclose(jac, F, rtol=1e-12, atol=1e-12):
+        _fail(model, f"dynamics_and_jacobian's jacobian differs from autograd's by up to "
+                     f"{float((jac - F).abs().max()):.3g}")
+
+
 def check_model(model: Model, *, batch: int = 5, seed: int = 0) -> None:
     """Check that ``model`` honours the :class:`~torchbamdp.models.Model` contract.
 
     Checks: names and dimensions agree; buffer shapes; ``dynamics``/``observe`` return (B, S)/(B, Z)
     finite tensors of the model's dtype; the parameter block is carried unchanged by ``dynamics``;
     rows are independent (row 0 alone equals row 0 in the batch); autograd reaches every output (the
-    Jacobians are finite); a declared constant observation Jacobian is constant; noise covariances are
+    Jacobians are finite); a closed-form ``dynamics_and_jacobian`` equals ``dynamics`` and autograd's
+    Jacobian to 1e-12; a declared constant observation Jacobian is constant; noise covariances are
     symmetric PSD of the right size; the reward is (B,), finite and at most 0 with the model's weights;
     ``position_index``/``velocity_index`` are valid state indices.
 
@@ -79,6 +102,7 @@ def check_model(model: Model, *, batch: int = 5, seed: int = 0) -> None:
     _, H = value_and_jacobian(model.observe, s, u, Z)
     if not (bool(torch.isfinite(F).all()) and bool(torch.isfinite(H).all())):
         _fail(model, "autograd Jacobians must be finite at interior points")
+    _check_jacobian_hook(model, s, u, fs, F)
     if model.constant_observation_jacobian and not torch.allclose(H, H[:1].expand_as(H), rtol=1e-12, atol=1e-12):
         _fail(model, "declares constant_observation_jacobian but the observation Jacobian varies with s and u")
     for what, c, n in (("process_noise_cov", model.process_noise_cov(), S),

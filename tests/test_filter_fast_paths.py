@@ -1,0 +1,218 @@
+"""The filters' fast paths against their general forms: the closed-form dynamics Jacobian against autograd,
+the selection update (an observation Jacobian that picks states) against the matrix products, the UKF's
+Kalman update for such observations against its sigma points, and the fused input check against the checks
+one by one."""
+
+import math
+
+import pytest
+import torch
+
+from torchbamdp import Belief
+from torchbamdp.filters import EKF, UKF, IteratedEKF, make_filter
+from torchbamdp.filters import gaussian
+from torchbamdp.filters.jacobian import dynamics_and_jacobian, value_and_jacobian
+from torchbamdp.models import DoubleIntegrator1D, check_model
+from torchbamdp.shapes import check_symmetric_psd
+
+f64 = torch.float64
+FORMS = [(pf, bf) for pf in ("mass", "inverse") for bf in ("paper", "physical")]
+
+
+class _NoHook(DoubleIntegrator1D):
+    """The same model without the closed form: the filters take autograd's Jacobian."""
+
+    def dynamics_and_jacobian(self, s, u):
+        return None
+
+
+def _inputs(model, batch, gen, *, spread=0.4):
+    """A belief inside the bounds with a full covariance, an action and an observation."""
+    s = model.s_dim
+    a = torch.randn(batch, s, s, generator=gen, dtype=f64) * spread
+    cov = a @ a.transpose(1, 2) + 0.02 * torch.eye(s, dtype=f64)
+    mean = torch.randn(batch, s, generator=gen, dtype=f64)
+    lo, hi = model.param_lower, model.param_upper
+    mid = torch.where(torch.isfinite(hi), 0.5 * (lo + hi), lo + 3.0)
+    mean[:, model.x_dim:] = mid + 0.05 * torch.rand(batch, model.p_dim, generator=gen, dtype=f64)
+    if model.param_form == "inverse":  # theta ~ 0.5 +- 0.03: rows and columns of the parameter scaled
+        d = torch.ones(s, dtype=f64)
+        d[model.x_dim:] = 0.03
+        cov = d[:, None] * cov * d[None, :]
+    u = 20 * torch.randn(batch, model.u_dim, generator=gen, dtype=f64)
+    o = mean[:, :2] + torch.randn(batch, model.z_dim, generator=gen, dtype=f64)
+    return Belief(mean, cov), u, o
+
+
+def _close(a, b, tol=1e-12):
+    torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("param_form,b_form", FORMS)
+def test_closed_form_jacobian_equals_autograd(param_form, b_form, gen):
+    m = DoubleIntegrator1D(param_form=param_form, b_form=b_form)
+    check_model(m)  # compares the hook with dynamics and autograd too
+    b, u, _ = _inputs(m, 300, gen)
+    value, jac = m.dynamics_and_jacobian(b.mean, u)
+    ref_value, ref_jac = value_and_jacobian(m.dynamics, b.mean, u, 3)
+    _close(value, ref_value)
+    _close(jac, ref_jac)
+    # differentiable like dynamics: its own derivatives are the true second derivatives
+    s = b.mean[:3].clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: m.dynamics_and_jacobian(x, u[:3]), (s,))
+
+
+@pytest.mark.parametrize("param_form,b_form", FORMS)
+@pytest.mark.parametrize("name", ["ekf", "iekf"])
+@pytest.mark.parametrize("batch", [1, 300])
+def test_filters_with_the_closed_form_equal_autograd(param_form, b_form, name, batch, gen):
+    hook = make_filter(name, DoubleIntegrator1D(param_form=param_form, b_form=b_form, measurement_noise_std=0.1))
+    auto = make_filter(name, _NoHook(param_form=param_form, b_form=b_form, measurement_noise_std=0.1))
+    b, u, o = _inputs(hook.model, batch, gen)
+    nb, inn = hook.step_with_innovation(b, u, o)
+    rb, rinn = auto.step_with_innovation(b, u, o)
+    _close(nb.mean, rb.mean)
+    _close(nb.cov, rb.cov)
+    _close(inn.log_likelihood, rinn.log_likelihood)
+
+
+@pytest.mark.parametrize("cls", [EKF, IteratedEKF, UKF])
+@pytest.mark.parametrize("param_form", ["mass", "inverse"])
+@pytest.mark.parametrize("batch", [1, 300])
+def test_selection_update_equals_the_general_update(cls, param_form, batch, gen, monkeypatch):
+    model = DoubleIntegrator1D(param_form=param_form, measurement_noise_std=0.05)
+    fast = cls(model)
+    b, u, o = _inputs(model, batch, gen)
+    pb = fast.predict(b, u)
+    got = [fast.update_with_innovation(pb, u, o), fast.step_with_innovation(b, u, o)]
+    assert fast._selection(b.mean, u, True)[1] == slice(0, 2)  # the 1D H = [I, 0] picks (v, p)
+    monkeypatch.setattr(gaussian, "_selection_of", lambda H: None)  # the general update (products with H)
+    general = cls(model)
+    want = [general.update_with_innovation(pb, u, o), general.step_with_innovation(b, u, o)]
+    assert general._selection(b.mean, u, True)[1] is None
+    for (gb, gi), (wb, wi) in zip(got, want):
+        if cls is UKF:  # the Kalman update against the sums over the sigma points: equal to rounding
+            _close(gb.mean, wb.mean)
+            _close(gb.cov, wb.cov)
+            _close(gi.log_likelihood, wi.log_likelihood, 1e-11)
+        else:  # the EKF's indexing is exact: the same bits as the products with H
+            assert torch.equal(gb.mean, wb.mean) and torch.equal(gb.cov, wb.cov)
+            assert torch.equal(gi.log_likelihood, wi.log_likelihood)
+
+
+def test_selection_is_found_only_for_unit_rows():
+    sel = gaussian._selection_of
+    assert sel(torch.eye(2, 3, dtype=f64)) == slice(0, 2)
+    assert sel(torch.eye(3, dtype=f64)[1:]) == slice(1, 3)
+    assert sel(torch.eye(3, dtype=f64)[[2, 0]]).tolist() == [2, 0]
+    assert sel(2 * torch.eye(2, 3, dtype=f64)) is None
+    assert sel(torch.tensor([[1.0, 1.0, 0.0]], dtype=f64)) is None
+    assert sel(torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=f64)) is None  # one state twice
+
+
+def test_ukf_update_with_a_clamped_observed_parameter_keeps_the_sigma_points():
+    class SeesMass(DoubleIntegrator1D):
+        observation_names = ("v", "m")
+
+        def observe(self, s, u):
+            return s[:, [0, 2]]
+
+    ukf = UKF(SeesMass(measurement_noise_std=0.1))
+    mean = torch.tensor([[0.0, 0.0, 1.5]], dtype=f64)
+    assert ukf._linear_selection(mean, torch.zeros(1, 1, dtype=f64), True) is None  # m is bounded: clamped
+    assert UKF(SeesMass(measurement_noise_std=0.1), ukf.config_class(bound_mode="none"))._linear_selection(
+        mean, torch.zeros(1, 1, dtype=f64), True).tolist() == [0, 2]
+
+
+def test_a_bad_closed_form_names_the_model_method(gen):
+    class BadShape(DoubleIntegrator1D):
+        def dynamics_and_jacobian(self, s, u):
+            value, jac = super().dynamics_and_jacobian(s, u)
+            return value, jac[:, :2]
+
+    class WrongJacobian(DoubleIntegrator1D):
+        def dynamics_and_jacobian(self, s, u):
+            value, jac = super().dynamics_and_jacobian(s, u)
+            return value, 1.01 * jac
+
+    b, u, o = _inputs(BadShape(), 4, gen)
+    with pytest.raises(ValueError, match=r"BadShape\.dynamics_and_jacobian\(s, u\): expected \(value, jacobian\) "
+                                         r"of shapes \(4, 3\) and \(4, 3, 3\).*got \(\(4, 3\), \(4, 2, 3\)\)"):
+        EKF(BadShape()).step(b, u, o)
+    with pytest.raises(ValueError, match=r"BadShape\.dynamics_and_jacobian"):
+        dynamics_and_jacobian(BadShape(), b.mean, u)
+    with pytest.raises(AssertionError, match=r"BadShape: dynamics_and_jacobian\(s, u\) must return"):
+        check_model(BadShape())
+    with pytest.raises(AssertionError, match=r"WrongJacobian: dynamics_and_jacobian's jacobian differs from "
+                                             r"autograd's"):
+        check_model(WrongJacobian())
+
+
+def _old_check_raises(ekf, mean, cov, u):
+    """The input checks of the previous revision, one by one (what the fused check must agree with)."""
+    try:
+        from torchbamdp.shapes import check_finite
+        check_finite("belief.mean", mean)
+        check_finite("belief.cov", cov)
+        if not gaussian._psd_fast(cov, 1e-9):
+            check_symmetric_psd("belief.cov", cov)
+        check_finite("u", u)
+        m = ekf.model
+        for bound, sign in ((m.param_lower, 1.0), (m.param_upper, -1.0)):
+            tol = 1e-12 * (1 + bound.abs().nan_to_num(posinf=0, neginf=0))
+            if bool((sign * (mean[:, m.x_dim:] - bound) < -tol).any()):
+                raise ValueError("bound")
+    except ValueError:
+        return True
+    return False
+
+
+@pytest.mark.parametrize("param_form", ["mass", "inverse"])
+def test_fused_input_check_accepts_and_refuses_what_the_checks_one_by_one_do(param_form):
+    model = DoubleIntegrator1D(param_form=param_form)
+    ekf = EKF(model)
+    lo = float(model.param_lower[0])
+    base_mean = torch.tensor([[0.5, -1.0, lo + 0.5 if param_form == "mass" else 0.5]], dtype=f64)
+    base_cov = torch.tensor([[[1.0, 0.2, 0.1], [0.2, 2.0, 0.0], [0.1, 0.0, 0.5]]], dtype=f64)
+    u = torch.zeros(1, 1, dtype=f64)
+
+    def case(mean_edit=None, cov_edit=None, u_val=0.0):
+        mean, cov = base_mean.clone(), base_cov.clone()
+        if mean_edit:
+            mean_edit(mean)
+        if cov_edit:
+            cov_edit(cov)
+        return mean, cov, torch.full((1, 1), u_val, dtype=f64)
+
+    def at(m, v):
+        m[0, 2] = v
+
+    def entry(i, j, v):
+        def edit(c):
+            c[0, i, j] = v
+        return edit
+
+    cases = [case(),
+             case(cov_edit=entry(0, 1, 0.2 + 5e-10)), case(cov_edit=entry(0, 1, 0.2 + 5e-9)),  # asymmetry
+             case(cov_edit=lambda c: c.copy_(torch.diag(torch.tensor([1.0, 0.0, 0.5], dtype=f64)))),  # singular
+             case(cov_edit=lambda c: c.copy_(torch.diag(torch.tensor([1.0, -1e-10, 0.5], dtype=f64)))),
+             case(cov_edit=lambda c: c.copy_(torch.diag(torch.tensor([1.0, -1e-8, 0.5], dtype=f64)))),
+             case(cov_edit=entry(1, 1, math.inf)), case(cov_edit=entry(2, 0, math.nan)),
+             case(mean_edit=lambda m: m[:, :2].fill_(1e308)),  # the sum overflows: a false alarm, accepted
+             case(mean_edit=lambda m: at(m, lo - 1e-13)), case(mean_edit=lambda m: at(m, lo - 1e-11)),
+             case(u_val=math.nan), case(u_val=1e308)]
+    if param_form == "inverse":
+        hi = float(model.param_upper[0])
+        cases += [case(mean_edit=lambda m: at(m, hi + 1e-13)), case(mean_edit=lambda m: at(m, hi + 1e-11))]
+    outcomes = []
+    for mean, cov, uu in cases:
+        want = _old_check_raises(ekf, mean, cov, uu)
+        try:
+            ekf._inputs(Belief(mean, cov), uu)
+            got = False
+        except ValueError:
+            got = True
+        outcomes.append((got, want))
+    assert all(g == w for g, w in outcomes), outcomes
+    assert [w for _, w in outcomes[:12]] == [False, False, True, False, False, True, True, True, False, False, True,
+                                             True]
