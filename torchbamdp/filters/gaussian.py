@@ -135,13 +135,19 @@ def _psd_fast_rows(cov: Tensor, atol: float) -> Tensor:
     b, n = cov.shape[0], cov.shape[-1]
     key = (n, cov.dtype, cov.device)
     M = _SCALE_ASYM.get(key)
-    if M is None:  # M @ cov^T = [cov | cov - cov^T]^T: one product, the same bits as the entries
+    if M is None:  # rows: the entries a_ij (i <= j), then a_ij - a_ji (i < j); their values, bit for bit
         eye = torch.eye(n * n, dtype=cov.dtype, device=cov.device)
-        M = _SCALE_ASYM[key] = torch.cat([eye, eye - eye[torch.arange(n * n).view(n, n).T.reshape(-1)]], 0)
-    # (2, B): max |entry|, max asymmetry; batch-last, so the reductions run along B (fast on CPU)
-    stats = (M @ cov.reshape(b, n * n).T).abs().view(2, n * n, b).amax(1)
-    scale = stats[0].clamp_min(1.0)
-    return (stats[1] <= atol * scale) & smallmat.is_pd(cov, shift=scale, shift_scale=0.5 * atol)
+        upper = [i * n + j for i in range(n) for j in range(i, n)]
+        strict = [i * n + j for i in range(n) for j in range(i + 1, n)]
+        M = _SCALE_ASYM[key] = torch.cat([eye[upper], eye[strict] - eye[[j * n + i for i in range(n)
+                                                                        for j in range(i + 1, n)]]], 0)
+    with torch.no_grad():  # batch-last (rows, B), so the reductions run along B (fast on CPU)
+        stats = (M @ cov.reshape(b, n * n).T).abs_()
+        u = n * (n + 1) // 2
+        # scale from the upper triangle (the entries of a symmetric matrix; <= the full max, so stricter)
+        scale = stats[:u].amax(0).clamp_min_(1.0)
+        asym = stats[u:].amax(0) if n > 1 else torch.zeros_like(scale)
+        return (asym <= atol * scale) & smallmat.is_pd(cov, shift=scale, shift_scale=0.5 * atol)
 
 
 _SCALE_ASYM: dict = {}

@@ -178,11 +178,32 @@ class UKF(GaussianFilter):
         wmat, tile, wcr = self._mats(n, y)
         flat = y.reshape(b, k * n)
         mean = flat @ wmat
-        d = flat - mean @ tile
+        d = (mean @ tile).neg_().add_(flat)  # flat - mean at every point, in the product's own buffer
         return mean, d.view(b, k, n), (d * wcr).view(b, k, n)
 
+    def _mean_cov(self, y: Tensor) -> tuple[Tensor, Tensor]:
+        """(sum_k Wm_k y_k (B, n), sum_k Wc_k d_k d_k^T (B, n, n)) of y (B, K, n): with every Wc_k >= 0 (the
+        default points) as (sqrt(Wc) d)^T (sqrt(Wc) d), scaled in place (one buffer less)."""
+        if min(self._wc_list) < 0:
+            m, d, dw = self._moments(y)
+            return m, dw.transpose(1, 2) @ d
+        b, k, n = y.shape
+        wmat, tile, _ = self._mats(n, y)
+        flat = y.reshape(b, k * n)
+        mean = flat @ wmat
+        d = (mean @ tile).neg_().add_(flat).mul_(self._sqrt_wc(n, y)).view(b, k, n)
+        return mean, d.transpose(1, 2) @ d
+
+    def _sqrt_wc(self, n: int, like: Tensor) -> Tensor:
+        key = ("sqrt", n, like.dtype, like.device)
+        hit = self._w_cache.get(key)
+        if hit is None:
+            hit = self._w_cache[key] = self._mats(n, like)[2].sqrt()
+        return hit
+
     def _through(self, fn, pts: Tensor, u: Tensor, keep_params: bool) -> Tensor:
-        """fn at every sigma point (B, K, S) with the action of its row: (B, K, out)."""
+        """fn at every sigma point (B, K, S) with the action of its row: (B, K, out). With ``keep_params``
+        (the predict) the points are the caller's own and may be clamped in place."""
         b, k, s = pts.shape
         flat = pts.reshape(b * k, s)
         m = self.model
@@ -192,7 +213,12 @@ class UKF(GaussianFilter):
             sub = flat[:, x:]
             held = torch.clamp(sub, m.param_lower, m.param_upper)
             clamp = not torch.equal(held, sub)
-        arg = torch.cat([flat[:, :x], held], -1) if clamp else flat
+        in_place = clamp and keep_params and not (torch.is_grad_enabled() and flat.requires_grad)
+        if in_place:  # the predict's own points, no graph: clamp them where they are, keep the originals
+            arg, sub = flat, sub.clone()
+            arg[:, x:] = held
+        else:
+            arg = torch.cat([flat[:, :x], held], -1) if clamp else flat
         out = fn(arg, u.repeat_interleave(k, 0))
         if keep_params and clamp:  # the parameters themselves are carried unclamped
             if out.requires_grad:
@@ -205,8 +231,8 @@ class UKF(GaussianFilter):
         Q = self._noise()[0]
         pts = sigma_points(mean, cov, self._c)
         y = self._through(self.model.dynamics, pts, u, keep_params=True)  # (B, K, S)
-        m, d, dw = self._moments(y)
-        return m, sym(dw.transpose(1, 2) @ d + Q)
+        m, P = self._mean_cov(y)
+        return m, sym(P + Q)
 
     def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
         noise, _, cacheable = self._prepare(mean, cov, u, o)
