@@ -1,6 +1,7 @@
 """Filter belief updates per second, torchbamdp (batched) side by side with filterpy (a loop of filters).
 
     python scripts/bench_ekf.py [--batches 1 32 1024 16384] [--repeats 15] [--filters ekf iekf ukf]
+    python scripts/bench_ekf.py --jacobian [--batches 1 16384]   # the dynamics Jacobian alone
 
 One step is predict + update. torchbamdp runs with one thread, through the public ``step`` (input checks
 on: what the issue's targets are about) and through the unchecked internals (the planner's path), for the
@@ -115,6 +116,25 @@ def _from_the_same_beliefs(filters, advance):
     return step
 
 
+def _jacobian_rows(batches, repeats) -> None:
+    """The dynamics Jacobian alone: autograd (value_and_jacobian) against the model's closed form."""
+    from torchbamdp.filters.jacobian import value_and_jacobian
+    from torchbamdp.models import DoubleIntegrator1D
+    print(f"{'1D model (param_form, b_form)':<32} {'B':>6} {'autograd us':>12} {'closed form us':>15} {'ratio':>6}")
+    for pf in ("inverse", "mass"):
+        for bf in ("paper", "physical"):
+            model = DoubleIntegrator1D(param_form=pf, b_form=bf)
+            for B in batches:
+                gen = torch.Generator().manual_seed(0)
+                s = torch.randn(B, 3, generator=gen, dtype=torch.float64)
+                s[:, 2] = 0.5 + 0.1 * torch.rand(B, generator=gen, dtype=torch.float64)
+                u = 10 * torch.randn(B, 1, generator=gen, dtype=torch.float64)
+                reps = max(5, min(20 * repeats, int(repeats * 16384 / B)))
+                ta = _median_time(lambda: value_and_jacobian(model.dynamics, s, u, 3), reps)
+                th = _median_time(lambda: model.dynamics_and_jacobian(s, u), reps)
+                print(f"{f'({pf}, {bf})':<32} {B:>6} {ta * 1e6:>12.0f} {th * 1e6:>15.0f} {ta / th:>5.1f}x", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 32, 1024, 16384])
@@ -122,9 +142,14 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--filters", nargs="+", default=["ekf", "iekf", "ukf"])
     ap.add_argument("--filterpy-rows", type=int, default=512, help="beliefs in filterpy's loop (per-belief time)")
+    ap.add_argument("--jacobian", action="store_true",
+                    help="only the 1D dynamics Jacobian: autograd against the model's closed form")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), float64")
+    if args.jacobian:
+        _jacobian_rows(args.batches, args.repeats)
+        return
     print(f"{'model':<26} {'filter':<6} {'B':>6} {'public us':>10} {'public upd/s':>13} {'unchecked us':>13} "
           f"{'filterpy upd/s':>15} {'ratio':>7}")
     cases = [("double-integrator", "inverse"), ("double-integrator", "mass"), ("planar-manipulation", "mass")]

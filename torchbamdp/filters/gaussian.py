@@ -129,25 +129,33 @@ def _psd_fast(cov: Tensor, atol: float) -> bool:
     return bool(_psd_fast_rows(cov, atol).all())
 
 
-def _psd_fast_rows(cov: Tensor, atol: float) -> Tensor:
-    """(B,) the rows of :func:`_psd_fast`: symmetric to atol * scale (scale = max |entry|, at least 1) and
-    cov + atol/2 * scale * I has a Cholesky factor; False for a row with a non-finite entry."""
+def _psd_fast_rows(cov: Tensor, atol: float, extra: tuple[Tensor, ...] = ()) -> Tensor:
+    """(B,) the rows of :func:`_psd_fast`: every entry finite, symmetric to atol * scale (scale = max |entry|
+    of the upper triangle, at least 1: never above the full maximum, so never looser) and
+    cov + atol/2 * scale * I has a Cholesky factor. ``extra``: (B, k) tensors (mean, u, o) whose entries must
+    be finite too (their sum per row; one that overflows is a false alarm, never a miss)."""
     b, n = cov.shape[0], cov.shape[-1]
-    key = (n, cov.dtype, cov.device)
+    k = sum(e.shape[1] for e in extra)
+    key = (n, k, cov.dtype, cov.device)
     M = _SCALE_ASYM.get(key)
-    if M is None:  # rows: the entries a_ij (i <= j), then a_ij - a_ji (i < j); their values, bit for bit
-        eye = torch.eye(n * n, dtype=cov.dtype, device=cov.device)
+    if M is None:  # rows: a_ij (i <= j), a_ij - a_ji (i < j), then the sum of the extra columns; exact values
+        eye = torch.eye(n * n + k, dtype=cov.dtype, device=cov.device)
         upper = [i * n + j for i in range(n) for j in range(i, n)]
         strict = [i * n + j for i in range(n) for j in range(i + 1, n)]
-        M = _SCALE_ASYM[key] = torch.cat([eye[upper], eye[strict] - eye[[j * n + i for i in range(n)
-                                                                        for j in range(i + 1, n)]]], 0)
+        lower = [j * n + i for i in range(n) for j in range(i + 1, n)]
+        rows = [eye[upper], eye[strict] - eye[lower]] + ([eye[n * n:].sum(0, keepdim=True)] if k else [])
+        M = _SCALE_ASYM[key] = torch.cat(rows, 0)
+    x = cov.reshape(b, n * n)
+    if k:
+        x = torch.cat([x, *extra], 1)
     with torch.no_grad():  # batch-last (rows, B), so the reductions run along B (fast on CPU)
-        stats = (M @ cov.reshape(b, n * n).T).abs_()
+        stats = (M @ x.T).abs_()
         u = n * (n + 1) // 2
-        # scale from the upper triangle (the entries of a symmetric matrix; <= the full max, so stricter)
         scale = stats[:u].amax(0).clamp_min_(1.0)
-        asym = stats[u:].amax(0) if n > 1 else torch.zeros_like(scale)
-        return (asym <= atol * scale) & smallmat.is_pd(cov, shift=scale, shift_scale=0.5 * atol)
+        asym = stats[u:u + n * (n - 1) // 2].amax(0) if n > 1 else torch.zeros_like(scale)
+        # a non-finite entry leaves a non-finite value in its own row (coefficient +-1)
+        return torch.isfinite(stats).all(0) & (asym <= atol * scale) & \
+            smallmat.is_pd(cov, shift=scale, shift_scale=0.5 * atol)
 
 
 _SCALE_ASYM: dict = {}
@@ -336,10 +344,7 @@ class GaussianFilter(nn.Module):
         :func:`_psd_fast` criterion), the parameter estimates within their bounds (1e-12 relative). True
         means all hold; False means "maybe not" and :meth:`_explain` decides (a sum that overflows reads
         as non-finite: a false alarm, never a miss)."""
-        total = mean.sum() + cov.sum() + u.sum()
-        if o is not None:
-            total = total + o.sum()
-        if not bool(torch.isfinite(total) & _psd_fast_rows(cov, 1e-9).all()):
+        if not bool(_psd_fast_rows(cov, 1e-9, (mean, u) if o is None else (mean, u, o)).all()):
             return False
         if self.config.bound_mode != "none" and self._bounded:
             lo, hi = self._bound_tolerances()
@@ -348,21 +353,20 @@ class GaussianFilter(nn.Module):
         return True
 
     def _bound_tolerances(self) -> tuple[Tensor, Tensor]:
-        """(lower (P,), upper (P,)) of the fast input check, cached with the noise matrices: the bounds
+        """(lower (P,), upper (P,)) of the fast input check, cached on the bound tensors' ids and versions: the bounds
         widened by 1e-12 (1 + |bound|) and rounded inwards, so that p >= lower implies p - bound >= -tol,
         the exact check of :meth:`_explain` (near the bound p - bound is exact): never looser than it."""
-        self._noise()  # drops the cache when the model changed
+        m = self.model
+        lo, hi = m.param_lower, m.param_upper
+        key = (id(lo), lo._version, id(hi), hi._version)
         hit = self.__dict__.get("_check_cache")
-        if hit is None:
-            m = self.model
-            lo, hi = m.param_lower, m.param_upper
+        if hit is None or hit[0] != key:
             lo_w = lo - 1e-12 * (1 + lo.abs().nan_to_num(posinf=0, neginf=0))
             hi_w = hi + 1e-12 * (1 + hi.abs().nan_to_num(posinf=0, neginf=0))
-            hit = (torch.nextafter(lo_w, torch.full_like(lo_w, math.inf)),
-                   torch.nextafter(hi_w, torch.full_like(hi_w, -math.inf)))
-            if m.cache_key() is not None:
-                self.__dict__["_check_cache"] = hit
-        return hit
+            hit = (key, torch.nextafter(lo_w, torch.full_like(lo_w, math.inf)).detach(),
+                   torch.nextafter(hi_w, torch.full_like(hi_w, -math.inf)).detach())
+            self.__dict__["_check_cache"] = hit
+        return hit[1], hit[2]
 
     def _explain(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor | None) -> None:
         """The input checks one by one, raising ``ValueError`` at the first that fails (the words of the
