@@ -45,7 +45,8 @@ class Model(nn.Module, abc.ABC):
       with the parameter block copied unchanged (parameters drift only through process noise).
     * ``observe(s, u)`` maps s: (B, S) and u: (B, U) to the noiseless observation (B, Z).
     * Both are pure, batch-row independent and differentiable by autograd: the EKF takes every Jacobian
-      from autograd, so models never write derivatives by hand.
+      from autograd, so models need not write derivatives by hand (the optional closed form below is a
+      speed hook, checked against autograd).
     * ``process_noise_cov()`` (S, S) is diag(process noise variance on x, parameter drift variance on p);
       ``measurement_noise_cov()`` (Z, Z) is diag(measurement noise variance).
     * ``param_lower``/``param_upper`` (P,) hold bounds (-inf/+inf where unbounded); ``u_max`` (U,) the action box.
