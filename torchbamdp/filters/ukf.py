@@ -124,7 +124,10 @@ class UKF(GaussianFilter):
     P' = sum Wc_k (f(X_k) - m')(f(X_k) - m')^T + Q. Measurement update: sigma points of the belief handed
     in (the predicted one in ``step``) through the observation, z = sum Wm_k h(X_k),
     S = sum Wc_k (h(X_k) - z)(...)^T + R, C = sum Wc_k (X_k - m)(h(X_k) - z)^T, K = C S^-1,
-    m' = m + K (o - z), P' = P - K S K^T (symmetrised).
+    m' = m + K (o - z), P' = P - K S K^T (symmetrised). When the model declares a constant observation
+    Jacobian that picks states (the 1D (v, p)) none of which is a clamped parameter, the points' sums are
+    exactly z = H m, S = H P H^T + R, C = P H^T, and the update takes them so (the Kalman update; equal to the
+    sums over the points to rounding, tests/test_filter_fast_paths.py).
 
     Sigma-point convention: the update draws fresh sigma points from the belief it is given, because the
     :class:`~torchbamdp.filters.Filter` protocol passes only a Gaussian between ``predict`` and
