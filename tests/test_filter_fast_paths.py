@@ -216,3 +216,20 @@ def test_fused_input_check_accepts_and_refuses_what_the_checks_one_by_one_do(par
     assert all(g == w for g, w in outcomes), outcomes
     assert [w for _, w in outcomes[:12]] == [False, False, True, False, False, True, True, True, False, False, True,
                                              True]
+
+
+@pytest.mark.parametrize("param_form", ["mass", "inverse"])
+def test_gradients_through_the_closed_form_equal_autograd(param_form, gen):
+    # The EKF step differentiated with respect to the belief and the action: the closed form's own
+    # derivatives (F depends on the state) against autograd's double backward.
+    hook = EKF(DoubleIntegrator1D(param_form=param_form, measurement_noise_std=0.1))
+    auto = EKF(_NoHook(param_form=param_form, measurement_noise_std=0.1))
+    b, u, o = _inputs(hook.model, 5, gen)
+    grads = []
+    for f in (hook, auto):
+        mean, uu = b.mean.clone().requires_grad_(), u.clone().requires_grad_()
+        nb = f.step(Belief(mean, b.cov), uu, o)
+        (nb.mean.sum() + nb.cov.sum()).backward()
+        grads.append((mean.grad, uu.grad))
+    _close(grads[0][0], grads[1][0], 1e-10)
+    _close(grads[0][1], grads[1][1], 1e-10)

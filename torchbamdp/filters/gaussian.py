@@ -279,7 +279,7 @@ class GaussianFilter(nn.Module):
                 pos = pii > 0
                 coef = torch.where(pos, d / torch.where(pos, pii, 1.0), 0.0)  # 0 where d = 0 or P_ii <= 0
                 mean = mean - cov[:, :, i] * coef.unsqueeze(-1)
-        return torch.clamp(mean, lb, ub)
+        return torch.minimum(torch.maximum(mean, lb), ub)  # (not clamp: its gradient at a tie differs)
 
     def _bound_floats(self) -> list[tuple[int, float, float]]:
         """(state index, lower, upper) of every bounded state, as Python numbers (cached with the noise

@@ -214,7 +214,7 @@ class UKF(GaussianFilter):
         clamp = bool(self._bounded) and self.config.bound_mode != "none"
         if clamp:  # clamp only when some point is outside (one test on the parameter columns; NaN: clamped)
             sub = flat[:, x:]
-            held = torch.clamp(sub, m.param_lower, m.param_upper)
+            held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper)  # as clamp_state
             clamp = not torch.equal(held, sub)
         in_place = clamp and keep_params and not (torch.is_grad_enabled() and flat.requires_grad)
         if in_place:  # the predict's own points, no graph: clamp them where they are, keep the originals
