@@ -9,7 +9,7 @@ from torch import Tensor
 
 from .gaussian import BOUND_MODES, FilterConfig, GaussianFilter, Innovation, innovation
 from .jacobian import dynamics_and_jacobian, value_and_jacobian
-from .smallmat import cho_solve, cholesky_all, mm, sym
+from .smallmat import _eye, cho_solve, cholesky_all, mm, sym
 
 __all__ = ["EKF", "EKFConfig", "Innovation", "BOUND_MODES"]
 
@@ -102,7 +102,7 @@ class EKF(GaussianFilter):
         K, Kt, L, ok, all_ok = _gain_from(PHt, S)
         new_mean = mean + mm(K, y.unsqueeze(-1)).squeeze(-1)
         b, n = cov.shape[0], cov.shape[1]
-        IKH = torch.eye(n, dtype=cov.dtype, device=cov.device).expand(b, n, n).clone()
+        IKH = _eye(n, cov).expand(b, n, n).clone()
         IKH[:, :, sel] -= K  # I - K H
         new_cov = self._joseph(cov, K, Kt, None, noise, IKH=IKH)
         new_mean = self.apply_bounds(new_mean, new_cov, noise)

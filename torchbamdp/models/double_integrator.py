@@ -95,13 +95,13 @@ class DoubleIntegrator1D(InverseParams, Model):
         else:
             b2 = (0.5 * dt) * a
             fdb2 = (0.5 * dt) * fda
-        A, E = self._linear_parts(s)
+        A, At, E = self._linear_parts(s)
         out = torch.stack([a * f, b2 * f, fda, fdb2], dim=-1) @ E  # (B, 12): value terms, then F - A
-        value = s @ A.T + out[:, :3]
+        value = s @ At + out[:, :3]
         return value, (out[:, 3:] + A.view(1, 9)).view(-1, 3, 3)
 
-    def _linear_parts(self, like: Tensor) -> tuple[Tensor, Tensor]:
-        """(A (3, 3), E (4, 12)): E places (a f, b2 f, f da/dq, f db2/dq) at value[0], value[1], F[0, 2],
+    def _linear_parts(self, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(A (3, 3), A^T, E (4, 12)): E places (a f, b2 f, f da/dq, f db2/dq) at value[0], value[1], F[0, 2],
         F[1, 2]; cached per dtype and device."""
         key = (like.dtype, like.device)
         cache = self.__dict__.setdefault("_jac_cache", {})
@@ -111,7 +111,7 @@ class DoubleIntegrator1D(InverseParams, Model):
                              device=like.device)
             E = torch.zeros(4, 12, dtype=like.dtype, device=like.device)
             E[0, 0] = E[1, 1] = E[2, 3 + 2] = E[3, 3 + 5] = 1.0
-            hit = cache[key] = (A, E)
+            hit = cache[key] = (A, A.T.contiguous(), E)
         return hit
 
     def observe(self, s: Tensor, u: Tensor) -> Tensor:
