@@ -174,7 +174,6 @@ def test_fused_input_check_accepts_and_refuses_what_the_checks_one_by_one_do(par
     lo = float(model.param_lower[0])
     base_mean = torch.tensor([[0.5, -1.0, lo + 0.5 if param_form == "mass" else 0.5]], dtype=f64)
     base_cov = torch.tensor([[[1.0, 0.2, 0.1], [0.2, 2.0, 0.0], [0.1, 0.0, 0.5]]], dtype=f64)
-    u = torch.zeros(1, 1, dtype=f64)
 
     def case(mean_edit=None, cov_edit=None, u_val=0.0):
         mean, cov = base_mean.clone(), base_cov.clone()
