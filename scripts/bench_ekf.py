@@ -1,6 +1,7 @@
 """Filter belief updates per second, torchbamdp (batched) side by side with filterpy (a loop of filters).
 
     python scripts/bench_ekf.py [--batches 1 32 1024 16384] [--repeats 15] [--filters ekf iekf ukf]
+    python scripts/bench_ekf.py --jacobian [--batches 1 16384]   # the dynamics Jacobian alone
 
 One step is predict + update. torchbamdp runs with one thread, through the public ``step`` (input checks
 on: what the issue's targets are about) and through the unchecked internals (the planner's path), for the
@@ -8,7 +9,9 @@ EKF, the iterated EKF and the UKF on the 1D model in its default form (1/m) and 
 planar model. filterpy loops over the same beliefs: ``ExtendedKalmanFilter`` with the analytic Jacobians
 (as filterpy users write them) next to the EKF and IEKF rows (the 1D observation is linear, so the IEKF
 is the EKF there), ``UnscentedKalmanFilter`` with the same Merwe sigma points next to the UKF rows.
-Medians over the repeats; the ratio is torchbamdp's public step against filterpy in the same run.
+Medians over the repeats; the ratio is torchbamdp's public step against filterpy in the same run. The
+``ekf/ag`` rows run the EKF on the same 1D model without its closed-form dynamics Jacobian
+(``Model.dynamics_and_jacobian``), i.e. on autograd's.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ def _median_time(fn, repeats: int) -> float:
 def _filterpy_1d(b, u, o, model):
     from filterpy.kalman import ExtendedKalmanFilter
     dt = model.dt
+    inv = model.param_form == "inverse"
     Q = model.process_noise_cov().numpy()
     R = EKF(model).measurement_cov().numpy()
     H = np.eye(2, 3)
@@ -52,9 +56,10 @@ def _filterpy_1d(b, u, o, model):
     def advance(i, f):
         v, p, m = f.x
         fu = un[i, 0]
-        a = dt / m
+        a = dt * m if inv else dt / m  # m holds theta = 1/m in the inverse form
+        da = dt if inv else -a / m
         f.x = np.array([v + a * fu, p + dt * v + a * a * fu, m])
-        F = np.array([[1, 0, -dt * fu / m**2], [dt, 1, -2 * dt**2 * fu / m**3], [0, 0, 1]])
+        F = np.array([[1, 0, fu * da], [dt, 1, 2 * a * fu * da], [0, 0, 1]])
         f.P = F @ f.P @ F.T + f.Q
         f.update(on[i], lambda x: H, lambda x: H @ x)
     return _from_the_same_beliefs(filters, advance)
@@ -89,6 +94,15 @@ def _filterpy_ukf_1d(b, u, o, model, cfg):
     return _from_the_same_beliefs(filters, advance)
 
 
+def _autograd_variant(model):
+    """A copy of the model without its closed-form ``dynamics_and_jacobian``: the filters use autograd."""
+    import copy
+    variant = copy.deepcopy(model)
+    variant.__class__ = type(f"Autograd{type(model).__name__}", (type(model),),
+                             {"dynamics_and_jacobian": lambda self, s, u: None})
+    return variant
+
+
 def _from_the_same_beliefs(filters, advance):
     """A step function that resets every filterpy filter to its starting belief and calls advance(i, f):
     every call steps from the same beliefs, as the torchbamdp side does."""
@@ -102,6 +116,25 @@ def _from_the_same_beliefs(filters, advance):
     return step
 
 
+def _jacobian_rows(batches, repeats) -> None:
+    """The dynamics Jacobian alone: autograd (value_and_jacobian) against the model's closed form."""
+    from torchbamdp.filters.jacobian import value_and_jacobian
+    from torchbamdp.models import DoubleIntegrator1D
+    print(f"{'1D model (param_form, b_form)':<32} {'B':>6} {'autograd us':>12} {'closed form us':>15} {'ratio':>6}")
+    for pf in ("inverse", "mass"):
+        for bf in ("paper", "physical"):
+            model = DoubleIntegrator1D(param_form=pf, b_form=bf)
+            for B in batches:
+                gen = torch.Generator().manual_seed(0)
+                s = torch.randn(B, 3, generator=gen, dtype=torch.float64)
+                s[:, 2] = 0.5 + 0.1 * torch.rand(B, generator=gen, dtype=torch.float64)
+                u = 10 * torch.randn(B, 1, generator=gen, dtype=torch.float64)
+                reps = max(5, min(20 * repeats, int(repeats * 16384 / B)))
+                ta = _median_time(lambda: value_and_jacobian(model.dynamics, s, u, 3), reps)
+                th = _median_time(lambda: model.dynamics_and_jacobian(s, u), reps)
+                print(f"{f'({pf}, {bf})':<32} {B:>6} {ta * 1e6:>12.0f} {th * 1e6:>15.0f} {ta / th:>5.1f}x", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 32, 1024, 16384])
@@ -109,18 +142,26 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--filters", nargs="+", default=["ekf", "iekf", "ukf"])
     ap.add_argument("--filterpy-rows", type=int, default=512, help="beliefs in filterpy's loop (per-belief time)")
+    ap.add_argument("--jacobian", action="store_true",
+                    help="only the 1D dynamics Jacobian: autograd against the model's closed form")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), float64")
+    if args.jacobian:
+        _jacobian_rows(args.batches, args.repeats)
+        return
     print(f"{'model':<26} {'filter':<6} {'B':>6} {'public us':>10} {'public upd/s':>13} {'unchecked us':>13} "
           f"{'filterpy upd/s':>15} {'ratio':>7}")
     cases = [("double-integrator", "inverse"), ("double-integrator", "mass"), ("planar-manipulation", "mass")]
     for name, form in cases:
         sc = tb.default_scenario(name).replace(model_options={"param_form": form})
         model = sc.make_model()
-        for fname in args.filters:
-            public = make_filter(fname, model)
-            fast = make_filter(fname, model, validate=False)
+        variants = [(f, model, f) for f in args.filters]
+        if name == "double-integrator":  # the EKF on autograd's Jacobian: the model without its closed form
+            variants.append(("ekf", _autograd_variant(model), "ekf/ag"))
+        for fname, fmodel, flabel in variants:
+            public = make_filter(fname, fmodel)
+            fast = make_filter(fname, fmodel, validate=False)
             for B in args.batches:
                 gen = torch.Generator().manual_seed(0)
                 b = sc.initial_belief(B)
@@ -140,7 +181,7 @@ def main() -> None:
                 if name == "double-integrator":
                     nfp = min(B, args.filterpy_rows)
                     step = (_filterpy_ukf_1d(b[:nfp], u[:nfp], o[:nfp], model, public.config) if fname == "ukf"
-                            else _filterpy_1d(b[:nfp], u[:nfp], o[:nfp], model) if form == "mass" else None)
+                            else _filterpy_1d(b[:nfp], u[:nfp], o[:nfp], model))
                     if step is not None:
                         try:
                             tf = _median_time(step, 3) / nfp  # per belief
@@ -149,7 +190,7 @@ def main() -> None:
                         except np.linalg.LinAlgError:  # filterpy's UKF on m: sigma points cross m <= 0
                             fp = "fails"
                 label = f"{name} ({form})"
-                print(f"{label:<26} {fname:<6} {B:>6} {tc * 1e6:>10.0f} {B / tc:>13.3g} {t * 1e6:>13.0f} {fp:>15} "
+                print(f"{label:<26} {flabel:<6} {B:>6} {tc * 1e6:>10.0f} {B / tc:>13.3g} {t * 1e6:>13.0f} {fp:>15} "
                       f"{ratio:>7}", flush=True)
 
 
