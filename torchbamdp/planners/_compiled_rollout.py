@@ -478,10 +478,10 @@ class CompiledRollout:
         mT, cT = self._soa(mean, cov)
         discs = self._discounts(horizon, dt)
         # (dynamo's skip_guard_eval_unsafe stance for steps 1.. was measured: no gain beyond noise, not used)
+        if self._pc:  # the controller's gains and the (unused) action input: the same for every step
+            u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
         for t in range(horizon):
-            if self._pc:
-                u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
-            else:  # another roll-out policy acts outside the graph, on batch-first views
+            if not self._pc:  # another roll-out policy acts outside the graph, on batch-first views
                 u_in, use_pol, kp, kd = self._policy(mT.T, None if state else cT.permute(2, 0, 1), Rp)
             tt = self._scalar(t, torch.int64)
             if state:
