@@ -1,34 +1,39 @@
 """Compiled belief-MDP steps for :class:`~torchbamdp.planners.MCTSDPW` (``TORCHBAMDP_COMPILE=1``).
 
-Two side-effect-free step functions of tensors, each wrapped once in ``torch.compile(dynamic=True)`` and
-called once per step (never unrolled):
+Two side-effect-free step functions of tensors, each wrapped once in ``torch.compile`` with the row dimension
+marked dynamic (one graph for every wave size, B and W) and called once per step (never unrolled):
 
-* :meth:`CompiledRollout.belief_step` (the roll-out step and, with the action given, the expansion's G):
-  the roll-out policy's action (a :class:`PositionController`'s gains passed in, or an action computed
-  outside), the reward, the three standard-normal draws of the transition computed **inside the graph** from
-  the rows' :class:`~torchbamdp.random.RowRNG` keys and the tag keys passed as an int64 tensor (so no tag
-  value recompiles; bit-identical to ``RowRNG.normal``), the transition sample, the EKF predict and update
-  with Jacobians by reverse-mode autograd (``torch.func.jacrev`` of the batch sum of the model's
-  ``dynamics``/``observe``: rows are independent, so the sum's Jacobian holds every row's), the bounds, the
-  validity of the new belief (:func:`~torchbamdp.belief.valid_moments`' rule), and the roll-out's
-  bookkeeping (discounted return, alive rows, the pessimistic value of a roll-out that diverges).
-* :meth:`CompiledRollout.state_step` (``rollout_mode="state"``): policy, reward, dynamics with process noise
-  drawn in the graph, bookkeeping.
+* the **belief step** (the roll-out step and, with the action given, the expansion's G): the roll-out
+  policy's action (a :class:`PositionController`'s gains passed in, or an action computed outside), the
+  reward, the standard-normal draws of the transition computed **inside the graph** from the rows'
+  :class:`~torchbamdp.random.RowRNG` keys and the tag keys passed as int64 data (no tag value recompiles;
+  bit-identical to ``RowRNG.normal``: the integer hash is compiled, the Box-Muller transform is the opaque
+  ATen op :func:`box_muller`), the transition sample, the EKF predict and update with Jacobians by
+  reverse-mode autograd traced in the graph (``torch.func.vjp`` of the model's batch-first
+  ``dynamics``/``observe``, one pullback per output: rows are independent), the bounds, the validity of the new
+  belief (:func:`~torchbamdp.belief.valid_moments`' rule), and the roll-out's bookkeeping (discounted return,
+  alive rows, the pessimistic value of a roll-out that diverges);
+* the **state step** (``rollout_mode="state"``): policy, reward, dynamics with process noise drawn in the
+  graph, bookkeeping.
 
+Inside, matrices are batch-last ((S, R), (S, S, R)) so that inductor vectorises every loop over the rows.
 No Python cache is read inside (Q, R, the noise factors and the bounds come in as tensors) and nothing
 branches on data: the two rare fallbacks of the eager code (the eigenvalue factor of a covariance that is
 not PD to working precision, the LU gain of an innovation covariance that is not PD) are OR-ed into one
 flag per row over the whole roll-out (one host read per roll-out, not per step), and the rows that needed one
 are redone eagerly (rows are independent), so results stay those of the eager reference.
 
-The eager ``MCTSDPW._rollout`` / ``_expand`` stay the reference and the fallback: ``TORCHBAMDP_COMPILE=0`` (the
-default), no working compiler, another filter than :class:`~torchbamdp.filters.EKF`, or a model whose
-tensors require grad all use it; a compile that fails warns once and the planner stays eager. Tolerances
-against eager: tests/test_planner.py (1D 1e-10 absolute; planar 1e-7 relative, inductor's rounding meets an
-ill-conditioned update; uncompiled, the fused steps are bit-identical to eager).
+The eager ``MCTSDPW._rollout_eager`` / ``_generate_eager`` stay the reference and the fallback:
+``TORCHBAMDP_COMPILE=0`` (the library's default), no working compiler, another filter than
+:class:`~torchbamdp.filters.EKF`, or a model whose tensors require grad all use them; a compile that fails
+warns once and the planner stays eager. Tolerances against eager (tests/test_compiled_rollout.py,
+tests/test_planner.py): 1D root Q and returns to 1e-10 absolute, planar to 1e-7 relative (inductor's rounding
+meets an ill-conditioned update; the flagged rows are redone as a smaller eager batch, which rounds slightly
+differently there).
 
 Inductor's compiled code persists in its on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
-``/tmp/torchinductor_$USER``), so only the first process pays the cold compile (docs/benchmarks.md).
+``/tmp/torchinductor_$USER``), so only the first process on a machine pays the cold compile; every process
+still pays dynamo's tracing (5-11 s, docs/benchmarks.md "Compiled steps").
 """
 
 from __future__ import annotations
@@ -41,7 +46,6 @@ from torch import Tensor
 
 from ..belief import VALID_ATOL
 from ..filters.ekf import EKF
-from ..filters.gaussian import sym
 from ..filters import smallmat
 from ..filters.smallmat import UNROLL
 from ..random import _GOLD, _mix, _srl, _tag_key
@@ -205,7 +209,10 @@ class CompiledRollout:
 
     Args:
         planner: the :class:`~torchbamdp.planners.MCTSDPW` whose ``_rollout`` / ``_expand`` call it.
-        compile: False runs the same step functions uncompiled (the tests' bit-identity check).
+        compile: False runs the same step functions uncompiled (the tests' equality checks).
+        belief_graph: False keeps the expansion G and the belief roll-out eager (only the state step compiled);
+            default True (measured at planar S = 9: the compiled expansion is what brings the state-roll-out
+            planner to its target, while its compiled belief roll-out is 0.82x eager, docs/benchmarks.md).
     """
 
     def __init__(self, planner, *, compile: bool = True, belief_graph: bool | None = None) -> None:
@@ -280,7 +287,6 @@ class CompiledRollout:
             # needed an eager fallback so far
             dt = mean.dtype
             u = act(mean, u_in, use_pol, kp, kd)
-            uT = u.T
             r = m.reward(mean.T, u)
             eye = _eye(S, mean)
             tk = tk.index_select(0, t.reshape(1))[0]  # (3,) this step's tag keys (no .item())
