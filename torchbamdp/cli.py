@@ -660,7 +660,7 @@ def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
 
 
 # Long-running commands compile MCTS-DPW's expansion and roll-out steps unless TORCHBAMDP_COMPILE says otherwise:
-# a warm start costs ~10 s once per process and the 1D n = 2000 plan call runs ~5x faster (docs/benchmarks.md,
+# a warm start costs ~10 s once per process and the 1D n = 2000 plan call runs ~2.4-3x faster (docs/benchmarks.md,
 # "Compiled steps"); the library itself stays eager by default.
 COMPILE_BY_DEFAULT = ("run", "sweep", "reproduce")
 
