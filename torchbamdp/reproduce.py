@@ -158,7 +158,8 @@ def _ablations() -> Experiment:
         _mcts(200, "MCTS n=200"),
     )
     comps = tuple((s.label, "MPC") for s in specs[1:6]) + \
-        (("MCTS n=2000 order=paper", "MCTS n=2000"), ("MCTS n=200", "MCTS n=2000"), ("MCTS n=2000", "MPC"))
+        (("MCTS n=2000 order=paper", "MCTS n=2000"), ("MCTS n=200", "MCTS n=2000"), ("MCTS n=2000", "MPC"),
+         ("MCTS n=2000 order=paper", "MPC order=paper"))  # the paper's ranking under its own (literal) order
     return Experiment(
         ABLATIONS, "", "The paper's departures as named ablations, 1D at sigma 0.1 and 1.0",
         tuple(Case(d1.replace(process_noise_std=s), "process_noise_std", s) for s in (0.1, 1.0)), specs, comps,
@@ -387,7 +388,8 @@ def render_section(exp: Experiment, summary: Sequence[dict], paired: Sequence[di
     fails = sum(r["update_failures"] for r in summary)
     fbs = sum(r["mpc_fallbacks"] for r in summary)
     lines += ["", f"Run time: {seconds:.1f} s over {tasks} tasks (sum of task wall times). "
-                  f"Diverged EKF updates kept at the previous belief: {fails}; MPC fallback actions: {fbs}."]
+                  f"EKF updates flagged (failed: the closed loop continued from the predicted belief; or an innovation "
+                  f"above the chi-square 99.9% point): {fails}; MPC fallback actions: {fbs}."]
     if figure:
         lines += ["", f"![{exp.name}]({figure})"]
     return "\n".join(lines) + "\n"
