@@ -4,18 +4,19 @@ and noise per trial), so their per-trial totals are compared as paired differenc
 ``paired_difference(a, b)`` takes the per-trial totals of planner A and planner B on the *same* trials (same
 order) and returns the mean difference A - B, its standard error, a percentile-bootstrap 95% interval drawn
 from an explicit ``torch.Generator``, and the two-sided paired t-test's p-value (``scipy.stats.ttest_rel``).
+``paired_table(totals, against)`` does that for every case against reference cases (a DataFrame).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import torch
 
-__all__ = ["PairedStats", "paired_difference", "mean_sem"]
+__all__ = ["PairedStats", "paired_difference", "mean_sem", "paired_table"]
 
 
 @dataclass(frozen=True)
@@ -106,3 +107,45 @@ def paired_difference(a: Sequence[float], b: Sequence[float], *, generator: torc
     boot = np.sort(d[idx].mean(axis=1))
     lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
     return PairedStats(n, float(x.mean()), float(y.mean()), diff, se, float(lo), float(hi), level, t, p, n_boot)
+
+
+def paired_table(totals: Mapping[str, Sequence[float]], against: Sequence[str], *,
+                 generator: torch.Generator | None = None, n_boot: int = 10_000):
+    """Every case's mean and its paired differences to reference cases, as a pandas DataFrame.
+
+    Args:
+        totals: per-trial totals by case label, every sample on the same trials in the same order (paired
+            seeds); a case of another length than its reference gets no difference to it (NaN), never an
+            unpaired one.
+        against: labels of the reference cases (those present in ``totals``); each case other than the
+            reference gets ``diff``, ``se``, ``ci_low``, ``ci_high``, ``p`` and ``better`` (trials in which the
+            case collected more reward) against each of them, as columns ``<stat>_vs_<reference>``.
+        generator: the bootstrap's randomness (default: ``paired_difference``'s seed 0 for every pair).
+        n_boot: bootstrap resamples per pair.
+
+    Returns:
+        One row per case in the order of ``totals``: ``case``, ``trials``, ``mean``, ``sem`` and the
+        difference columns.
+    """
+    import pandas as pd  # noqa: PLC0415 (heavy import, only here)
+
+    if not isinstance(totals, Mapping) or not totals:
+        raise ValueError("totals: expected a non-empty mapping of case label -> per-trial totals")
+    refs = [r for r in against if r in totals]
+    rows = []
+    for label, tot in totals.items():
+        x = np.asarray(tot, dtype=np.float64)
+        m, se = mean_sem(x)
+        row: dict = {"case": label, "trials": int(x.size), "mean": m, "sem": se}
+        for ref in refs:
+            y = np.asarray(totals[ref], dtype=np.float64)
+            keys = ("diff", "se", "ci_low", "ci_high", "p", "better")
+            if ref == label or y.shape != x.shape:
+                row.update({f"{k}_vs_{ref}": math.nan for k in keys})
+                continue
+            st = paired_difference(x, y, generator=generator, n_boot=n_boot)
+            row.update({f"diff_vs_{ref}": st.diff, f"se_vs_{ref}": st.se, f"ci_low_vs_{ref}": st.ci_low,
+                        f"ci_high_vs_{ref}": st.ci_high, f"p_vs_{ref}": st.p_value,
+                        f"better_vs_{ref}": int((x > y).sum())})
+        rows.append(row)
+    return pd.DataFrame(rows)
