@@ -95,8 +95,8 @@ def cmd_tune(a) -> None:
             pool = beliefs_from_logs(tmp)
         obj = Objective.for_scenario(sc, ObjectiveConfig(horizon=a.horizon))
         best = None
-        for lr in a.lrs:
-            if a.start == "paper":
+        for start_name, lr in ((st, lr) for st in a.start for lr in a.lrs):
+            if start_name == "paper":
                 start = make_policy(a.policy, model, **({"kd": 0.5} if a.policy == "position" else {}))
             else:  # the tuned position controller's gains: the richer policy starts where the simpler one ended
                 pos = load_policy(gains_path(a, "tuned-position", sigma), model).gains()
@@ -105,24 +105,24 @@ def cmd_tune(a) -> None:
             res = tune(start, obj, steps=a.tune_steps, batch=a.batch, lr=lr, seed=TUNE_SEED, beliefs=pool,
                        log=False, progress=False)
             wall = time.perf_counter() - t0
-            row = {"model": a.model, "sigma": sigma, "policy": a.policy, "start": a.start, "lr": lr,
+            row = {"model": a.model, "sigma": sigma, "policy": a.policy, "start": start_name, "lr": lr,
                    "steps": a.tune_steps, "batch": a.batch, "start_beliefs": pool.batch_size,
                    "initial_return": res.initial_return, "best_return": res.best_return, "best_step": res.best_step,
                    "wall_s": wall}
             sweep_rows.append(row)
-            print(f"sigma {sigma:g} {a.policy} from {a.start}, lr {lr:g}: validation {res.initial_return:.1f} -> "
+            print(f"sigma {sigma:g} {a.policy} from {start_name}, lr {lr:g}: validation {res.initial_return:.1f} -> "
                   f"{res.best_return:.1f} (step {res.best_step} of {a.tune_steps}, {wall:.0f} s)", flush=True)
             if best is None or res.best_return > best[0].best_return:
-                best = (res, lr)
-        res, lr = best
+                best = (res, lr, start_name)
+        res, lr, start_name = best
         out = save_policy(res.policy, gains_path(a, f"tuned-{a.policy}", sigma), extra={"tuned": {
             "sigma": sigma, "mode": "belief", "horizon": a.horizon, "discount": 0.99, "steps": a.tune_steps,
-            "batch": a.batch, "lr": lr, "seed": TUNE_SEED, "start": a.start,
+            "batch": a.batch, "lr": lr, "seed": TUNE_SEED, "start": start_name,
             "from_logs": f"paper roll-out, {a.trials} x {a.steps}, seed {TUNE_SEED}",
             "best_return": res.best_return, "initial_return": res.initial_return, "best_step": res.best_step,
             "lr_sweep": [r for r in sweep_rows if r["sigma"] == sigma], "revision": revision(),
             "command": "python " + shlex.join(sys.argv)}})
-        print(f"  best lr {lr:g} -> {out}", flush=True)
+        print(f"  best: from {start_name}, lr {lr:g} -> {out}", flush=True)
     if a.csv:
         import pandas as pd
 
@@ -239,8 +239,8 @@ def main() -> None:
         p.add_argument("--param-form", default=None, choices=("mass", "inverse"))
     t = sub.choices["tune"]
     t.add_argument("--policy", choices=("position", "belief-feedback"), required=True)
-    t.add_argument("--start", choices=("paper", "tuned-position"), default="paper",
-                   help="start gains: the paper's controller (position: kd 0.5) or the tuned position gains")
+    t.add_argument("--start", choices=("paper", "tuned-position"), nargs="+", default=["paper"],
+                   help="start gains (each is tried with each --lrs): the paper's controller (position: kd 0.5) or the tuned position gains")
     t.add_argument("--lrs", type=float, nargs="+", default=[0.05])
     t.add_argument("--tune-steps", type=int, default=200)
     t.add_argument("--batch", type=int, default=256)
