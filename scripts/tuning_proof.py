@@ -3,8 +3,9 @@
 Three subcommands; every one only calls the library:
 
   tune    record the paper's roll-out controller on the *tuning* seed, take every logged belief as a start
-          belief and tune a policy on them (belief-MDP objective, ``torchbamdp.tuning.tune``) at each learning
-          rate given; the best validation return wins and is written to GAINS/<prefix>_tuned-<policy>_sigma<s>.json
+          belief (``--pool logs``; or the prior, ``--pool prior``) and tune a policy on them
+          (``torchbamdp.tuning.tune``, belief-MDP objective or ``--mode closed_loop``) from each start and at
+          each learning rate given; the best validation return (the same validation draws for all) wins and is written to GAINS/<prefix>_tuned-<policy>_sigma<s>.json
           with the whole sweep in its "tuned" record (and a CSV of the sweep).
   eval    run cases on the *evaluation* seed (paired trials: every case meets the same true parameters and
           noise) and merge their per-trial totals into a JSON file (with the command, the git revision, the
@@ -89,11 +90,15 @@ def cmd_tune(a) -> None:
     for sigma in a.sigmas:
         sc = scenario(a, sigma)
         model = sc.make_model()
-        with tempfile.TemporaryDirectory() as tmp:
-            tb.simulate(sc, make_planner("rollout", model), trials=a.trials, steps=a.steps,
-                        generator=torch.Generator().manual_seed(TUNE_SEED), record=Path(tmp), seed=TUNE_SEED)
-            pool = beliefs_from_logs(tmp)
-        obj = Objective.for_scenario(sc, ObjectiveConfig(horizon=a.horizon))
+        obj = Objective.for_scenario(sc, ObjectiveConfig(mode=a.mode, horizon=a.horizon))
+        if a.pool == "logs":
+            with tempfile.TemporaryDirectory() as tmp:
+                tb.simulate(sc, make_planner("rollout", model), trials=a.trials, steps=a.steps,
+                            generator=torch.Generator().manual_seed(TUNE_SEED), record=Path(tmp), seed=TUNE_SEED)
+                pool = beliefs_from_logs(tmp)
+            pool_text = f"every belief of the paper roll-out, {a.trials} x {a.steps}, seed {TUNE_SEED}"
+        else:
+            pool, pool_text = obj.start, "the scenario's prior"
         best = None
         for start_name, lr in ((st, lr) for st in a.start for lr in a.lrs):
             if start_name == "paper":
@@ -105,7 +110,8 @@ def cmd_tune(a) -> None:
             res = tune(start, obj, steps=a.tune_steps, batch=a.batch, lr=lr, seed=TUNE_SEED, beliefs=pool,
                        log=False, progress=False)
             wall = time.perf_counter() - t0
-            row = {"model": a.model, "sigma": sigma, "policy": a.policy, "start": start_name, "lr": lr,
+            row = {"model": a.model, "sigma": sigma, "policy": a.policy, "mode": a.mode, "pool": a.pool,
+                   "start": start_name, "lr": lr,
                    "steps": a.tune_steps, "batch": a.batch, "start_beliefs": pool.batch_size,
                    "initial_return": res.initial_return, "best_return": res.best_return, "best_step": res.best_step,
                    "wall_s": wall}
@@ -116,9 +122,9 @@ def cmd_tune(a) -> None:
                 best = (res, lr, start_name)
         res, lr, start_name = best
         out = save_policy(res.policy, gains_path(a, f"tuned-{a.policy}", sigma), extra={"tuned": {
-            "sigma": sigma, "mode": "belief", "horizon": a.horizon, "discount": 0.99, "steps": a.tune_steps,
+            "sigma": sigma, "mode": a.mode, "horizon": a.horizon, "discount": 0.99, "steps": a.tune_steps,
             "batch": a.batch, "lr": lr, "seed": TUNE_SEED, "start": start_name,
-            "from_logs": f"paper roll-out, {a.trials} x {a.steps}, seed {TUNE_SEED}",
+            "start_beliefs": pool_text,
             "best_return": res.best_return, "initial_return": res.initial_return, "best_step": res.best_step,
             "lr_sweep": [r for r in sweep_rows if r["sigma"] == sigma], "revision": revision(),
             "command": "python " + shlex.join(sys.argv)}})
@@ -246,6 +252,9 @@ def main() -> None:
     t.add_argument("--batch", type=int, default=256)
     t.add_argument("--horizon", type=int, default=20)
     t.add_argument("--csv", default=None, help="write the learning-rate sweep here")
+    t.add_argument("--mode", choices=("belief", "closed_loop"), default="belief", help="the objective's mode")
+    t.add_argument("--pool", choices=("logs", "prior"), default="logs",
+                   help="start beliefs: every belief of the paper roll-out on the tuning seed, or the prior")
     e = sub.choices["eval"]
     e.add_argument("--cases", nargs="+", required=True)
     e.add_argument("--mcts-n", type=int, default=2000)
