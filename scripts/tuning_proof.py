@@ -52,11 +52,13 @@ POLICY_NAMES = ("paper", "tuned-position", "tuned-belief-feedback")
 
 
 def revision() -> str:
+    """The git revision of the code, ``+dirty`` when torchbamdp/ or scripts/ differ from it."""
     here = Path(__file__).resolve().parent
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "torchbamdp", "scripts"],
+                               cwd=here.parent,
                                capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
