@@ -116,10 +116,11 @@ def cmd_tune(a) -> None:
                    "start": start_name, "lr": lr,
                    "steps": a.tune_steps, "batch": a.batch, "start_beliefs": pool.batch_size,
                    "initial_return": res.initial_return, "best_return": res.best_return, "best_step": res.best_step,
-                   "wall_s": wall}
+                   "skipped_steps": int(res.history["skipped"].sum()), "wall_s": wall}
             sweep_rows.append(row)
             print(f"sigma {sigma:g} {a.policy} from {start_name}, lr {lr:g}: validation {res.initial_return:.1f} -> "
-                  f"{res.best_return:.1f} (step {res.best_step} of {a.tune_steps}, {wall:.0f} s)", flush=True)
+                  f"{res.best_return:.1f} (step {res.best_step} of {a.tune_steps}, {row['skipped_steps']} steps skipped: "
+                  f"gradient not finite, {wall:.0f} s)", flush=True)
             if best is None or res.best_return > best[0].best_return:
                 best = (res, lr, start_name)
         res, lr, start_name = best
