@@ -434,8 +434,7 @@ def _fused_vs_eager_returns(scenario: str, R: int, monkeypatch, *, compiled: boo
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
     comp = pl._compiled_rollout()
     assert isinstance(comp, cr.CompiledRollout)
-    if not compiled:
-        comp._fn = cr.rollout_step
+    pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=compiled)
     fused = pl._rollout(b.mean, b.cov, steps, rng, 3)
     return eager, fused
 
@@ -456,16 +455,17 @@ def test_fused_rollout_step_equals_eager(scenario, monkeypatch):
     # The fused, side-effect-free step (draws passed in, jacfwd Jacobians, no data-dependent branch), run
     # uncompiled: the same returns as the eager roll-out (fast; no compile).
     eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=False)
-    _assert_returns_match(eager, fused, scenario)
+    # planar to 1e-7 relative (measured 3e-9 on 8 of 196 rows): the rows that needed an eager fallback are redone
+    # eagerly as a smaller batch, and the planar eager EKF rounds differently at another batch size
+    _assert_returns_match(eager, fused, scenario, planar_rtol=1e-7)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["double-integrator", "planar-manipulation"])
 def test_compiled_rollout_equals_eager(scenario, monkeypatch):
-    # torch.compile of the fused step (cold compile 13-90 s: slow): returns equal the eager ones, 1D to 1e-10.
-    # Planar to 1e-7 relative only: inductor's fused kernels round differently (measured up to 9e-9 relative
-    # on 8 of 196 rows), and the planar EKF update with R ~ 0 (S's condition ~1e9) amplifies it; the
-    # uncompiled fused step above is bit-identical to the eager one there.
+    # torch.compile of the fused step (cold compile 30-95 s in 1D, 1.5-5 min planar: slow): returns equal the
+    # eager ones, 1D to 1e-10. Planar to 1e-7 relative only: inductor's fused kernels round differently, and
+    # the planar EKF update with R ~ 0 (S's condition ~1e9) amplifies it.
     pytest.importorskip("torch._inductor")
     eager, fused = _fused_vs_eager_returns(scenario, 200, monkeypatch, compiled=True)
     _assert_returns_match(eager, fused, scenario, planar_rtol=1e-7)
@@ -485,7 +485,8 @@ def test_compiled_rollout_falls_back_to_eager_when_compiling_fails(monkeypatch):
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
     eager = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(0))
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
-    monkeypatch.setattr(cr.CompiledRollout, "step", broken)
+    monkeypatch.setattr(cr.CompiledRollout, "rollout", broken)
+    monkeypatch.setattr(cr.CompiledRollout, "expand", broken)
     pl = MCTSDPW(model, cfg)
     with pytest.warns(RuntimeWarning, match="compiled roll-out failed"):
         res = pl.plan(b, generator=torch.Generator().manual_seed(0))
