@@ -434,7 +434,8 @@ def _fused_vs_eager_returns(scenario: str, R: int, monkeypatch, *, compiled: boo
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
     comp = pl._compiled_rollout()
     assert isinstance(comp, cr.CompiledRollout)
-    pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=compiled)
+    assert comp.belief_rollout == (model.s_dim <= cr.BELIEF_ROLLOUT_MAX_STATE)  # planar's default: eager
+    pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=compiled, belief_rollout=True)
     fused = pl._rollout(b.mean, b.cov, steps, rng, 3)
     return eager, fused
 

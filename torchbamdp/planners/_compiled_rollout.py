@@ -51,7 +51,13 @@ from ..filters.smallmat import UNROLL
 from ..random import _GOLD, _mix, _srl, _tag_key
 from .rollout import PositionController
 
-__all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "gold_table"]
+__all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "gold_table", "BELIEF_ROLLOUT_MAX_STATE"]
+
+
+#: The largest augmented state whose belief roll-out is compiled by default (``CompiledRollout.belief_rollout``):
+#: the compiled 1D (S = 3) belief roll-out is 2.7x eager, the planar (S = 9) one 0.82-0.9x (its 9 x 9
+#: factorisations stay library calls inside the graph; docs/benchmarks.md).
+BELIEF_ROLLOUT_MAX_STATE = 4
 
 
 def compile_requested() -> bool:
@@ -213,13 +219,20 @@ class CompiledRollout:
         belief_graph: False keeps the expansion G and the belief roll-out eager (only the state step compiled);
             default True (measured at planar S = 9: the compiled expansion is what brings the state-roll-out
             planner to its target, while its compiled belief roll-out is 0.82x eager, docs/benchmarks.md).
+        belief_rollout: whether the belief roll-out runs through the compiled graph (the expansion G does
+            whenever ``belief_graph``); default: for augmented states of at most
+            :data:`BELIEF_ROLLOUT_MAX_STATE` entries, where it pays (1D, S = 3: 2.7x eager); planar (S = 9)
+            stays eager (compiled 0.82-0.9x eager in two measurements, docs/benchmarks.md).
     """
 
-    def __init__(self, planner, *, compile: bool = True, belief_graph: bool | None = None) -> None:
+    def __init__(self, planner, *, compile: bool = True, belief_graph: bool | None = None,
+                 belief_rollout: bool | None = None) -> None:
         self.planner = planner
         self.compiled = compile
         m, f = planner.model, planner.mdp.filter
         self.belief_graph = True if belief_graph is None else belief_graph
+        self.belief_rollout = self.belief_graph and (m.s_dim <= BELIEF_ROLLOUT_MAX_STATE if belief_rollout is None
+                                                     else bool(belief_rollout))
         pol = planner.rollout_policy
         self._pc = type(pol) is PositionController
         self.pos = tuple(pol._pos) if self._pc else tuple(m.position_index)

@@ -265,7 +265,7 @@ class MCTSDPW:
                     return out[0]
             return self._rollout_state(s, steps, rng, wave, horizon)
         comp = self._compiled_rollout() if horizon > 0 else None
-        if comp is not None and comp.belief_graph:
+        if comp is not None and comp.belief_rollout:
             out = self._compiled_call(comp, comp.rollout, mean, cov, steps, rng.keys, (_TAG_ROLLOUT, wave), horizon)
             if out is not None:
                 ret, redo = out
