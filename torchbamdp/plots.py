@@ -8,7 +8,7 @@ from typing import Iterable, Sequence
 
 __all__ = ["plot_sweep", "plot_profiles", "sweep_figures", "profile_figure", "profile_labels", "paper_results",
            "paper_points", "summarize", "data_file", "PAPER_STEPS", "experiment_figure", "heatmap_figure",
-           "save_figure"]
+           "save_figure", "format_p"]
 
 _SWEPT_TO_PAPER = {"process_noise_std": "process_noise_std", "initial_mass_std": "initial_mass_std",
                    "reward_function": "reward_function"}
@@ -197,7 +197,9 @@ def save_figure(fig, out_dir: str | Path, stem: str) -> list[Path]:
     return paths
 
 
-def _fmt_p(v: float | None) -> str:
+def format_p(v: float | None) -> str:
+    """A p-value as the reports and figures print it: two significant digits, scientific below 1e-4, "-" if
+    missing."""
     if v is None or not math.isfinite(v):
         return "-"
     return f"{v:.2g}" if v >= 1e-4 else f"{v:.1e}"
@@ -288,7 +290,7 @@ def heatmap_figure(exp, paired: Sequence[dict]):
             i, j = umax.index(r["u_max"]), mstd.index(r["initial_mass_std"])
             grid[i, j] = r["diff"]
             sig = math.isfinite(r["p_value"]) and r["p_value"] < 0.05
-            ax.text(j, i, f"{r['diff']:.0f}{'*' if sig else ''}\np={_fmt_p(r['p_value'])}", ha="center", va="center",
+            ax.text(j, i, f"{r['diff']:.0f}{'*' if sig else ''}\np={format_p(r['p_value'])}", ha="center", va="center",
                     fontsize=7, fontweight="bold" if sig else "normal")
         im = ax.imshow(grid, cmap="RdBu", norm=TwoSlopeNorm(0.0, -vmax, vmax), origin="lower", aspect="auto")
         ax.set_xticks(range(len(mstd)))

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from .paper import PAPER_X
+from .plots import format_p as _p
 from .executors import PARTIAL, Executor, LocalExecutor, PlannerSpec, Task, done_rows
 
 __all__ = ["Experiment", "EXPERIMENTS", "PAPER_EXPERIMENTS", "ABLATIONS", "VOI", "experiment",
@@ -359,12 +360,6 @@ def _fmt(v: float, digits: int = 1) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
     return f"{v:.{digits}f}"
-
-
-def _p(v: float) -> str:
-    if v is None or not math.isfinite(v):
-        return "-"
-    return f"{v:.2g}" if v >= 1e-4 else f"{v:.1e}"
 
 
 def render_section(exp: Experiment, summary: Sequence[dict], paired: Sequence[dict], *, seconds: float,
