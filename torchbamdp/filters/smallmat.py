@@ -15,7 +15,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["mm", "sym", "cholesky", "cholesky_all", "is_pd", "solve_lower", "solve_upper_t", "cho_solve", "UNROLL",
+__all__ = ["mm", "sym", "cholesky", "cholesky_entries", "cholesky_all", "is_pd", "solve_lower", "solve_upper_t", "cho_solve", "UNROLL",
            "MIN_BATCH"]
 
 UNROLL = 4
@@ -70,21 +70,7 @@ def cholesky(a: Tensor, *, min_batch: int = MIN_BATCH) -> tuple[Tensor, Tensor]:
         L, info = torch.linalg.cholesky_ex(a)
         ok = info == 0
         return torch.where(ok[..., None, None], L, torch.full_like(L, math.nan)), ok
-    Lc = [[None] * n for _ in range(n)]
-    ok = None
-    for j in range(n):
-        d = a[..., j, j]
-        for k in range(j):
-            d = d - Lc[j][k] * Lc[j][k]
-        good = d > 0
-        ok = good if ok is None else ok & good
-        ljj = torch.sqrt(torch.where(good, d, torch.full_like(d, math.nan)))
-        Lc[j][j] = ljj
-        for i in range(j + 1, n):
-            v = a[..., i, j]
-            for k in range(j):
-                v = v - Lc[i][k] * Lc[j][k]
-            Lc[i][j] = v / ljj
+    Lc, ok = cholesky_entries(lambda i, j: a[..., i, j], n)
     zero = torch.zeros_like(a[..., 0, 0])
     L = torch.stack([Lc[i][j] if j <= i else zero for i in range(n) for j in range(n)], -1)
     return L.view(*a.shape), ok
@@ -169,3 +155,25 @@ def solve_upper_t(L: Tensor, b: Tensor, *, min_batch: int = MIN_BATCH) -> Tensor
             v = v - L[..., k, i:i + 1] * rows[k]
         rows[i] = v / L[..., i, i:i + 1]
     return torch.stack(rows, -2)
+
+
+def cholesky_entries(entry, n: int):
+    """The unrolled Cholesky on matrix entries: ``entry(i, j)`` gives a_ij (any batch layout, i >= j read);
+    returns (Lc, ok): Lc[i][j] for j <= i (None above), NaN from the first non-positive pivot on, and ok where
+    every pivot is positive. Shared by :func:`cholesky` (batch-first) and the compiled roll-out (batch-last)."""
+    Lc = [[None] * n for _ in range(n)]
+    ok = None
+    for j in range(n):
+        d = entry(j, j)
+        for k in range(j):
+            d = d - Lc[j][k] * Lc[j][k]
+        good = d > 0
+        ok = good if ok is None else ok & good
+        ljj = torch.sqrt(torch.where(good, d, torch.full_like(d, math.nan)))
+        Lc[j][j] = ljj
+        for i in range(j + 1, n):
+            v = entry(i, j)
+            for k in range(j):
+                v = v - Lc[i][k] * Lc[j][k]
+            Lc[i][j] = v / ljj
+    return Lc, ok

@@ -136,21 +136,7 @@ def _chol(a: Tensor) -> tuple[Tensor, Tensor]:
     if n > UNROLL:
         L, ok = smallmat.cholesky(a.permute(2, 0, 1), min_batch=0)
         return L.permute(1, 2, 0), ok
-    Lc = [[None] * n for _ in range(n)]
-    ok = None
-    for j in range(n):
-        d = a[j, j]
-        for k in range(j):
-            d = d - Lc[j][k] * Lc[j][k]
-        good = d > 0
-        ok = good if ok is None else ok & good
-        ljj = torch.sqrt(torch.where(good, d, torch.full_like(d, math.nan)))
-        Lc[j][j] = ljj
-        for i in range(j + 1, n):
-            v = a[i, j]
-            for k in range(j):
-                v = v - Lc[i][k] * Lc[j][k]
-            Lc[i][j] = v / ljj
+    Lc, ok = smallmat.cholesky_entries(lambda i, j: a[i, j], n)
     zero = torch.zeros_like(a[0, 0])
     return torch.stack([torch.stack([Lc[i][j] if j <= i else zero for j in range(n)]) for i in range(n)]), ok
 
