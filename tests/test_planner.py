@@ -26,7 +26,7 @@ def _plan(cfg, B=1, seed=0, scenario=None, **kw):
                                          ("root_action", "best"), ("simulations_in_flight", 0),
                                          ("time_budget_s", 0.0), ("action_proposal", "greedy"),
                                          ("rollout_mode", "mean"), ("proposal_std", 0.0), ("descent", "cuda"),
-                                         ("rollout_depth", -1)])
+                                         ("rollout_depth", -1), ("wave_growth", 0.0), ("wave_growth", math.inf)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"DPWConfig.{field}"):
         DPWConfig(**{field: value})
@@ -294,6 +294,42 @@ def test_in_flight_descents_to_actions_without_a_return_are_bounded():
     assert float(share.max()) < 0.15
     one = _plan(cfg.replace(simulations_in_flight=1, n_iterations=100, depth=3), B=1)[1].info["root_unreturned"]
     assert float(one.amax()) == 1.0  # W = 1: an action's only descent without a return is its first
+
+
+def _schedule(n: int, W: int, g: float | None) -> list[int]:
+    """The wave sizes DPWConfig.wave_growth documents: max(1, floor(g k)) after k simulations, at most W."""
+    it, out = 0, []
+    while it < n:
+        w = min(W, n - it) if g is None else min(W, n - it, max(1, math.floor(g * it)))
+        out.append(w)
+        it += w
+    return out
+
+
+def test_growing_waves_follow_their_schedule_and_start_one_at_a_time():
+    cfg = DPWConfig.paper_1d(n_iterations=300, depth=5, simulations_in_flight=40, wave_growth=0.2)
+    sizes = _schedule(300, 40, 0.2)
+    assert sizes[:5] == [1] * 5 and max(sizes) == 40 and sum(sizes) == 300
+    _, res = _plan(cfg, B=2)
+    ru = res.info["root_unreturned"]  # (B, waves, Ka): one entry per wave
+    assert ru.shape[1] == len(sizes)
+    assert ru.sum(2).le(torch.tensor(sizes, dtype=f64)).all()  # never more unreturned descents than the wave
+    for row in range(2):
+        assert _child_bound_violations(res.info["tree"].export(row), cfg) == 0
+    # the first 1/g = 5 simulations run one at a time: a 5-simulation search equals exact W = 1
+    few = dict(n_iterations=5, depth=4)
+    a = _plan(DPWConfig.paper_1d(**few, simulations_in_flight=40, wave_growth=0.2), B=2)[1]
+    b = _plan(DPWConfig.paper_1d(**few), B=2)[1]
+    assert torch.equal(a.info["root_n"], b.info["root_n"]) and torch.equal(a.action, b.action)
+    assert torch.equal(a.info["root_q"].nan_to_num(), b.info["root_q"].nan_to_num())
+    assert torch.equal(a.info["tree_size"], b.info["tree_size"])
+
+
+def test_growing_waves_keep_rows_independent_of_the_batch():
+    cfg = DPWConfig.paper_1d(n_iterations=200, depth=4, simulations_in_flight=30, wave_growth=0.3)
+    _, big = _plan(cfg, B=3, seed=4)
+    _, one = _plan(cfg, B=1, seed=4)
+    assert torch.equal(big.action[:1], one.action) and torch.equal(big.info["root_n"][:1], one.info["root_n"])
 
 
 class _DivergesForPositiveForce(DoubleIntegrator1D):

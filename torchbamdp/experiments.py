@@ -22,11 +22,23 @@ from .paper import PAPER_X
 from .scenarios import Scenario, default_scenario
 from .simulation import Trajectory, simulate
 
-__all__ = ["PLANNERS", "PAPER_X", "make_planner", "Case", "Sweep", "SWEEPS", "run_sweep", "load_sweep"]
+__all__ = ["PLANNERS", "PAPER_X", "default_in_flight", "make_planner", "Case", "Sweep", "SWEEPS", "run_sweep", "load_sweep"]
 
 PLANNERS = ("mcts", "mpc", "rollout")
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
+
+
+IN_FLIGHT_DIVISOR = 20
+"""The batched mode's default: W = max(1, n // IN_FLIGHT_DIVISOR) simulations in flight per tree."""
+
+
+def default_in_flight(n_iterations: int) -> int:
+    """The default number of MCTS simulations in flight per tree for n simulations (the batched mode).
+
+    Every default W of the library (``make_planner``, the CLI, sweeps, reproduce) comes from here.
+    """
+    return max(1, n_iterations // IN_FLIGHT_DIVISOR)
 
 
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
@@ -35,7 +47,7 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     """A planner by name for ``model``, with the paper's preset for the model (Table I).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
-    ``in_flight`` sets ``simulations_in_flight`` (default: max(1, n // 20), the batched mode; 1 is exact).
+    ``in_flight`` sets ``simulations_in_flight`` (default: :func:`default_in_flight`, the batched mode; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
     ``filter``: the filter of the planner's belief MDP G (MCTS; default ``EKF(model)``); pass the run's
     filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
@@ -49,7 +61,7 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     if name == "mcts":
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = cfg.n_iterations if iterations is None else iterations
-        w = in_flight if in_flight is not None else max(1, n // 20)
+        w = in_flight if in_flight is not None else default_in_flight(n)
         return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes), filter=filter,
                        rollout_policy=rollout_policy)
     if name == "mpc":

@@ -86,7 +86,7 @@ def row_normal(keys: Tensor, tag_key: Tensor, n: int, dtype: torch.dtype, gold: 
 
 def row_normals(keys: Tensor, tag_keys: Tensor, ns: tuple[int, ...], dtype: torch.dtype, gold: Tensor
                 ) -> list[Tensor]:
-    """[:func:`row_normal`\ (keys, tag_keys[i], ns[i]) for each i], the Box-Muller transforms of all of them in
+    """[:func:`row_normal` (keys, tag_keys[i], ns[i]) for each i], the Box-Muller transforms of all of them in
     one :func:`box_muller` call (elementwise, so the same numbers)."""
     u1s, u2s = [], []
     for i, n in enumerate(ns):

@@ -76,6 +76,14 @@ class DPWConfig:
               ``info["void_simulations"]``).
 
             All of this is inert at W = 1 (no edge is ever in flight when the next descent starts).
+        wave_growth: ``None`` (default): every wave holds W descents (the last one what is left). A number
+            g > 0: the wave after k completed simulations holds max(1, floor(g k)) descents, at most W, so
+            the waves grow with the tree (1, 1, ..., then by a factor of about 1 + g per wave up to W) and a
+            descent never misses more than a share g of the returns one-at-a-time DPW would have seen
+            (after the first 1 / g simulations, which run one at a time, exactly as W = 1). Fixed waves of W
+            miss up to W - 1 returns whatever the tree's size: most of them in the first waves, where each
+            return moves the statistics most. The schedule depends only on k, never on the rows, so rows
+            stay independent of B. Costs more waves: about 1/g (1 + ln(g W)) + (n - W/g) / W instead of n / W.
         descent: the kernel that runs a wave's descents: ``"numba"`` (one compiled CPU loop over all B
             trees and W descents), ``"torch"`` (tensor operations over B per level: any device, the
             reference), ``"auto"`` (default): numba for CPU tensors when numba imports, else torch. Both give
@@ -109,6 +117,7 @@ class DPWConfig:
     action_proposal: str = "uniform"
     proposal_std: float = 0.1
     simulations_in_flight: int = 1
+    wave_growth: float | None = None
     descent: str = "auto"
 
     def __post_init__(self) -> None:
@@ -140,6 +149,9 @@ class DPWConfig:
         if not isinstance(self.proposal_std, (int, float)) or not math.isfinite(self.proposal_std) \
                 or self.proposal_std <= 0:
             bad("proposal_std", "a finite number > 0 (a fraction of u_max)")
+        if self.wave_growth is not None and (isinstance(self.wave_growth, bool) or not isinstance(
+                self.wave_growth, (int, float)) or not math.isfinite(self.wave_growth) or self.wave_growth <= 0):
+            bad("wave_growth", "None or a finite number > 0")
         if self.descent not in DESCENT_KERNELS:
             bad("descent", f"one of {DESCENT_KERNELS}")
         if self.rollout_depth is not None and (not isinstance(self.rollout_depth, int) or self.rollout_depth < 0):

@@ -633,6 +633,8 @@ class MCTSDPW:
             if cfg.time_budget_s is not None and wave_no > 0 and time.perf_counter() - t_start > cfg.time_budget_s:
                 break
             w = min(W, n_iter - it)
+            if cfg.wave_growth is not None:  # waves that grow with the completed simulations (DPWConfig)
+                w = min(w, max(1, int(cfg.wave_growth * it)))
             pick = _uniform_tags(rng, [(_TAG_CHILD, it + j) for j in range(w)], D, dt)  # (B, w, D)
             root_un = torch.zeros(B, Ka, dtype=dt, device=dev)
             wave = self._descend(tree, pick, tables, root_un, in_flight)
