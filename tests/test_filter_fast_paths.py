@@ -167,8 +167,12 @@ def _old_check_raises(ekf, mean, cov, u):
     return False
 
 
+@pytest.mark.parametrize("path", ["numpy", "torch"])
 @pytest.mark.parametrize("param_form", ["mass", "inverse"])
-def test_fused_input_check_accepts_and_refuses_what_the_checks_one_by_one_do(param_form):
+def test_fused_input_check_accepts_and_refuses_what_the_checks_one_by_one_do(param_form, path, monkeypatch):
+    # B = 1: the numpy check of few rows; "torch": the batched torch check that larger batches take
+    if path == "torch":
+        monkeypatch.setattr(gaussian, "_NUMPY_CHECK_MAX_ROWS", 0)
     model = DoubleIntegrator1D(param_form=param_form)
     ekf = EKF(model)
     lo = float(model.param_lower[0])
@@ -213,6 +217,14 @@ def test_fused_input_check_accepts_and_refuses_what_the_checks_one_by_one_do(par
             got = True
         outcomes.append((got, want))
     assert all(g == w for g, w in outcomes), outcomes
+    # the fast verdicts themselves (before _explain rescues a false alarm) are the same on both paths, but for
+    # case 8: the torch check sums a row's entries (1e308 + 1e308 overflows: a false alarm), numpy tests each
+    fast = [ekf._values_ok(mean, cov, uu, None) for mean, cov, uu in cases]
+    monkeypatch.setattr(gaussian, "_NUMPY_CHECK_MAX_ROWS", 0 if path == "numpy" else 8)
+    other = [ekf._values_ok(mean, cov, uu, None) for mean, cov, uu in cases]
+    numpy_v, torch_v = (fast, other) if path == "numpy" else (other, fast)
+    assert numpy_v[8] is True and torch_v[8] is False
+    assert numpy_v[:8] + numpy_v[9:] == torch_v[:8] + torch_v[9:]
     assert [w for _, w in outcomes[:12]] == [False, False, True, False, False, True, True, True, False, False, True,
                                              True]
 

@@ -296,6 +296,30 @@ def test_in_flight_descents_to_actions_without_a_return_are_bounded():
     assert float(one.amax()) == 1.0  # W = 1: an action's only descent without a return is its first
 
 
+def test_reused_working_tree_gives_the_plans_of_fresh_storage():
+    # the planner keeps its working tree between calls of the same shapes and resets it in place
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    cfg = DPWConfig.paper_1d(n_iterations=120, depth=4, simulations_in_flight=6)
+    planner = MCTSDPW(model, cfg)
+    runs = [(2, 1), (2, 2), (3, 1), (2, 1)]  # B, seed: same shapes twice, other shapes, then back
+    got = [planner.plan(sc.initial_belief(B), generator=torch.Generator().manual_seed(k)) for B, k in runs]
+    assert "_tree_cache" in planner.__dict__
+    for (B, k), res in zip(runs, got):
+        ref = MCTSDPW(model, cfg).plan(sc.initial_belief(B), generator=torch.Generator().manual_seed(k))
+        assert torch.equal(res.action, ref.action) and torch.equal(res.value, ref.value)
+        assert torch.equal(res.info["root_n"], ref.info["root_n"])
+        assert torch.equal(res.info["tree_size"], ref.info["tree_size"])
+        assert torch.equal(res.info["root_q"].nan_to_num(), ref.info["root_q"].nan_to_num())
+    # a returned tree is a value: the next call does not write into it
+    res = planner.plan(sc.initial_belief(2), generator=torch.Generator().manual_seed(1), return_tree=True)
+    before = res.info["tree"].q.clone()
+    planner.plan(sc.initial_belief(2), generator=torch.Generator().manual_seed(9))
+    assert torch.equal(res.info["tree"].q.nan_to_num(), before.nan_to_num())
+    planner.release()
+    assert "_tree_cache" not in planner.__dict__
+
+
 def _schedule(n: int, W: int, g: float | None) -> list[int]:
     """The wave sizes DPWConfig.wave_growth documents: max(1, floor(g k)) after k simulations, at most W."""
     it, out = 0, []

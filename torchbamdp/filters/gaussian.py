@@ -8,9 +8,11 @@ tensors, which the planners call directly.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -159,6 +161,22 @@ def _psd_fast_rows(cov: Tensor, atol: float, extra: tuple[Tensor, ...] = ()) -> 
 
 
 _SCALE_ASYM: dict = {}
+
+_NUMPY_CHECK_MAX_ROWS = 8
+"""Public calls with at most this many CPU rows run their input check in numpy (:meth:`GaussianFilter._values_ok_numpy`)."""
+
+
+_NUMPY_DTYPES = (torch.float64, torch.float32)
+
+
+def _np(t: Tensor) -> np.ndarray:
+    """A numpy view of a CPU tensor (detached: the check reads values only)."""
+    return (t.detach() if t.requires_grad else t).numpy()
+
+
+@functools.lru_cache(maxsize=16)
+def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.triu_indices(n)
 
 
 class GaussianFilter(nn.Module):
@@ -344,12 +362,37 @@ class GaussianFilter(nn.Module):
         :func:`_psd_fast` criterion), the parameter estimates within their bounds (1e-12 relative). True
         means all hold; False means "maybe not" and :meth:`_explain` decides (a sum that overflows reads
         as non-finite: a false alarm, never a miss)."""
+        if cov.device.type == "cpu" and cov.shape[0] <= _NUMPY_CHECK_MAX_ROWS and cov.dtype in _NUMPY_DTYPES:
+            return self._values_ok_numpy(mean, cov, u, o)
         if not bool(_psd_fast_rows(cov, 1e-9, (mean, u) if o is None else (mean, u, o)).all()):
             return False
         if self.config.bound_mode != "none" and self._bounded:
             lo, hi = self._bound_tolerances()
             p = mean[:, self.model.x_dim:]
             return torch.equal(torch.clamp(p, lo, hi), p)
+        return True
+
+    def _values_ok_numpy(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor | None) -> bool:
+        """:meth:`_values_ok` for a few CPU rows, on numpy views of the same memory: the same criteria
+        (:func:`_psd_fast_rows`'s finite / symmetric / shifted-Cholesky test, then the bound tolerances), in about
+        a dozen numpy calls of ~1 us instead of ~20 torch calls of 2-4 us (what a B = 1 step paid for its checks)."""
+        c = _np(cov)
+        if not np.isfinite(c).all() or not np.isfinite(_np(mean)).all() or not np.isfinite(_np(u)).all() or \
+                (o is not None and not np.isfinite(_np(o)).all()):
+            return False
+        n = c.shape[-1]
+        up = c[:, _triu(n)[0], _triu(n)[1]]
+        scale = np.maximum(np.abs(up).max(-1), 1.0)  # (B,) max |a_ij| over i <= j, at least 1
+        if n > 1 and not (np.abs(c - c.transpose(0, 2, 1)).max((-2, -1)) <= 1e-9 * scale).all():
+            return False
+        try:
+            np.linalg.cholesky(c + (0.5e-9 * scale)[:, None, None] * np.eye(n))
+        except np.linalg.LinAlgError:
+            return False
+        if self.config.bound_mode != "none" and self._bounded:
+            lo, hi = self._bound_tolerances()
+            p = _np(mean)[:, self.model.x_dim:]
+            return bool(((p >= _np(lo)) & (p <= _np(hi))).all())
         return True
 
     def _bound_tolerances(self) -> tuple[Tensor, Tensor]:

@@ -114,6 +114,17 @@ class SearchTree:
             child_tab=torch.zeros(R, Ks, **i), n_nodes=torch.ones(B, **i), n_edges=torch.zeros(B, **i),
             base=torch.arange(B, **i) * N1, n1=N1)
 
+    def reset(self) -> "SearchTree":
+        """Back to the state of :meth:`empty` in place (a planner reuses its working tree between calls: filling
+        warm memory is several times cheaper than allocating ~170 MB of fresh zeroed pages at B = 30, n = 2000)."""
+        for name in ("mean", "cov", "visits", "depth", "reward", "terminal", "tval", "vsum", "vcnt", "nact",
+                     "actions", "qsum", "qmean", "ndone", "nsa", "nchild", "nchild_done", "child_tab", "n_edges"):
+            getattr(self, name).zero_()
+        for name in ("parent", "pslot", "edge_id"):
+            getattr(self, name).fill_(-1)
+        self.n_nodes.fill_(1)
+        return self
+
     @property
     def trash(self) -> Tensor:
         """(B,) flat index of each tree's trash node."""
@@ -140,7 +151,9 @@ class MCTSDPW:
     One tree per belief row; all trees advance in lockstep as tensors, on the belief's device. A row's
     result depends only on its belief, the seed drawn from ``generator`` and its row id, never on the other
     rows or on B (except under ``time_budget_s``). A fresh tree is built at every call (MCTS.jl's
-    ``keep_tree`` cannot match continuous beliefs).
+    ``keep_tree`` cannot match continuous beliefs); its working storage (B * (n + 2) nodes) is kept between calls
+    of the same shapes and reset in place, which is several times cheaper than fresh zeroed memory
+    (:meth:`release` drops it; a call with ``return_tree=True`` uses storage of its own).
 
     Semantics (MCTS.jl ``DPWSolver``, exactly when ``simulations_in_flight == 1``). For each simulation,
     descend from the root with d = depth:
@@ -615,7 +628,7 @@ class MCTSDPW:
         tables = tuple(torch.tensor(x, dtype=dt, device=dev) for x in _count_tables(
             n_iter, float(cfg.k_action), float(cfg.alpha_action), float(cfg.k_state), float(cfg.alpha_state)))
 
-        tree = SearchTree.empty(B, n_iter, S, U, Ka, Ks, dtype=dt, device=dev)
+        tree = self._working_tree(B, n_iter, S, U, Ka, Ks, dt, dev, keep=not return_tree)
         base = tree.base
         tree.mean[base] = belief.mean
         tree.cov[base] = belief.cov
@@ -644,7 +657,33 @@ class MCTSDPW:
             unreturned.append(root_un)
             it += w
             wave_no += 1
-        return self._result(tree, belief, it, void, torch.stack(unreturned, 1), t_start, return_tree)
+        out = self._result(tree, belief, it, void, torch.stack(unreturned, 1), t_start, return_tree)
+        pend = self.__dict__.pop("_pending_tree", None)
+        if pend is not None and pend[1] is tree:  # the result holds no view of it: keep it for the next call
+            self.__dict__["_tree_cache"] = pend
+        return out
+
+    def _working_tree(self, B: int, n_iter: int, S: int, U: int, Ka: int, Ks: int, dt, dev, *, keep: bool
+                      ) -> SearchTree:
+        """The working tree of this call: the one kept from the previous call when the shapes match (reset in
+        place), else a fresh one, kept for the next call when ``keep`` (not when the caller gets views of it:
+        ``return_tree``). :meth:`release` drops the kept tree."""
+        key = (B, n_iter, S, U, Ka, Ks, dt, torch.device(dev))
+        hit = self.__dict__.get("_tree_cache")
+        if keep and hit is not None and hit[0] == key:
+            self.__dict__.pop("_tree_cache")  # not shared while in use (a re-entrant call gets its own)
+            tree = hit[1].reset()
+        else:
+            tree = SearchTree.empty(B, n_iter, S, U, Ka, Ks, dtype=dt, device=dev)
+        if keep:
+            self.__dict__["_pending_tree"] = (key, tree)
+        return tree
+
+    def release(self) -> None:
+        """Drop the working tree kept between :meth:`plan` calls (B * (n + 2) nodes; ~170 MB at B = 30,
+        n = 2000 in 1D), e.g. before planning with other shapes for a long time."""
+        self.__dict__.pop("_tree_cache", None)
+        self.__dict__.pop("_pending_tree", None)
 
     def _result(self, tree: SearchTree, belief: Belief, it: int, void: Tensor, unreturned: Tensor, t_start: float,
                 return_tree: bool) -> PlanResult:
