@@ -72,6 +72,18 @@ def _p_value(d: torch.Tensor) -> str:
     return f", p = {stats.ttest_1samp(d.numpy(), 0.0).pvalue:.3g}"
 
 
+def _save(path: str, settings: dict, order: list, totals: dict, times: dict, dists: dict) -> None:
+    import subprocess
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        rev = None
+    with open(path, "w") as fh:
+        json.dump({"settings": settings, "revision": rev, "variants": {
+            v: {"totals": totals[v].tolist(), "ms_per_step": times[v], "root_visits": dists[v]}
+            for v in order}}, fh, indent=1)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--variants", nargs="+", default=["w1", "default"], type=_variant)
@@ -124,19 +136,11 @@ def main(argv=None) -> None:
         if isinstance(planner, MCTSDPW):
             res = planner.plan(sc.initial_belief(1), generator=torch.Generator().manual_seed(args.seed))
             n = res.info["root_n"][0]
-            order = torch.argsort(n, descending=True)
+            rank = torch.argsort(n, descending=True)
             k = int((n > 0).sum())
-            dists[v] = [(int(n[i]), float(res.info["root_actions"][0, i, 0])) for i in order[:k]]
-    if args.save:
-        import subprocess
-        try:
-            rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-        except OSError:
-            rev = None
-        with open(args.save, "w") as fh:
-            json.dump({"settings": settings, "revision": rev, "variants": {
-                v: {"totals": totals[v].tolist(), "ms_per_step": times[v], "root_visits": dists[v]}
-                for v in order}}, fh, indent=1)
+            dists[v] = [(int(n[i]), float(res.info["root_actions"][0, i, 0])) for i in rank[:k]]
+        if args.save:  # after every variant: a later failure loses nothing already run
+            _save(args.save, settings, order, totals, times, dists)
     ref = order[0]
     print()
     for v in order[1:]:

@@ -96,18 +96,29 @@ def row_normals(keys: Tensor, tag_keys: Tensor, ns: tuple[int, ...], dtype: torc
     return list(box_muller(torch.cat(u1s), torch.cat(u2s)).split(list(ns)))
 
 
-@torch.library.custom_op("torchbamdp::box_muller", mutates_args=())
-def box_muller(u1: Tensor, u2: Tensor) -> Tensor:
-    """sqrt(-2 log u1) cos(2 pi u2) by ATen's kernels, as :meth:`RowRNG.normal` computes it. An opaque op inside
-    a compiled graph: inductor's own log/cos/sqrt (SLEEF) differ from ATen's by an ulp, so the transform
-    stays ATen's and the compiled draws are bit-identical to the eager ones (the integer hash before it is
-    compiled and fused)."""
+def _box_muller_aten(u1: Tensor, u2: Tensor) -> Tensor:
     return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)
 
 
-@box_muller.register_fake
+# A plain operator definition (no ``torch.library.custom_op``): that wrapper's autograd and redispatch layers
+# cost ~25 us per call on this CPU, paid once per compiled step (measured 40 -> 20 us per call at R = 2). The
+# draws are never differentiated (they come from integer hashes), so the op has no autograd formula.
+_LIB = torch.library.Library("torchbamdp", "DEF")
+_LIB.define("box_muller(Tensor u1, Tensor u2) -> Tensor")
+_LIB.impl("box_muller", _box_muller_aten, "CompositeExplicitAutograd")
+
+
+@torch.library.register_fake("torchbamdp::box_muller", lib=_LIB)
 def _(u1: Tensor, u2: Tensor) -> Tensor:
     return torch.empty_like(u1)
+
+
+def box_muller(u1: Tensor, u2: Tensor) -> Tensor:
+    """sqrt(-2 log u1) cos(2 pi u2) by ATen's kernels, as :meth:`RowRNG.normal` computes it. An opaque op inside
+    a compiled graph (``torch.ops.torchbamdp.box_muller``): inductor's own log/cos/sqrt (SLEEF) differ from
+    ATen's by an ulp, so the transform stays ATen's and the compiled draws are bit-identical to the eager ones
+    (the integer hash before it is compiled and fused)."""
+    return torch.ops.torchbamdp.box_muller(u1, u2)
 
 
 # ---- batch-last ("structure of arrays") small-matrix algebra: a matrix batch is (n, m, R), a vector batch
