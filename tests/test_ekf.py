@@ -160,6 +160,11 @@ def test_bound_modes_project_and_clamp():
     clamp = EKF(model, EKFConfig(bound_mode="clamp")).apply_bounds(mean, cov)
     assert clamp.tolist() == [[0.0, 0.0, 1.0]]
     assert EKF(model, EKFConfig(bound_mode="none")).apply_bounds(mean, cov) is mean
+    # more rows than the numpy test takes (filters/gaussian.py): the torch test, the same projection per row
+    big = EKF(model).apply_bounds(mean.expand(16, 3).clone(), cov.expand(16, 3, 3).clone())
+    assert torch.equal(big, proj.expand(16, 3))
+    inside = torch.tensor([[0.0, 0.0, 1.5]], dtype=f64)
+    assert EKF(model).apply_bounds(inside, cov) is inside
 
 
 def test_update_keeps_mass_at_or_above_bound(gen):

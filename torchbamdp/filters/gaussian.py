@@ -169,6 +169,11 @@ _NUMPY_CHECK_MAX_ROWS = 8
 _NUMPY_DTYPES = (torch.float64, torch.float32)
 
 
+def _few_cpu_rows(t: Tensor) -> bool:
+    """Whether a check of t takes the numpy path: at most ``_NUMPY_CHECK_MAX_ROWS`` rows on the CPU, float."""
+    return t.device.type == "cpu" and t.shape[0] <= _NUMPY_CHECK_MAX_ROWS and t.dtype in _NUMPY_DTYPES
+
+
 def _np(t: Tensor) -> np.ndarray:
     """A numpy view of a CPU tensor (detached: the check reads values only)."""
     return (t.detach() if t.requires_grad else t).numpy()
@@ -287,7 +292,11 @@ class GaussianFilter(nn.Module):
         _, _, _, lb, ub = noise if noise is not None else self._noise()
         m = self.model
         sub = mean[:, m.x_dim:]  # unbounded parameters have infinite bounds
-        if not bool(((sub < m.param_lower) | (sub > m.param_upper)).any()):
+        if _few_cpu_rows(sub) and not sub.requires_grad:  # the same test in numpy (NaN inside, as below)
+            p, lo, hi = sub.numpy(), _np(m.param_lower), _np(m.param_upper)
+            if not ((p < lo) | (p > hi)).any():
+                return mean
+        elif not bool(((sub < m.param_lower) | (sub > m.param_upper)).any()):
             return mean
         if mode == "project":
             for i, lo, hi in self._bound_floats():
@@ -362,7 +371,7 @@ class GaussianFilter(nn.Module):
         :func:`_psd_fast` criterion), the parameter estimates within their bounds (1e-12 relative). True
         means all hold; False means "maybe not" and :meth:`_explain` decides (a sum that overflows reads
         as non-finite: a false alarm, never a miss)."""
-        if cov.device.type == "cpu" and cov.shape[0] <= _NUMPY_CHECK_MAX_ROWS and cov.dtype in _NUMPY_DTYPES:
+        if _few_cpu_rows(cov):
             return self._values_ok_numpy(mean, cov, u, o)
         if not bool(_psd_fast_rows(cov, 1e-9, (mean, u) if o is None else (mean, u, o)).all()):
             return False
