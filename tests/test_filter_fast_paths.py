@@ -244,3 +244,23 @@ def test_gradients_through_the_closed_form_equal_autograd(param_form, gen):
         grads.append((mean.grad, uu.grad))
     _close(grads[0][0], grads[1][0], 1e-10)
     _close(grads[0][1], grads[1][1], 1e-10)
+
+
+@pytest.mark.parametrize("param_form", ["mass", "inverse"])
+def test_ukf_few_row_clamp_test_agrees_with_the_batched_one(param_form, gen):
+    # few rows (<= 8) test the sigma points against the bounds in numpy, more rows in torch; wide parameter
+    # variances make some points cross a bound (clamped) and others not; a NaN row is clamped in both
+    model = DoubleIntegrator1D(param_form=param_form)
+    ukf = UKF(model)
+    b, u, _ = _inputs(model, 24, gen, spread=0.4)
+    mean, cov = b.mean, b.cov.clone()
+    cov[:12, 2, 2] = cov[:12, 2, 2] * 400.0  # half the rows far wider in the parameter
+    few = [ukf._predict(mean[i:i + 3], cov[i:i + 3], u[i:i + 3]) for i in range(0, 24, 3)]
+    many = ukf._predict(mean, cov, u)
+    _close(torch.cat([f[0] for f in few]), many[0], 1e-13)
+    _close(torch.cat([f[1] for f in few]), many[1], 1e-13)
+    bad = mean[:2].clone()
+    bad[0, 2] = math.nan
+    for nm, nc in (ukf._predict(bad, cov[:2], u[:2]), [t[:2] for t in ukf._predict(
+            torch.cat([bad, mean[2:]]), cov, u)]):
+        assert torch.isnan(nm[0]).any() and torch.isfinite(nm[1]).all()

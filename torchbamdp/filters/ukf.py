@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from ..models.base import Model
-from .gaussian import FilterConfig, GaussianFilter, innovation
+from .gaussian import FilterConfig, GaussianFilter, _few_cpu_rows, _np, innovation
 from .smallmat import cholesky, cholesky_all, solve_lower, solve_upper_t, sym
 
 __all__ = ["UKF", "UKFConfig", "merwe_weights", "sigma_points"]
@@ -214,8 +214,13 @@ class UKF(GaussianFilter):
         clamp = bool(self._bounded) and self.config.bound_mode != "none"
         if clamp:  # clamp only when some point is outside (one test on the parameter columns; NaN: clamped)
             sub = flat[:, x:]
-            held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper)  # as clamp_state
-            clamp = not torch.equal(held, sub)
+            if _few_cpu_rows(pts) and not sub.requires_grad:  # the same test in numpy for few rows
+                p = sub.numpy()
+                clamp = not ((p >= _np(m.param_lower)) & (p <= _np(m.param_upper))).all()
+                held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper) if clamp else sub
+            else:
+                held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper)  # as clamp_state
+                clamp = not torch.equal(held, sub)
         in_place = clamp and keep_params and not (torch.is_grad_enabled() and flat.requires_grad)
         if in_place:  # the predict's own points, no graph: clamp them where they are, keep the originals
             arg, sub = flat, sub.clone()
