@@ -7,6 +7,7 @@
     python scripts/bench_planner.py --compile-times                                # numba kernel cold/warm load
     python scripts/bench_planner.py --inductor-compile-times                       # compiled steps cold/warm
     python scripts/bench_planner.py --one 1d:2000:100:30:numba:belief:compiled     # ... with TORCHBAMDP_COMPILE=1
+    python scripts/bench_planner.py --one 1d:2000:100:30:numba:belief:compiled:g0.2  # ... DPWConfig.wave_growth 0.2
     python scripts/bench_planner.py --seq 1d:200                                   # one sequential numpy config
     python scripts/bench_planner.py --split                                        # wave split only
     python scripts/bench_planner.py --compiled-rollout 1d:2000:100:30              # eager vs compiled roll-out
@@ -78,7 +79,8 @@ def _torch():
     return torch
 
 
-def _planner(preset: str, n: int, W: int, B: int, descent: str = "auto", mode: str = "belief"):
+def _planner(preset: str, n: int, W: int, B: int, descent: str = "auto", mode: str = "belief",
+             growth: float | None = None):
     torch = _torch()
     import torchbamdp
     from torchbamdp.planners.dpw_config import DPWConfig
@@ -87,7 +89,8 @@ def _planner(preset: str, n: int, W: int, B: int, descent: str = "auto", mode: s
     sc = torchbamdp.default_scenario(scen_name)
     model = sc.make_model()
     belief = sc.initial_belief(B)
-    cfg = getattr(DPWConfig, ctor)(n_iterations=n, simulations_in_flight=W, descent=descent, rollout_mode=mode)
+    cfg = getattr(DPWConfig, ctor)(n_iterations=n, simulations_in_flight=W, descent=descent, rollout_mode=mode,
+                                   wave_growth=growth)
     return torch, MCTSDPW(model, cfg), belief, MCTSDPW, DPWConfig, model, cfg
 
 
@@ -106,11 +109,12 @@ def run_one(spec: str, quick: bool, max_call_s: float) -> dict:
     descent = parts[4] if len(parts) > 4 else "auto"
     mode = parts[5] if len(parts) > 5 else "belief"
     compiled = len(parts) > 6 and parts[6] == "compiled"
+    growth = float(parts[7][1:]) if len(parts) > 7 and parts[7].startswith("g") else None
     os.environ["TORCHBAMDP_COMPILE"] = "1" if compiled else "0"
     n, W, B = int(n), int(W), int(B)
-    torch, planner, belief, MCTSDPW, DPWConfig, model, cfg = _planner(preset, n, W, B, descent, mode)
+    torch, planner, belief, MCTSDPW, DPWConfig, model, cfg = _planner(preset, n, W, B, descent, mode, growth)
     base_rss = _rss_mib()
-    out = dict(preset=preset, n=n, W=W, B=B, descent=descent, mode=mode, compiled=compiled)
+    out = dict(preset=preset, n=n, W=W, B=B, descent=descent, mode=mode, compiled=compiled, growth=growth)
     # calibration: a few waves at the same B and W (also warms the kernels up, and compiles)
     n_cal = min(n, max(2 * W, 20))
     cal = MCTSDPW(model, cfg.replace(n_iterations=n_cal))

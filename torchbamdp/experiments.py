@@ -32,11 +32,15 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 IN_FLIGHT_DIVISOR = 20
 """The batched mode's default: W = max(1, n // IN_FLIGHT_DIVISOR) simulations in flight per tree."""
 
+DEFAULT_WAVE_GROWTH: float | None = None
+"""The batched mode's default ``DPWConfig.wave_growth`` (with the default W; None: fixed waves of W)."""
+
 
 def default_in_flight(n_iterations: int) -> int:
     """The default number of MCTS simulations in flight per tree for n simulations (the batched mode).
 
-    Every default W of the library (``make_planner``, the CLI, sweeps, reproduce) comes from here.
+    Every default W of the library (``make_planner``, the CLI, sweeps, reproduce) comes from here; with it,
+    the waves grow as :data:`DEFAULT_WAVE_GROWTH` says (:func:`make_planner`).
     """
     return max(1, n_iterations // IN_FLIGHT_DIVISOR)
 
@@ -47,7 +51,9 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     """A planner by name for ``model``, with the paper's preset for the model (Table I).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
-    ``in_flight`` sets ``simulations_in_flight`` (default: :func:`default_in_flight`, the batched mode; 1 is exact).
+    ``in_flight`` sets ``simulations_in_flight`` (default: :func:`default_in_flight` with
+    :data:`DEFAULT_WAVE_GROWTH`, the batched mode; an explicit W runs fixed waves of W unless ``wave_growth`` is
+    passed too; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
     ``filter``: the filter of the planner's belief MDP G (MCTS; default ``EKF(model)``); pass the run's
     filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
@@ -62,6 +68,8 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = cfg.n_iterations if iterations is None else iterations
         w = in_flight if in_flight is not None else default_in_flight(n)
+        if in_flight is None and "wave_growth" not in dpw_changes:  # the batched default: W and its waves
+            dpw_changes = {**dpw_changes, "wave_growth": DEFAULT_WAVE_GROWTH}
         return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes), filter=filter,
                        rollout_policy=rollout_policy)
     if name == "mpc":
