@@ -86,7 +86,8 @@ def _save(path: str, settings: dict, order: list, totals: dict, times: dict, dis
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--variants", nargs="+", default=["w1", "default"], type=_variant)
+    ap.add_argument("--variants", nargs="*", default=["w1", "default"], type=_variant,
+                    help="variants to run (none: only the loaded ones are compared)")
     ap.add_argument("--iterations", type=int, default=2000)
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--steps", type=int, default=100)

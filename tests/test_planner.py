@@ -282,7 +282,7 @@ def test_no_edge_gets_more_children_than_sequential_dpw_allows(W, n):
 
 
 def test_in_flight_descents_to_actions_without_a_return_are_bounded():
-    # 1D preset at the initial belief, W = 100 (the default n // 20 at n = 2000), n = 1000. Before the in-flight
+    # 1D preset at the initial belief, W = 100 (the default n // 20 at n = 2000 before the cap of 20), n = 1000. Before the in-flight
     # rule one freshly unlocked root action took up to 38 of a wave's 100 descents (Q = 0 while in flight, with
     # all-negative returns). With the parent-value prior such an action looks average: measured 14 at most.
     cfg = DPWConfig.paper_1d(n_iterations=1000, depth=6, simulations_in_flight=100)
@@ -318,6 +318,16 @@ def test_reused_working_tree_gives_the_plans_of_fresh_storage():
     assert torch.equal(res.info["tree"].q.nan_to_num(), before.nan_to_num())
     planner.release()
     assert "_tree_cache" not in planner.__dict__
+
+
+def test_default_in_flight_is_n_over_20_capped_at_20():
+    from torchbamdp.experiments import DEFAULT_WAVE_GROWTH, default_in_flight, make_planner
+    assert [default_in_flight(n) for n in (1, 10, 20, 100, 399, 400, 1000, 2000)] == [1, 1, 1, 5, 19, 20, 20, 20]
+    model = tb.Scenario().make_model()
+    p = make_planner("mcts", model)  # the 1D preset, n = 2000
+    assert p.config.simulations_in_flight == 20 and p.config.wave_growth == DEFAULT_WAVE_GROWTH
+    assert make_planner("mcts", model, in_flight=1).config.simulations_in_flight == 1
+    assert make_planner("mcts", model, iterations=100).config.simulations_in_flight == 5
 
 
 def _schedule(n: int, W: int, g: float | None) -> list[int]:

@@ -216,7 +216,7 @@ def _run_args(r: argparse.ArgumentParser) -> None:
     r.add_argument("--iterations", type=_positive_int("--iterations"), default=None,
                    help="MCTS iterations per step (default: Table I, 2000 in 1D, 100 planar)")
     r.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
-                   help="MCTS simulations per tree batched together (default n // 20; 1 = MCTS.jl's exact "
+                   help="MCTS simulations per tree batched together (default min(n // 20, 20); 1 = MCTS.jl's exact "
                         "one-at-a-time semantics, slower)")
     r.add_argument("--seed", type=_seed(), default=0,
                    help="seed of the paired environment noise and of the planner (default 0)")
@@ -300,7 +300,7 @@ def _sweep_args(w: argparse.ArgumentParser) -> None:
     w.add_argument("--iterations", type=_positive_int("--iterations"), nargs="+", default=None,
                    help="MCTS iterations per step, one or more values (default: the sweep's, Table I)")
     w.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
-                   help="MCTS simulations in flight (default n // 20)")
+                   help="MCTS simulations in flight (default min(n // 20, 20))")
     w.add_argument("--seed", type=_seed(), default=0, help="seed (default 0)")
     w.add_argument("--out", default=None, help="folder for the result table (one CSV per sweep run, named like "
                                                 "its log folder) and the sweep's MCAP folder (default: no table, "

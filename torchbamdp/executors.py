@@ -37,7 +37,7 @@ class PlannerSpec:
         label: the name in tables and figures (``"MPC"``, ``"MCTS n=2000"``, ``"MPC swapped x0"``).
         planner: ``"mcts"``, ``"mpc"`` or ``"rollout"`` (:func:`~torchbamdp.experiments.make_planner`).
         iterations: MCTS iterations per step (None: the model's Table I preset).
-        in_flight: MCTS simulations in flight per tree (None: n // 20).
+        in_flight: MCTS simulations in flight per tree (None: ``experiments.default_in_flight``, min(n // 20, 20)).
         mpc: :class:`~torchbamdp.planners.MPCConfig` fields changed from the baseline's.
         dpw: :class:`~torchbamdp.planners.DPWConfig` fields changed from the preset.
         order: the closed loop's order (``"propagate-first"`` or the literal Algorithm 1, ``"paper"``).

@@ -30,7 +30,14 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 
 
 IN_FLIGHT_DIVISOR = 20
-"""The batched mode's default: W = max(1, n // IN_FLIGHT_DIVISOR) simulations in flight per tree."""
+"""The batched mode's default: W = max(1, min(n // IN_FLIGHT_DIVISOR, IN_FLIGHT_MAX)) simulations in flight."""
+
+IN_FLIGHT_MAX = 20
+"""The batched mode's largest default W. Measured at n = 2000 (1D, sigma 1, 10 paired trials x 100 steps,
+``scripts/paired_closed_loop.py``; docs/results.md, "Batched (default W) against exact (W = 1)"): against exact
+W = 1, W = 20 collected -109 +- 157 (within one standard error), W = 50 -218 +- 120 (1.8 SE), W = 100 (the
+previous default n // 20) -486 +- 216; waves growing to 100 (``DPWConfig.wave_growth`` 0.1-0.5) -341 to -554.
+Below n = 400 the default is n // 20 as before (n = 100: W = 5 was within one SE of W = 1)."""
 
 DEFAULT_WAVE_GROWTH: float | None = None
 """The batched mode's default ``DPWConfig.wave_growth`` (with the default W; None: fixed waves of W)."""
@@ -42,7 +49,7 @@ def default_in_flight(n_iterations: int) -> int:
     Every default W of the library (``make_planner``, the CLI, sweeps, reproduce) comes from here; with it,
     the waves grow as :data:`DEFAULT_WAVE_GROWTH` says (:func:`make_planner`).
     """
-    return max(1, n_iterations // IN_FLIGHT_DIVISOR)
+    return max(1, min(n_iterations // IN_FLIGHT_DIVISOR, IN_FLIGHT_MAX))
 
 
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
