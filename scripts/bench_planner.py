@@ -2,15 +2,15 @@
 
     cd /work/main && python scripts/bench_planner.py | tee /tmp/bench_planner.txt   # full run (<= ~13 min, 1 thread)
     python scripts/bench_planner.py --quick                                        # fewer repeats, tighter skips
-    python scripts/bench_planner.py --one 1d:2000:100:30                           # one configuration (a child)
-    python scripts/bench_planner.py --one 1d:2000:100:30:torch:state               # ... descent kernel, roll-out mode
+    python scripts/bench_planner.py --one 1d:2000:20:30                           # one configuration (a child)
+    python scripts/bench_planner.py --one 1d:2000:20:30:torch:state               # ... descent kernel, roll-out mode
     python scripts/bench_planner.py --compile-times                                # numba kernel cold/warm load
     python scripts/bench_planner.py --inductor-compile-times                       # compiled steps cold/warm
-    python scripts/bench_planner.py --one 1d:2000:100:30:numba:belief:compiled     # ... with TORCHBAMDP_COMPILE=1
-    python scripts/bench_planner.py --one 1d:2000:100:30:numba:belief:compiled:g0.2  # ... DPWConfig.wave_growth 0.2
+    python scripts/bench_planner.py --one 1d:2000:20:30:numba:belief:compiled     # ... with TORCHBAMDP_COMPILE=1
+    python scripts/bench_planner.py --one 1d:2000:20:30:numba:belief:compiled:g0.2  # ... DPWConfig.wave_growth 0.2
     python scripts/bench_planner.py --seq 1d:200                                   # one sequential numpy config
     python scripts/bench_planner.py --split                                        # wave split only
-    python scripts/bench_planner.py --compiled-rollout 1d:2000:100:30              # eager vs compiled roll-out
+    python scripts/bench_planner.py --compiled-rollout 1d:2000:20:30              # eager vs compiled roll-out
 
 Measured, with torch.set_num_threads(1) (and OMP/MKL threads 1): milliseconds per planning step per tree = the
 wall time of one ``MCTSDPW.plan(belief, generator=torch.Generator().manual_seed(k))`` call divided by B, median
@@ -57,15 +57,17 @@ ROOT = HERE.parent
 
 PRESETS = {"1d": ("double-integrator", "paper_1d"), "planar": ("planar-manipulation", "paper_planar")}
 
-# (preset, n, W, B, descent, rollout_mode, compiled): W=1 is the exact semantics; W = n // 20 the default batched
-# mode; compiled = TORCHBAMDP_COMPILE=1 in that row's process (the compiled expansion and roll-out steps).
-CONFIGS = [("1d", 2000, 100, 30, "numba", "belief", False), ("1d", 2000, 100, 30, "numba", "belief", True),
-           ("1d", 2000, 100, 1, "numba", "belief", False), ("1d", 2000, 100, 1, "numba", "belief", True),
+# (preset, n, W, B, descent, rollout_mode, compiled): W=1 is the exact semantics; W = min(n // 20, 20) the default
+# batched mode (torchbamdp.experiments.default_in_flight; 20 at n = 2000, 5 at n = 100), W = 100 at n = 2000 the
+# previous default (n // 20), kept for comparison; compiled = TORCHBAMDP_COMPILE=1 in that row's process.
+CONFIGS = [("1d", 2000, 20, 30, "numba", "belief", False), ("1d", 2000, 20, 30, "numba", "belief", True),
+           ("1d", 2000, 100, 30, "numba", "belief", True),
+           ("1d", 2000, 20, 1, "numba", "belief", False), ("1d", 2000, 20, 1, "numba", "belief", True),
            ("1d", 200, 1, 30, "numba", "belief", False), ("1d", 200, 1, 30, "numba", "belief", True),
-           ("1d", 2000, 100, 256, "numba", "belief", True), ("1d", 2000, 100, 30, "numba", "state", True),
+           ("1d", 2000, 20, 256, "numba", "belief", True), ("1d", 2000, 20, 30, "numba", "state", True),
            ("planar", 100, 5, 30, "numba", "belief", False), ("planar", 100, 5, 30, "numba", "belief", True),
            ("planar", 100, 5, 30, "numba", "state", False), ("planar", 100, 5, 30, "numba", "state", True),
-           ("1d", 2000, 100, 30, "torch", "belief", False)]
+           ("1d", 2000, 20, 30, "torch", "belief", False)]
 SEQ = [("1d", 200), ("1d", 2000), ("planar", 100)]
 
 
