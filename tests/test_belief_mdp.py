@@ -94,3 +94,29 @@ def test_one_validity_rule_for_beliefs():
     assert valid_moments(mean, cov).tolist() == expect
     assert valid_rows(Belief(mean, cov)).tolist() == expect == Belief(mean, cov).valid_rows().tolist()
     assert valid_gaussian_rows(mean, cov).tolist() == expect  # the closed loop's name for the same rule
+
+
+def test_a_row_whose_eigh_fails_gets_nan_not_an_exception(monkeypatch):
+    # Fig. mass2D at prior mass std 31.6 crashed a whole reproduction: torch.linalg.eigh did not converge on one
+    # ill-conditioned row of the batch. Simulated here: eigh raises for any matrix holding the marker value.
+    import torchbamdp.belief_mdp as bm
+    from torchbamdp.random import RowRNG
+    real = torch.linalg.eigh
+
+    def flaky(a, *args, **kw):
+        if bool((a == 12345.0).any()):
+            raise torch._C._LinAlgError("linalg.eigh: The algorithm failed to converge")
+        return real(a, *args, **kw)
+
+    monkeypatch.setattr(torch.linalg, "eigh", flaky)
+    cov = torch.eye(3, dtype=torch.float64).repeat(4, 1, 1)
+    cov[1] = torch.diag(torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64))  # not PSD: clipped spectrum
+    cov[2] = cov[1].clone()
+    cov[2, 0, 0] = 12345.0  # not PSD, and eigh "fails" on it
+    cov[3, 0, 0] = float("inf")  # not finite
+    mean = torch.zeros(4, 3, dtype=torch.float64)
+    s = bm.sample_gaussian(mean, cov, RowRNG.from_generator(torch.Generator().manual_seed(0), 4), (1,))
+    assert torch.isfinite(s[:2]).all() and torch.isnan(s[2]).all() and not torch.isfinite(s[3]).all()
+    z = RowRNG.from_generator(torch.Generator().manual_seed(0), 4).normal((1,), 3, dtype=torch.float64)
+    torch.testing.assert_close(s[0], z[0], rtol=1e-11, atol=1e-11)  # the identity factor (with its 1e-12 jitter)
+    assert s[1, 1] == 0.0  # the negative direction clipped to 0

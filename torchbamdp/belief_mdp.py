@@ -20,11 +20,32 @@ def _chol_psd(cov: Tensor) -> Tensor:
     eye = torch.eye(s, dtype=cov.dtype, device=cov.device)
     scale = torch.diagonal(cov, dim1=-2, dim2=-1).amax(-1).clamp_min(1.0)
     L, info = torch.linalg.cholesky_ex(cov + (1e-12 * scale)[:, None, None] * eye)
-    if bool((info > 0).any()):  # not PSD to working precision: clip the spectrum
-        w, v = torch.linalg.eigh(0.5 * (cov + cov.transpose(-1, -2)))
-        root = v * w.clamp_min(0).sqrt().unsqueeze(-2)
-        L = torch.where((info > 0)[:, None, None], root, L)
+    if bool((info > 0).any()):  # not PSD to working precision: clip the spectrum of those rows
+        rows = (info > 0).nonzero().squeeze(1)
+        L = L.index_put((rows,), _eig_root(0.5 * (cov[rows] + cov[rows].transpose(-1, -2))))
     return L
+
+
+def _eig_root(sym: Tensor) -> Tensor:
+    """V diag(sqrt(max(w, 0))) for symmetric (R, S, S) rows; NaN for a row that is not finite or whose eigh does not
+    converge (a wildly ill-conditioned, diverged belief: its child is then invalid, never an exception for the
+    batch; measured on the planar model at prior mass std 31.6, Fig. mass2D)."""
+    fin = torch.isfinite(sym).flatten(1).all(1)
+    eye = torch.eye(sym.shape[-1], dtype=sym.dtype, device=sym.device)
+    safe = torch.where(fin[:, None, None], sym, eye)
+    try:
+        w, v = torch.linalg.eigh(safe)
+        root = v * w.clamp_min(0).sqrt().unsqueeze(-2)
+    except RuntimeError:  # some row did not converge: one at a time, NaN for those that fail
+        parts = []
+        for r in range(safe.shape[0]):
+            try:
+                w, v = torch.linalg.eigh(safe[r])
+                parts.append(v * w.clamp_min(0).sqrt().unsqueeze(-2))
+            except RuntimeError:
+                parts.append(torch.full_like(safe[r], float("nan")))
+        root = torch.stack(parts)
+    return torch.where(fin[:, None, None], root, torch.full_like(root, float("nan")))
 
 
 def sample_gaussian(mean: Tensor, cov: Tensor, rng: RowRNG, tag: tuple[int, ...]) -> Tensor:
