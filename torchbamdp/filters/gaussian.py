@@ -293,7 +293,7 @@ class GaussianFilter(nn.Module):
         m = self.model
         sub = mean[:, m.x_dim:]  # unbounded parameters have infinite bounds
         if _few_cpu_rows(sub) and not sub.requires_grad:  # the same test in numpy (NaN inside, as below)
-            p, lo, hi = sub.numpy(), _np(m.param_lower), _np(m.param_upper)
+            p, (lo, hi) = sub.numpy(), self._bounds_numpy()
             if not ((p < lo) | (p > hi)).any():
                 return mean
         elif not bool(((sub < m.param_lower) | (sub > m.param_upper)).any()):
@@ -401,8 +401,23 @@ class GaussianFilter(nn.Module):
         if self.config.bound_mode != "none" and self._bounded:
             lo, hi = self._bound_tolerances()
             p = _np(mean)[:, self.model.x_dim:]
-            return bool(((p >= _np(lo)) & (p <= _np(hi))).all())
+            lo_n, hi_n = self._bounds_numpy(tolerances=True)
+            return bool(((p >= lo_n) & (p <= hi_n)).all())
         return True
+
+    def _bounds_numpy(self, tolerances: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(lower (P,), upper (P,)) as numpy arrays, the model's bounds or (``tolerances``) those of
+        :meth:`_bound_tolerances`, cached on the bound tensors' ids and versions (a numpy view of a tensor costs
+        four dispatches per call)."""
+        m = self.model
+        lo, hi = m.param_lower, m.param_upper
+        key = (id(lo), lo._version, id(hi), hi._version, tolerances)
+        cache = self.__dict__.setdefault("_bounds_np", {})
+        hit = cache.get(tolerances)
+        if hit is None or hit[0] != key:
+            a, b = self._bound_tolerances() if tolerances else (lo, hi)
+            hit = cache[tolerances] = (key, _np(a).copy(), _np(b).copy())
+        return hit[1], hit[2]
 
     def _bound_tolerances(self) -> tuple[Tensor, Tensor]:
         """(lower (P,), upper (P,)) of the fast input check, cached on the bound tensors' ids and versions: the bounds

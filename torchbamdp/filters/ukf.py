@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from ..models.base import Model
-from .gaussian import FilterConfig, GaussianFilter, _few_cpu_rows, _np, innovation
+from .gaussian import FilterConfig, GaussianFilter, _few_cpu_rows, innovation
 from .smallmat import cholesky, cholesky_all, solve_lower, solve_upper_t, sym
 
 __all__ = ["UKF", "UKFConfig", "merwe_weights", "sigma_points"]
@@ -216,7 +216,8 @@ class UKF(GaussianFilter):
             sub = flat[:, x:]
             if _few_cpu_rows(pts) and not sub.requires_grad:  # the same test in numpy for few rows
                 p = sub.numpy()
-                clamp = not ((p >= _np(m.param_lower)) & (p <= _np(m.param_upper))).all()
+                lo, hi = self._bounds_numpy()
+                clamp = not ((p >= lo) & (p <= hi)).all()
                 held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper) if clamp else sub
             else:
                 held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper)  # as clamp_state
