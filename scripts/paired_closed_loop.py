@@ -5,7 +5,7 @@
     python scripts/paired_closed_loop.py --variants default state --trials 10 --steps 50
 
 Variants (all on DPWConfig.paper_1d(n_iterations=--iterations)): ``default`` (the library's default W,
-:func:`torchbamdp.experiments.default_in_flight`, and its ``DEFAULT_WAVE_GROWTH``, uniform proposals, belief roll-out), ``w1`` (W = 1, MCTS.jl's
+:func:`torchbamdp.experiments.default_in_flight`, uniform proposals, belief roll-out), ``w1`` (W = 1, MCTS.jl's
 exact order), ``wK`` for any integer K (W = K), ``wKgG`` (W = K with ``wave_growth`` G, e.g. ``w100g0.1``), ``policy_first``, ``policy_gaussian`` (action proposals, default
 W), ``state`` (state-space roll-out, default W), ``rollout`` (the roll-out position controller alone).
 
@@ -28,7 +28,7 @@ import time
 import torch
 
 import torchbamdp as tb
-from torchbamdp.experiments import DEFAULT_WAVE_GROWTH, default_in_flight
+from torchbamdp.experiments import default_in_flight
 from torchbamdp.planners import DPWConfig, MCTSDPW, PositionController
 
 VARIANTS = ("default", "w1", "policy_first", "policy_gaussian", "state", "rollout")
@@ -45,8 +45,8 @@ def _variant(v: str) -> str:
 
 def make(variant: str, model, n: int, kp: float, kd: float, std: float):
     w = default_in_flight(n)
-    cfg = DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=w, wave_growth=DEFAULT_WAVE_GROWTH,
-                             rollout_kp=kp, rollout_kd=kd, proposal_std=std)
+    cfg = DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=w, rollout_kp=kp, rollout_kd=kd,
+                             proposal_std=std)
     if variant == "rollout":
         return PositionController(model, kp, kd)
     hit = re.fullmatch(_WK, variant)

@@ -321,11 +321,11 @@ def test_reused_working_tree_gives_the_plans_of_fresh_storage():
 
 
 def test_default_in_flight_is_n_over_20_capped_at_20():
-    from torchbamdp.experiments import DEFAULT_WAVE_GROWTH, default_in_flight, make_planner
+    from torchbamdp.experiments import default_in_flight, make_planner
     assert [default_in_flight(n) for n in (1, 10, 20, 100, 399, 400, 1000, 2000)] == [1, 1, 1, 5, 19, 20, 20, 20]
     model = tb.Scenario().make_model()
     p = make_planner("mcts", model)  # the 1D preset, n = 2000
-    assert p.config.simulations_in_flight == 20 and p.config.wave_growth == DEFAULT_WAVE_GROWTH
+    assert p.config.simulations_in_flight == 20 and p.config.wave_growth is None
     assert make_planner("mcts", model, in_flight=1).config.simulations_in_flight == 1
     assert make_planner("mcts", model, iterations=100).config.simulations_in_flight == 5
 

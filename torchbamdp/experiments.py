@@ -39,15 +39,11 @@ W = 1, W = 20 collected -109 +- 157 (within one standard error), W = 50 -218 +- 
 previous default n // 20) -486 +- 216; waves growing to 100 (``DPWConfig.wave_growth`` 0.1-0.5) -341 to -554.
 Below n = 400 the default is n // 20 as before (n = 100: W = 5 was within one SE of W = 1)."""
 
-DEFAULT_WAVE_GROWTH: float | None = None
-"""The batched mode's default ``DPWConfig.wave_growth`` (with the default W; None: fixed waves of W)."""
-
-
 def default_in_flight(n_iterations: int) -> int:
     """The default number of MCTS simulations in flight per tree for n simulations (the batched mode).
 
-    Every default W of the library (``make_planner``, the CLI, sweeps, reproduce) comes from here; with it,
-    the waves grow as :data:`DEFAULT_WAVE_GROWTH` says (:func:`make_planner`).
+    Every default W of the library (``make_planner``, the CLI, sweeps, reproduce) comes from here (fixed waves
+    of W: ``DPWConfig.wave_growth`` did not help, :data:`IN_FLIGHT_MAX`).
     """
     return max(1, min(n_iterations // IN_FLIGHT_DIVISOR, IN_FLIGHT_MAX))
 
@@ -58,9 +54,7 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     """A planner by name for ``model``, with the paper's preset for the model (Table I).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
-    ``in_flight`` sets ``simulations_in_flight`` (default: :func:`default_in_flight` with
-    :data:`DEFAULT_WAVE_GROWTH`, the batched mode; an explicit W runs fixed waves of W unless ``wave_growth`` is
-    passed too; 1 is exact).
+    ``in_flight`` sets ``simulations_in_flight`` (default: :func:`default_in_flight`, the batched mode; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
     ``filter``: the filter of the planner's belief MDP G (MCTS; default ``EKF(model)``); pass the run's
     filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
@@ -75,8 +69,6 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = cfg.n_iterations if iterations is None else iterations
         w = in_flight if in_flight is not None else default_in_flight(n)
-        if in_flight is None and "wave_growth" not in dpw_changes:  # the batched default: W and its waves
-            dpw_changes = {**dpw_changes, "wave_growth": DEFAULT_WAVE_GROWTH}
         return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes), filter=filter,
                        rollout_policy=rollout_policy)
     if name == "mpc":

@@ -385,12 +385,13 @@ class GaussianFilter(nn.Module):
         """:meth:`_values_ok` for a few CPU rows, on numpy views of the same memory: the same criteria
         (:func:`_psd_fast_rows`'s finite / symmetric / shifted-Cholesky test, then the bound tolerances), in about
         a dozen numpy calls of ~1 us instead of ~20 torch calls of 2-4 us (what a B = 1 step paid for its checks)."""
-        c = _np(cov)
-        if not np.isfinite(c).all() or not np.isfinite(_np(mean)).all() or not np.isfinite(_np(u)).all() or \
+        c, mn = _np(cov), _np(mean)
+        if not np.isfinite(c).all() or not np.isfinite(mn).all() or not np.isfinite(_np(u)).all() or \
                 (o is not None and not np.isfinite(_np(o)).all()):
             return False
         n = c.shape[-1]
-        up = c[:, _triu(n)[0], _triu(n)[1]]
+        iu, ju = _triu(n)
+        up = c[:, iu, ju]
         scale = np.maximum(np.abs(up).max(-1), 1.0)  # (B,) max |a_ij| over i <= j, at least 1
         if n > 1 and not (np.abs(c - c.transpose(0, 2, 1)).max((-2, -1)) <= 1e-9 * scale).all():
             return False
@@ -399,8 +400,7 @@ class GaussianFilter(nn.Module):
         except np.linalg.LinAlgError:
             return False
         if self.config.bound_mode != "none" and self._bounded:
-            lo, hi = self._bound_tolerances()
-            p = _np(mean)[:, self.model.x_dim:]
+            p = mn[:, self.model.x_dim:]
             lo_n, hi_n = self._bounds_numpy(tolerances=True)
             return bool(((p >= lo_n) & (p <= hi_n)).all())
         return True

@@ -84,6 +84,9 @@ class DPWConfig:
             miss up to W - 1 returns whatever the tree's size: most of them in the first waves, where each
             return moves the statistics most. The schedule depends only on k, never on the rows, so rows
             stay independent of B. Costs more waves: about 1/g (1 + ln(g W)) + (n - W/g) / W instead of n / W.
+            Measured (1D, n = 2000, W = 100, g in {0.1, 0.2, 0.5}, 10 paired trials x 100 steps): no better than
+            fixed waves of 100 against exact W = 1 (docs/results.md): the late waves' size is what costs reward,
+            so the default batched mode caps W instead (``experiments.default_in_flight``).
         descent: the kernel that runs a wave's descents: ``"numba"`` (one compiled CPU loop over all B
             trees and W descents), ``"torch"`` (tensor operations over B per level: any device, the
             reference), ``"auto"`` (default): numba for CPU tensors when numba imports, else torch. Both give

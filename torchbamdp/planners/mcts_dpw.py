@@ -628,7 +628,7 @@ class MCTSDPW:
         tables = tuple(torch.tensor(x, dtype=dt, device=dev) for x in _count_tables(
             n_iter, float(cfg.k_action), float(cfg.alpha_action), float(cfg.k_state), float(cfg.alpha_state)))
 
-        tree = self._working_tree(B, n_iter, S, U, Ka, Ks, dt, dev, keep=not return_tree)
+        tree_key, tree = self._working_tree(B, n_iter, S, U, Ka, Ks, dt, dev, reuse=not return_tree)
         base = tree.base
         tree.mean[base] = belief.mean
         tree.cov[base] = belief.cov
@@ -658,32 +658,27 @@ class MCTSDPW:
             it += w
             wave_no += 1
         out = self._result(tree, belief, it, void, torch.stack(unreturned, 1), t_start, return_tree)
-        pend = self.__dict__.pop("_pending_tree", None)
-        if pend is not None and pend[1] is tree:  # the result holds no view of it: keep it for the next call
-            self.__dict__["_tree_cache"] = pend
+        if not return_tree:  # the result holds no view of the tree: keep it for the next call
+            self.__dict__["_tree_cache"] = (tree_key, tree)
         return out
 
-    def _working_tree(self, B: int, n_iter: int, S: int, U: int, Ka: int, Ks: int, dt, dev, *, keep: bool
-                      ) -> SearchTree:
-        """The working tree of this call: the one kept from the previous call when the shapes match (reset in
-        place), else a fresh one, kept for the next call when ``keep`` (not when the caller gets views of it:
-        ``return_tree``). :meth:`release` drops the kept tree."""
+    def _working_tree(self, B: int, n_iter: int, S: int, U: int, Ka: int, Ks: int, dt, dev, *, reuse: bool
+                      ) -> tuple[tuple, SearchTree]:
+        """(shape key, the working tree of this call): with ``reuse``, the tree kept from the previous call when
+        the shapes match (taken out of the cache while in use, reset in place), else a fresh one. ``_plan``
+        keeps it for the next call unless the caller got views of it (``return_tree``); :meth:`release` drops
+        it."""
         key = (B, n_iter, S, U, Ka, Ks, dt, torch.device(dev))
         hit = self.__dict__.get("_tree_cache")
-        if keep and hit is not None and hit[0] == key:
-            self.__dict__.pop("_tree_cache")  # not shared while in use (a re-entrant call gets its own)
-            tree = hit[1].reset()
-        else:
-            tree = SearchTree.empty(B, n_iter, S, U, Ka, Ks, dtype=dt, device=dev)
-        if keep:
-            self.__dict__["_pending_tree"] = (key, tree)
-        return tree
+        if reuse and hit is not None and hit[0] == key:
+            del self.__dict__["_tree_cache"]  # a re-entrant call meanwhile gets its own
+            return key, hit[1].reset()
+        return key, SearchTree.empty(B, n_iter, S, U, Ka, Ks, dtype=dt, device=dev)
 
     def release(self) -> None:
         """Drop the working tree kept between :meth:`plan` calls (B * (n + 2) nodes; ~170 MB at B = 30,
         n = 2000 in 1D), e.g. before planning with other shapes for a long time."""
         self.__dict__.pop("_tree_cache", None)
-        self.__dict__.pop("_pending_tree", None)
 
     def _result(self, tree: SearchTree, belief: Belief, it: int, void: Tensor, unreturned: Tensor, t_start: float,
                 return_tree: bool) -> PlanResult:
