@@ -170,3 +170,44 @@ def test_long_running_cli_commands_compile_by_default(monkeypatch):
     assert cli.main(["inspect", "x"]) == 0 and seen["inspect"] is None
     monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
     assert cli.main(["run"]) == 0 and seen["run"] == "0"
+
+
+_LOOP_PROGRAM = """
+import sys, torch
+from torch._higher_order_ops.while_loop import while_loop
+from torch._dynamo.utils import counters
+from torchbamdp.planners._compiled_rollout import INDUCTOR_OPTIONS
+c0 = float(sys.argv[1])
+def run(x):
+    return while_loop(lambda t, x: t < 5, lambda t, x: (t + 1, x * c0 + 1.0),
+                      (torch.zeros((), dtype=torch.int64), x))[1]
+x = torch.ones(3, dtype=torch.float64)
+out = torch.compile(run, options=INDUCTOR_OPTIONS)(x)
+print(repr(float(out[0])), counters["inductor"]["fxgraph_cache_hit"], counters["inductor"]["fxgraph_cache_miss"])
+"""
+
+
+@pytest.mark.slow
+def test_the_cached_rollout_loop_is_keyed_by_its_body(tmp_path):
+    # INDUCTOR_OPTIONS marks while_loop cacheable in inductor's on-disk cache (torch bypasses the cache for
+    # higher-order ops): a second process loads the loop, and a loop whose body differs compiles its own graph
+    # (the cache key hashes the body) and computes its own numbers.
+    import os
+    import subprocess
+    import sys
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}
+
+    def run(c):
+        out = subprocess.run([sys.executable, "-c", _LOOP_PROGRAM, str(c)], env=env, capture_output=True,
+                             text=True, check=True).stdout.split()
+        return float(out[0]), int(out[1]), int(out[2])
+
+    def exact(c):
+        x = 1.0
+        for _ in range(5):
+            x = x * c + 1.0
+        return x
+
+    assert run(0.5) == (exact(0.5), 0, 1)  # compiled and written
+    assert run(0.5) == (exact(0.5), 1, 0)  # loaded
+    assert run(0.25) == (exact(0.25), 0, 1)  # another body: compiled again, its own value

@@ -47,8 +47,9 @@ def _mix_int(z: int) -> int:
     return z - (1 << 64) if z >= (1 << 63) else z
 
 
-def _tag_key(tag: tuple[int, ...]) -> int:
-    h = 0x1234567
+def _tag_key(tag: tuple[int, ...], h: int = 0x1234567) -> int:
+    """The int64 key of a tag (a tuple of ints), hashed element by element; ``h`` continues from the key of a
+    prefix: ``_tag_key(b, _tag_key(a)) == _tag_key(a + b)``."""
     for t in tag:
         h = _mix_int(h + int(t) * 0x9E3779B97F4A7C15 + 1)
     return h

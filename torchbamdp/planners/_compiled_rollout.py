@@ -1,7 +1,11 @@
 """Compiled belief-MDP steps for :class:`~torchbamdp.planners.MCTSDPW` (``TORCHBAMDP_COMPILE=1``).
 
 Two side-effect-free step functions of tensors, each wrapped once in ``torch.compile`` with the row dimension
-marked dynamic (one graph for every wave size, B and W) and called once per step (never unrolled):
+marked dynamic (one graph for every wave size, B and W), never unrolled. With the position controller as the
+roll-out policy (the paper's, and every preset's) a whole roll-out is **one compiled call**: the step inside a
+``while_loop`` (a loop in the compiled code around the one step graph, the step index and gamma^t read from
+tables by t); another roll-out policy acts outside the graph, so its roll-out calls the step graph once per
+step. The expansion G calls the belief step once. Inductor's settings are :data:`INDUCTOR_OPTIONS`.
 
 * the **belief step** (the roll-out step and, with the action given, the expansion's G): the roll-out
   policy's action (a :class:`PositionController`'s gains passed in, or an action computed outside), the
@@ -60,6 +64,22 @@ __all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", 
 BELIEF_ROLLOUT_MAX_STATE = 4
 
 
+#: Inductor settings of the compiled steps (``torch.compile(options=...)``). The per-call cost of a small step
+#: is inductor's Python wrapper, not its kernels, so: no size/stride/alignment asserts on the inputs (dynamo's
+#: guards already check them; inside the roll-out loop they re-checked every step), stacks and cats as
+#: pointwise loads (no staging buffer and alias view per stacked entry: ~40 fewer allocations per 1D step),
+#: and the roll-out's ``while_loop`` marked cacheable in inductor's on-disk FX graph cache (torch 2.13 bypasses
+#: the cache for every higher-order op; the key hashes the loop's body graphs too: a changed body misses the
+#: cache, checked with a body constant changed between processes), so a warm process loads it instead of
+#: compiling it again (~30-60 s here). Measured: docs/benchmarks.md, "Session 5".
+INDUCTOR_OPTIONS: dict = {
+    "size_asserts": False,
+    "alignment_asserts": False,
+    "force_pointwise_cat": True,
+    "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.while_loop": torch.__version__},
+}
+
+
 def compile_requested() -> bool:
     """True when the environment asks for the compiled steps: ``TORCHBAMDP_COMPILE=1``."""
     return os.environ.get("TORCHBAMDP_COMPILE", "0").strip() not in ("", "0", "false", "False", "no")
@@ -97,7 +117,9 @@ def row_normals(keys: Tensor, tag_keys: Tensor, ns: tuple[int, ...], dtype: torc
 
 
 def _box_muller_aten(u1: Tensor, u2: Tensor) -> Tensor:
-    return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)
+    # the same operations as sqrt(-2 log u1) * cos(2 pi u2), in place on two fresh tensors (2 allocations, not 6)
+    out = torch.log(u1).mul_(-2.0).sqrt_()
+    return out.mul_(torch.mul(u2, 2.0 * math.pi).cos_())
 
 
 # A plain operator definition (no ``torch.library.custom_op``): that wrapper's autograd and redispatch layers
@@ -241,9 +263,18 @@ class CompiledRollout:
         self._gold = gold_table(2 * max(m.s_dim, m.z_dim), m.device)
         # Static shapes except the row dimension (and the step table's length), marked dynamic at the first call
         # (``dynamic=True`` would also make the state size and the closure's indices symbolic: slower code)
-        wrap = (lambda fn: torch.compile(fn, dynamic=None)) if compile else (lambda fn: fn)
-        self._belief_fn = wrap(self._make_belief_step())
-        self._state_fn = wrap(self._make_state_step())
+        opts = dict(INDUCTOR_OPTIONS)
+        if os.environ.get("TORCHBAMDP_INDUCTOR_OPTIONS"):  # benchmarks: other inductor settings, as JSON
+            import json
+            opts.update(json.loads(os.environ["TORCHBAMDP_INDUCTOR_OPTIONS"]))
+        wrap = (lambda fn: torch.compile(fn, dynamic=None, options=opts or None)) if compile else (lambda fn: fn)
+        belief_step, state_step = self._make_belief_step(), self._make_state_step()
+        self._belief_fn = wrap(belief_step)
+        self._state_fn = wrap(state_step)
+        # The whole roll-out of the position controller as one call: the same step in a ``while_loop`` (one
+        # graph for the step, looped inside the compiled code, not unrolled: the compile costs one step's)
+        self._belief_loop_fn = wrap(self._make_loop(belief_step, state=False))
+        self._state_loop_fn = wrap(self._make_loop(state_step, state=True))
         self._marked = set()
 
     @staticmethod
@@ -259,10 +290,12 @@ class CompiledRollout:
         ``MCTSDPW._pessimistic`` computes it."""
         m, g = self.planner.model, self.gamma
         U = m.u_dim
-        bits = [[float((k >> j) & 1) for j in range(U)] for k in range(2 ** U)]
 
         def pess(mean: Tensor, k: Tensor) -> Tensor:
-            corners = (2.0 * torch.tensor(bits, dtype=mean.dtype, device=mean.device) - 1.0) * m.u_max
+            # the 2^U corners of the action box; computed, not a tensor literal (a constant tensor inside the
+            # roll-out's while_loop body reaches inductor's kernel as None in torch 2.13)
+            c = torch.arange(2 ** U, device=mean.device).unsqueeze(1) >> torch.arange(U, device=mean.device)
+            corners = (2.0 * (c & 1).to(mean.dtype) - 1.0) * m.u_max
             R = mean.shape[1]
             r = m.reward(mean.T.repeat_interleave(2 ** U, 0), corners.repeat(R, 1)).view(R, 2 ** U).amin(1)
             kf = k.to(mean.dtype)
@@ -375,6 +408,45 @@ class CompiledRollout:
 
         return state_step
 
+    @staticmethod
+    def _make_loop(step, *, state: bool):
+        """fn(..., horizon () int64, discs (T,), ...) -> the carried values after ``horizon`` calls of ``step``
+        (the belief or state step) with t = 0, 1, ..., the discount gamma^t read from ``discs`` at t: a
+        ``while_loop`` over the step, so a roll-out is one compiled call instead of one per step (each call's
+        fixed overhead, ~0.1-0.3 ms on this CPU, was most of a small wave's roll-out). The step and its
+        arithmetic are those of the per-step calls (used for any other roll-out policy, which acts outside the
+        graph between steps)."""
+        from torch._higher_order_ops.while_loop import while_loop
+
+        if state:
+            def state_loop(s, u_in, use_pol, kp, kd, keys, tk, horizon, discs, steps, ret, alive, lq, gold):
+                def cond(t, s, ret, alive):
+                    return t < horizon
+
+                def body(t, s, ret, alive):
+                    s, ret, alive = step(s, u_in, use_pol, kp, kd, keys, tk, t,
+                                         discs.index_select(0, t.reshape(1))[0], steps, ret, alive, lq, gold)
+                    return t + 1, s, ret, alive
+
+                t0 = torch.zeros((), dtype=torch.int64, device=s.device)
+                return while_loop(cond, body, (t0, s, ret, alive))[1:]
+            return state_loop
+
+        def belief_loop(mean, cov, u_in, use_pol, kp, kd, keys, tk, horizon, discs, steps, ret, alive, fb,
+                        lq, lr, Q, R, lb, ub, gold):
+            def cond(t, mean, cov, ret, alive, fb):
+                return t < horizon
+
+            def body(t, mean, cov, ret, alive, fb):
+                mean, cov, ret, alive, _, fb = step(
+                    mean, cov, u_in, use_pol, kp, kd, keys, tk, t, discs.index_select(0, t.reshape(1))[0],
+                    steps, ret, alive, fb, lq, lr, Q, R, lb, ub, gold)
+                return t + 1, mean, cov, ret, alive, fb
+
+            t0 = torch.zeros((), dtype=torch.int64, device=mean.device)
+            return while_loop(cond, body, (t0, mean, cov, ret, alive, fb))[1:]
+        return belief_loop
+
     # ---------------------------------------------------------------------------------------- calls
     def _scalar(self, v, dtype):
         """A cached 0-d tensor holding v (the step counter, the discount): data, never a recompile."""
@@ -429,7 +501,8 @@ class CompiledRollout:
                 return out
             return fn(*args)
 
-    _last = {"belief": (0, 1), "state": (0,)}  # arguments whose row dimension is the last
+    _last = {"belief": (0, 1), "state": (0,), "belief_loop": (0, 1), "state_loop": (0,)}
+    # (arguments whose row dimension is the last)
 
     def _belief(self, *args):
         # rows: mean, cov (last dim), u_in, keys, tk (the step table), steps, ret, alive, fb
@@ -438,6 +511,13 @@ class CompiledRollout:
     def _state(self, *args):
         # rows: s (last dim), u_in, keys, tk, steps, ret, alive
         return self._call("state", self._state_fn, (0, 1, 5, 6, 9, 10, 11), args)
+
+    def _belief_loop(self, *args):
+        # rows: as _belief; the discount table (position 9) is marked too (its length follows the horizon)
+        return self._call("belief_loop", self._belief_loop_fn, (0, 1, 2, 6, 7, 9, 10, 11, 12, 13), args)
+
+    def _state_loop(self, *args):
+        return self._call("state_loop", self._state_loop_fn, (0, 1, 5, 6, 8, 9, 10, 11), args)
 
     @staticmethod
     def _pad(*xs: Tensor) -> tuple[Tensor, ...]:
@@ -487,8 +567,10 @@ class CompiledRollout:
         fb = torch.zeros(Rp, dtype=torch.bool, device=dev)  # rows that needed a fallback in some step
         lq, lr, Q, Rm, lb, ub, gold = self._consts()
         js = (-1,) if state else (1, 2, 3)
-        tks = torch.tensor([[_tag_key(tag + (t,) + ((j,) if j >= 0 else ())) for j in js]
-                            for t in range(max(horizon, 2))], dtype=torch.int64, device=dev)
+        h0 = _tag_key(tag)  # the tag's prefix key, continued per step and draw (the same keys)
+        hts = [_tag_key((t,), h0) for t in range(max(horizon, 2))]
+        tks = torch.tensor([[ht if j < 0 else _tag_key((j,), ht) for j in js] for ht in hts], dtype=torch.int64,
+                           device=dev)
         # (max(horizon, 2), 1 or 3), indexed by t inside the graph (at least two rows: a size-1 dimension is
         # specialised by dynamo and would compile again)
         mT, cT = self._soa(mean, cov)
@@ -496,6 +578,14 @@ class CompiledRollout:
         # (dynamo's skip_guard_eval_unsafe stance for steps 1.. was measured: no gain beyond noise, not used)
         if self._pc:  # the controller's gains and the (unused) action input: the same for every step
             u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
+            hz, dtab = self._scalar(horizon, torch.int64), self._discount_table(horizon, dt)
+            if state:
+                mT, ret, alive = self._state_loop(mT, u_in, use_pol, kp, kd, keys, tks, hz, dtab, steps, ret,
+                                                  alive, lq, gold)
+            else:
+                mT, cT, ret, alive, fb = self._belief_loop(mT, cT, u_in, use_pol, kp, kd, keys, tks, hz, dtab,
+                                                           steps, ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
+            return (ret[:1] if pad else ret), (fb[:1] if pad else fb)
         for t in range(horizon):
             if not self._pc:  # another roll-out policy acts outside the graph, on batch-first views
                 u_in, use_pol, kp, kd = self._policy(mT.T, None if state else cT.permute(2, 0, 1), Rp)
@@ -507,6 +597,14 @@ class CompiledRollout:
                 mT, cT, ret, alive, _, fb = self._belief(mT, cT, u_in, use_pol, kp, kd, keys, tks, tt, discs[t],
                                                          steps, ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
         return (ret[:1] if pad else ret), (fb[:1] if pad else fb)
+
+    def _discount_table(self, horizon: int, dtype) -> Tensor:
+        """(max(horizon, 2),) the values of :meth:`_discounts` as one tensor (the loop graph reads gamma^t at t)."""
+        key = ("disc_table", max(horizon, 2), dtype)
+        d = self._t.get(key)
+        if d is None:
+            d = self._t[key] = torch.stack(self._discounts(max(horizon, 2), dtype)[:max(horizon, 2)])
+        return d
 
     def _discounts(self, horizon: int, dtype) -> list[Tensor]:
         """0-d tensors gamma^t for t < horizon, by repeated multiplication as the eager loop computes them."""
