@@ -5,7 +5,9 @@ marked dynamic (one graph for every wave size, B and W), never unrolled. With th
 roll-out policy (the paper's, and every preset's) a whole roll-out is **one compiled call**: the step inside a
 ``while_loop`` (a loop in the compiled code around the one step graph, the step index and gamma^t read from
 tables by t); another roll-out policy acts outside the graph, so its roll-out calls the step graph once per
-step. The expansion G calls the belief step once. Inductor's settings are :data:`INDUCTOR_OPTIONS`.
+step. The expansion G is the belief step with the action given; with the position controller it runs in the
+same compiled call as the roll-outs from the new children (:meth:`CompiledRollout.expand_rollout`: one call
+per wave). Inductor's settings are :data:`INDUCTOR_OPTIONS`.
 
 * the **belief step** (the roll-out step and, with the action given, the expansion's G): the roll-out
   policy's action (a :class:`PositionController`'s gains passed in, or an action computed outside), the
@@ -273,7 +275,9 @@ class CompiledRollout:
         self._state_fn = wrap(state_step)
         # The whole roll-out of the position controller as one call: the same step in a ``while_loop`` (one
         # graph for the step, looped inside the compiled code, not unrolled: the compile costs one step's)
-        self._belief_loop_fn = wrap(self._make_loop(belief_step, state=False))
+        belief_loop = self._make_loop(belief_step, state=False)
+        self._belief_loop_fn = wrap(belief_loop)
+        self._expand_loop_fn = wrap(self._make_expand_loop(belief_step, belief_loop))
         self._state_loop_fn = wrap(self._make_loop(state_step, state=True))
         self._marked = set()
 
@@ -447,6 +451,29 @@ class CompiledRollout:
             return while_loop(cond, body, (t0, mean, cov, ret, alive, fb))[1:]
         return belief_loop
 
+    @staticmethod
+    def _make_expand_loop(step, loop):
+        """fn(mean, cov, u, ...) -> (G's new mean (S, R), cov (S, S, R), reward (R,), valid (R,), the roll-out's
+        return from the new belief for ``steps`` (0 where not valid) (R,), needs_eager (R,)): the expansion G (the
+        belief step with the action given, at the tag keys ``tk_g``) and the position controller's roll-out
+        from its result (the ``while_loop`` of :meth:`_make_loop`, tag keys ``tk_r``) in one compiled call."""
+        def expand_loop(mean, cov, u, u0, kp, kd, keys, tk_g, tk_r, horizon, discs, steps, lq, lr, Q, R, lb, ub,
+                        gold):
+            dt = mean.dtype
+            t0 = torch.zeros((), dtype=torch.int64, device=mean.device)
+            nm, nc, _, ok, r, fb = step(
+                mean, cov, u, torch.zeros((), dtype=torch.bool, device=mean.device), kp, kd, keys, tk_g, t0,
+                torch.ones((), dtype=dt, device=mean.device), torch.ones_like(steps),
+                torch.zeros(steps.shape, dtype=dt, device=mean.device), torch.ones_like(steps, dtype=torch.bool),
+                torch.zeros_like(steps, dtype=torch.bool), lq, lr, Q, R, lb, ub, gold)
+            s_r = torch.where(ok, steps, torch.zeros_like(steps))
+            _, _, ret, _, fb_r = loop(
+                nm, nc, u0, torch.ones((), dtype=torch.bool, device=mean.device), kp, kd, keys, tk_r, horizon,
+                discs, s_r, torch.zeros(steps.shape, dtype=dt, device=mean.device), torch.ones_like(ok),
+                torch.zeros_like(ok), lq, lr, Q, R, lb, ub, gold)
+            return nm, nc, r, ok, ret, fb | fb_r
+        return expand_loop
+
     # ---------------------------------------------------------------------------------------- calls
     def _scalar(self, v, dtype):
         """A cached 0-d tensor holding v (the step counter, the discount): data, never a recompile."""
@@ -501,7 +528,7 @@ class CompiledRollout:
                 return out
             return fn(*args)
 
-    _last = {"belief": (0, 1), "state": (0,), "belief_loop": (0, 1), "state_loop": (0,)}
+    _last = {"belief": (0, 1), "state": (0,), "belief_loop": (0, 1), "state_loop": (0,), "expand_loop": (0, 1)}
     # (arguments whose row dimension is the last)
 
     def _belief(self, *args):
@@ -518,6 +545,10 @@ class CompiledRollout:
 
     def _state_loop(self, *args):
         return self._call("state_loop", self._state_loop_fn, (0, 1, 5, 6, 8, 9, 10, 11), args)
+
+    def _expand_loop(self, *args):
+        # rows: mean, cov (last dim), u, u0, keys, the roll-out's step table tk_r, the discounts, steps
+        return self._call("expand_loop", self._expand_loop_fn, (0, 1, 2, 3, 6, 8, 10, 11), args)
 
     @staticmethod
     def _pad(*xs: Tensor) -> tuple[Tensor, ...]:
@@ -551,6 +582,46 @@ class CompiledRollout:
             nm, nc, ok, r, fb = nm[:1], nc[:1], ok[:1], r[:1], fb[:1]
         return nm.contiguous(), nc.contiguous(), r, ok, fb
 
+    @property
+    def fused_expansion(self) -> bool:
+        """True when :meth:`expand_rollout` applies: the expansion and the belief roll-out both compiled and the
+        roll-out policy the position controller (acting inside the graph)."""
+        return self.belief_graph and self.belief_rollout and self._pc
+
+    def _step_table(self, tag: tuple[int, ...], horizon: int, js: tuple[int, ...]) -> Tensor:
+        """(max(horizon, 2), len(js)) int64: the tag keys of ``tag + (t, j)`` (``tag + (t,)`` for j < 0) for
+        t < max(horizon, 2) (at least two rows: a size-1 dimension is specialised by dynamo and would compile
+        again)."""
+        h0 = _tag_key(tag)  # the tag's prefix key, continued per step and draw (the same keys)
+        hts = [_tag_key((t,), h0) for t in range(max(horizon, 2))]
+        return torch.tensor([[ht if j < 0 else _tag_key((j,), ht) for j in js] for ht in hts], dtype=torch.int64,
+                            device=self.planner.model.device)
+
+    def expand_rollout(self, mean: Tensor, cov: Tensor, u: Tensor, keys: Tensor, tag: tuple[int, ...],
+                       steps: Tensor, rollout_tag: tuple[int, ...]):
+        """:meth:`expand` then :meth:`rollout` from its new beliefs (for ``steps`` where the new belief is
+        valid, 0 steps elsewhere) in one compiled call: (new mean (R, S) (the parent's where invalid), new cov,
+        reward (R,), valid (R,), roll-out return (R,), needs_eager (R,): rows that needed an eager fallback in
+        G or in a live roll-out step; redo both for them). Only when :attr:`fused_expansion`."""
+        R, dt, dev = mean.shape[0], mean.dtype, mean.device
+        pad = R == 1
+        if pad:
+            mean, cov, u, keys, steps = self._pad(mean, cov, u, keys, steps)
+        Rp = mean.shape[0]
+        horizon = int(steps.max()) if steps.numel() else 0
+        tk_g = torch.tensor([[_tag_key(tag + (j,)) for j in (1, 2, 3)]] * 2, dtype=torch.int64, device=dev)
+        tk_r = self._step_table(rollout_tag, horizon, (1, 2, 3))
+        u0, _, kp, kd = self._policy(mean, None, Rp)
+        mT, cT = self._soa(mean, cov)
+        lq, lr, Q, Rm, lb, ub, gold = self._consts()
+        nm, nc, r, ok, ret, fb = self._expand_loop(
+            mT, cT, u, u0, kp, kd, keys, tk_g, tk_r, self._scalar(horizon, torch.int64),
+            self._discount_table(horizon, dt), steps, lq, lr, Q, Rm, lb, ub, gold)
+        nm, nc = nm.T, nc.permute(2, 0, 1)
+        if pad:
+            nm, nc, r, ok, ret, fb = nm[:1], nc[:1], r[:1], ok[:1], ret[:1], fb[:1]
+        return nm.contiguous(), nc.contiguous(), r, ok, ret, fb
+
     def rollout(self, mean: Tensor, cov: Tensor | None, steps: Tensor, keys: Tensor, tag: tuple[int, ...],
                 horizon: int, state: bool = False) -> tuple[Tensor, Tensor]:
         """(discounted return (R,), needs_eager (R,) bool: rows that needed an eager fallback in some live step)
@@ -566,13 +637,7 @@ class CompiledRollout:
         alive = torch.ones(Rp, dtype=torch.bool, device=dev)
         fb = torch.zeros(Rp, dtype=torch.bool, device=dev)  # rows that needed a fallback in some step
         lq, lr, Q, Rm, lb, ub, gold = self._consts()
-        js = (-1,) if state else (1, 2, 3)
-        h0 = _tag_key(tag)  # the tag's prefix key, continued per step and draw (the same keys)
-        hts = [_tag_key((t,), h0) for t in range(max(horizon, 2))]
-        tks = torch.tensor([[ht if j < 0 else _tag_key((j,), ht) for j in js] for ht in hts], dtype=torch.int64,
-                           device=dev)
-        # (max(horizon, 2), 1 or 3), indexed by t inside the graph (at least two rows: a size-1 dimension is
-        # specialised by dynamo and would compile again)
+        tks = self._step_table(tag, horizon, (-1,) if state else (1, 2, 3))  # indexed by t inside the graph
         mT, cT = self._soa(mean, cov)
         discs = self._discounts(horizon, dt)
         # (dynamo's skip_guard_eval_unsafe stance for steps 1.. was measured: no gain beyond noise, not used)

@@ -510,11 +510,15 @@ class MCTSDPW:
         rng = RowRNG(rng_w.keys.view(B, -1)[:, :w].reshape(-1)[idx])
         u = t.actions[ef, es]
         pm, pc = t.mean[ef], t.cov[ef]
-        m1, c1, r1, ok = self._generate_checked(pm, pc, u, rng, (_TAG_EXPAND, wave_no))
         left = D - el - 1  # tree depth left below the child
+        steps = left if cfg.rollout_depth is None else torch.full_like(left, cfg.rollout_depth)
+        fused = self._expand_rollout_compiled(pm, pc, u, rng, wave_no, steps)
+        if fused is None:
+            m1, c1, r1, ok = self._generate_checked(pm, pc, u, rng, (_TAG_EXPAND, wave_no))
+        else:
+            m1, c1, r1, ok, v = fused
         t.mean[nf], t.cov[nf], t.reward[nf] = m1, c1, r1
         t.actions[nf] = self._propose(m1, c1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
-        steps = left if cfg.rollout_depth is None else torch.full_like(left, cfg.rollout_depth)
         bad = ~ok
         pess = torch.zeros_like(r1)
         if bool(bad.any()):
@@ -522,13 +526,40 @@ class MCTSDPW:
             t.terminal[nf] = bad
             t.tval[nf] = pess
         steps = torch.where(ok, steps, torch.zeros_like(steps))
-        v = self._rollout(m1, c1, steps, rng, wave_no)
+        if fused is None:
+            v = self._rollout(m1, c1, steps, rng, wave_no)
         v = torch.where(ok, v, pess)
         t.vsum[nf] = v
         t.vcnt[nf] = 1.0
         t.nchild_done.index_put_((ef, es), torch.ones_like(ef), accumulate=True)
         leaf[idx] = r1 + gamma * v
         return leaf.view(B, w)
+
+    def _expand_rollout_compiled(self, pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, wave_no: int,
+                                 steps: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None:
+        """G and the belief roll-out from its result in one compiled call (``TORCHBAMDP_COMPILE=1``, the
+        position controller as roll-out policy, belief roll-outs): (mean (R, S), cov, reward (R,), valid (R,),
+        roll-out return (R,) for ``steps`` where valid, 0 elsewhere), what :meth:`_generate_checked` and
+        :meth:`_rollout` compute one after the other; rows that needed an eager fallback are redone eagerly.
+        None when the fused call does not apply (the caller runs the two)."""
+        if self.config.rollout_mode != "belief":
+            return None
+        comp = self._compiled_rollout()
+        if comp is None or not comp.fused_expansion:
+            return None
+        out = self._compiled_call(comp, comp.expand_rollout, pm, pc, u, rng.keys, (_TAG_EXPAND, wave_no), steps,
+                                  (_TAG_ROLLOUT, wave_no))
+        if out is None:
+            return None
+        m1, c1, r1, ok, v, redo = out
+        if bool(redo.any()):  # one host read per wave; the rows that needed a fallback, eagerly (G, roll-out)
+            i = redo.nonzero().squeeze(1)
+            m1, c1, r1, ok, v = m1.clone(), c1.clone(), r1.clone(), ok.clone(), v.clone()
+            m1[i], c1[i], r1[i], ok[i] = self._generate_eager(pm[i], pc[i], u[i], rng[i], (_TAG_EXPAND, wave_no))
+            si = torch.where(ok[i], steps[i], torch.zeros_like(steps[i]))
+            hi = int(si.max())
+            v[i] = self._rollout_eager(m1[i], c1[i], si, rng[i], wave_no, hi) if hi > 0 else torch.zeros_like(v[i])
+        return m1, c1, r1, ok, v
 
     def _generate_checked(self, pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
                           ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
