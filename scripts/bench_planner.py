@@ -149,8 +149,11 @@ def run_one(spec: str, quick: bool, max_call_s: float) -> dict:
 
 
 def _shares(planner, belief, torch) -> dict:
-    """One instrumented call: shares of descents, roll-out, expansion (less its roll-out) and the rest."""
-    acc = {"descend": 0.0, "expand": 0.0, "rollout": 0.0}
+    """One instrumented call: shares of descents, roll-out, expansion (less its roll-out) and the rest. With the
+    compiled steps and the position controller, G and the roll-outs from the new children are one call
+    (``_expand_rollout_compiled``): that call counts as roll-out (it is mostly the roll-out's steps), so the
+    expansion share is then the rest of ``_expand`` (proposals, tree writes)."""
+    acc = {"descend": 0.0, "expand": 0.0, "rollout": 0.0, "expand_rollout_compiled": 0.0}
     orig = {k: getattr(planner, "_" + k) for k in acc}
 
     def wrap(k):
@@ -168,7 +171,7 @@ def _shares(planner, belief, torch) -> dict:
     total = time.perf_counter() - t
     for k in acc:
         delattr(planner, "_" + k)
-    rollout = acc["rollout"]
+    rollout = acc["rollout"] + acc["expand_rollout_compiled"]
     expand = acc["expand"] - min(rollout, acc["expand"])  # roll-outs run inside _expand (and once for the root)
     return dict(share_descend=acc["descend"] / total, share_rollout=rollout / total, share_expand=expand / total,
                 share_rest=max(0.0, 1 - (acc["descend"] + acc["expand"] + max(0.0, rollout - acc["expand"])) / total))
