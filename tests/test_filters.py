@@ -377,3 +377,27 @@ def test_default_1d_filter_meets_the_issue_targets_at_b20000():
 
     df = consistency(tb.default_scenario(), trials=20000, steps=100)
     assert all(df.err3.iloc[t - 1] <= 0.01 for t in (1, 10, 100)) and df.invalid.sum() == 0
+
+
+def test_ukf_sigma_factor_when_eigh_fails_on_one_row_keeps_the_others(monkeypatch):
+    # The UKF's last-resort factor (eigenvalue square root, shared with the belief MDP's sampling factor:
+    # smallmat.eig_root) works row by row: a row whose eigh does not converge gets NaN points, every other row
+    # its own factor (before, one failing row turned every row of the eigh branch to NaN).
+    from torchbamdp.filters import ukf as ukf_mod
+    real = torch.linalg.eigh
+
+    def flaky(a, *args, **kw):
+        if bool((a == 12345.0).any()):
+            raise torch._C._LinAlgError("linalg.eigh: The algorithm failed to converge")
+        return real(a, *args, **kw)
+
+    monkeypatch.setattr(torch.linalg, "eigh", flaky)
+    cov = torch.eye(3, dtype=torch.float64).repeat(4, 1, 1)
+    cov[1] = torch.diag(torch.tensor([2.0, -1.0, 1.0], dtype=torch.float64))  # not PSD: the eigh branch
+    cov[2] = cov[1].clone()
+    cov[2, 0, 0] = 12345.0  # the eigh branch, and eigh "fails" on it
+    cov[3, 0, 0] = float("inf")  # not finite: not finite points
+    L = ukf_mod._sqrt_psd(cov)
+    torch.testing.assert_close(L[0], torch.eye(3, dtype=torch.float64))
+    torch.testing.assert_close(L[1] @ L[1].T, torch.diag(torch.tensor([2.0, 0.0, 1.0], dtype=torch.float64)))
+    assert torch.isnan(L[2]).all() and not torch.isfinite(L[3]).all()

@@ -7,6 +7,7 @@ from torch import Tensor
 
 from .belief import Belief
 from .filters.ekf import EKF
+from .filters.smallmat import eig_root
 from .models.base import Model
 from .random import RowRNG
 from .shapes import check_tensor
@@ -22,30 +23,8 @@ def _chol_psd(cov: Tensor) -> Tensor:
     L, info = torch.linalg.cholesky_ex(cov + (1e-12 * scale)[:, None, None] * eye)
     if bool((info > 0).any()):  # not PSD to working precision: clip the spectrum of those rows
         rows = (info > 0).nonzero().squeeze(1)
-        L = L.index_put((rows,), _eig_root(0.5 * (cov[rows] + cov[rows].transpose(-1, -2))))
+        L = L.index_put((rows,), eig_root(0.5 * (cov[rows] + cov[rows].transpose(-1, -2))))
     return L
-
-
-def _eig_root(sym: Tensor) -> Tensor:
-    """V diag(sqrt(max(w, 0))) for symmetric (R, S, S) rows; NaN for a row that is not finite or whose eigh does not
-    converge (a wildly ill-conditioned, diverged belief: its child is then invalid, never an exception for the
-    batch; measured on the planar model at prior mass std 31.6, Fig. mass2D)."""
-    fin = torch.isfinite(sym).flatten(1).all(1)
-    eye = torch.eye(sym.shape[-1], dtype=sym.dtype, device=sym.device)
-    safe = torch.where(fin[:, None, None], sym, eye)
-    try:
-        w, v = torch.linalg.eigh(safe)
-        root = v * w.clamp_min(0).sqrt().unsqueeze(-2)
-    except RuntimeError:  # some row did not converge: one at a time, NaN for those that fail
-        parts = []
-        for r in range(safe.shape[0]):
-            try:
-                w, v = torch.linalg.eigh(safe[r])
-                parts.append(v * w.clamp_min(0).sqrt().unsqueeze(-2))
-            except RuntimeError:
-                parts.append(torch.full_like(safe[r], float("nan")))
-        root = torch.stack(parts)
-    return torch.where(fin[:, None, None], root, torch.full_like(root, float("nan")))
 
 
 def sample_gaussian(mean: Tensor, cov: Tensor, rng: RowRNG, tag: tuple[int, ...]) -> Tensor:

@@ -15,7 +15,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["mm", "sym", "cholesky", "cholesky_entries", "cholesky_all", "is_pd", "solve_lower", "solve_upper_t", "cho_solve", "UNROLL",
+__all__ = ["mm", "sym", "eig_root", "cholesky", "cholesky_entries", "cholesky_all", "is_pd", "solve_lower", "solve_upper_t", "cho_solve", "UNROLL",
            "MIN_BATCH"]
 
 UNROLL = 4
@@ -177,3 +177,27 @@ def cholesky_entries(entry, n: int):
                 v = v - Lc[i][k] * Lc[j][k]
             Lc[i][j] = v / ljj
     return Lc, ok
+
+
+def eig_root(a: Tensor) -> Tensor:
+    """V diag(sqrt(max(w, 0))) for symmetric (R, S, S) rows (a factor of the PSD part: root root^T = the matrix
+    with its negative eigenvalues clipped to 0); NaN for a row that is not finite or whose eigh does not converge
+    (a wildly ill-conditioned, diverged belief; measured on the planar model at prior mass std 31.6, Fig. mass2D),
+    row by row: never an exception for the batch, and the other rows keep their roots. The last resort of the
+    belief MDP's sampling factor (``belief_mdp._chol_psd``) and of the UKF's sigma-point factor."""
+    fin = torch.isfinite(a).flatten(1).all(1)
+    eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
+    safe = torch.where(fin[:, None, None], a, eye)
+    try:
+        w, v = torch.linalg.eigh(safe)
+        root = v * w.clamp_min(0).sqrt().unsqueeze(-2)
+    except RuntimeError:  # some row did not converge: one at a time, NaN for those that fail
+        parts = []
+        for r in range(safe.shape[0]):
+            try:
+                w, v = torch.linalg.eigh(safe[r])
+                parts.append(v * w.clamp_min(0).sqrt().unsqueeze(-2))
+            except RuntimeError:
+                parts.append(torch.full_like(safe[r], float("nan")))
+        root = torch.stack(parts)
+    return torch.where(fin[:, None, None], root, torch.full_like(root, float("nan")))

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from ..models.base import Model
 from .gaussian import FilterConfig, GaussianFilter, _few_cpu_rows, innovation
-from .smallmat import cholesky, cholesky_all, solve_lower, solve_upper_t, sym
+from .smallmat import cholesky, cholesky_all, eig_root, solve_lower, solve_upper_t, sym
 
 __all__ = ["UKF", "UKFConfig", "merwe_weights", "sigma_points"]
 
@@ -76,16 +76,7 @@ def _sqrt_psd(cov: Tensor) -> Tensor:
     bad = bad & ~ok2
     if bool(bad.any()):  # only the rows still failing; a non-finite (diverged) row gets NaN points
         rows = bad.nonzero().squeeze(1)
-        sub = sym(cov[rows])
-        fin = torch.isfinite(sub).flatten(1).all(1)
-        sub = torch.where(fin.view(-1, 1, 1), sub, eye)
-        try:
-            w, v = torch.linalg.eigh(sub)
-            root = v * w.clamp_min(0).sqrt().unsqueeze(-2)
-        except RuntimeError:  # eigh did not converge (a wildly ill-conditioned row)
-            root = torch.full_like(sub, math.nan)
-        root = torch.where(fin.view(-1, 1, 1), root, torch.full_like(root, math.nan))
-        L = L.index_put((rows,), root)
+        L = L.index_put((rows,), eig_root(sym(cov[rows])))  # NaN only for the rows eigh cannot factor
     return L
 
 
