@@ -71,6 +71,28 @@ def test_uncompiled_steps_plan_like_eager(scenario, mode, monkeypatch):
         _assert_same_plan(eager, fused, atol=1e-9, rtol=1e-7 if model.u_dim > 1 else 0.0)
 
 
+@pytest.mark.parametrize("looped", [True, False])
+def test_one_call_per_wave_and_per_step_calls_plan_alike(looped, monkeypatch):
+    # With the position controller the expansion and its roll-outs are one call (G, then the step in a
+    # while_loop); without the loop (an older torch) every step is its own call. Both give the eager plans.
+    sc, model, pl = _setup("double-integrator", monkeypatch, compile=False, n_iterations=48,
+                           simulations_in_flight=8, depth=6)
+    comp = pl.__dict__["_compiled"]
+    comp._looped = looped
+    assert comp.fused_expansion is looped
+    calls = {"fused": 0}
+    real = comp.expand_rollout
+
+    def counted(*a, **k):
+        calls["fused"] += 1
+        return real(*a, **k)
+
+    comp.expand_rollout = counted
+    eager, fused = _plans(pl, sc, monkeypatch, 3, 5)
+    _assert_same_plan(eager, fused, atol=1e-9)
+    assert (calls["fused"] > 0) is looped
+
+
 def test_fallback_redoes_the_rollout_eagerly(monkeypatch):
     # A covariance that is not PD to working precision needs _chol_psd's eigenvalue factor: the fused roll-out
     # flags that row (one flag per row over the roll-out, no host read per step) and MCTSDPW redoes it eagerly,

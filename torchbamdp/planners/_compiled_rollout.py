@@ -269,6 +269,9 @@ class CompiledRollout:
         if os.environ.get("TORCHBAMDP_INDUCTOR_OPTIONS"):  # benchmarks: other inductor settings, as JSON
             import json
             opts.update(json.loads(os.environ["TORCHBAMDP_INDUCTOR_OPTIONS"]))
+        if compile:  # an older torch without one of these settings: leave it out (torch.compile rejects it)
+            import torch._inductor.config as icfg
+            opts = {k: v for k, v in opts.items() if hasattr(icfg, k)}
         wrap = (lambda fn: torch.compile(fn, dynamic=None, options=opts or None)) if compile else (lambda fn: fn)
         belief_step, state_step = self._make_belief_step(), self._make_state_step()
         self._belief_fn = wrap(belief_step)
@@ -276,9 +279,11 @@ class CompiledRollout:
         # The whole roll-out of the position controller as one call: the same step in a ``while_loop`` (one
         # graph for the step, looped inside the compiled code, not unrolled: the compile costs one step's)
         belief_loop = self._make_loop(belief_step, state=False)
-        self._belief_loop_fn = wrap(belief_loop)
-        self._expand_loop_fn = wrap(self._make_expand_loop(belief_step, belief_loop))
-        self._state_loop_fn = wrap(self._make_loop(state_step, state=True))
+        self._looped = belief_loop is not None
+        if self._looped:
+            self._belief_loop_fn = wrap(belief_loop)
+            self._expand_loop_fn = wrap(self._make_expand_loop(belief_step, belief_loop))
+            self._state_loop_fn = wrap(self._make_loop(state_step, state=True))
         self._marked = set()
 
     @staticmethod
@@ -420,7 +425,10 @@ class CompiledRollout:
         fixed overhead, ~0.1-0.3 ms on this CPU, was most of a small wave's roll-out). The step and its
         arithmetic are those of the per-step calls (used for any other roll-out policy, which acts outside the
         graph between steps)."""
-        from torch._higher_order_ops.while_loop import while_loop
+        try:
+            from torch._higher_order_ops.while_loop import while_loop
+        except ImportError:  # an older torch: the roll-out calls the step graph once per step
+            return None
 
         if state:
             def state_loop(s, u_in, use_pol, kp, kd, keys, tk, horizon, discs, steps, ret, alive, lq, gold):
@@ -586,7 +594,7 @@ class CompiledRollout:
     def fused_expansion(self) -> bool:
         """True when :meth:`expand_rollout` applies: the expansion and the belief roll-out both compiled and the
         roll-out policy the position controller (acting inside the graph)."""
-        return self.belief_graph and self.belief_rollout and self._pc
+        return self.belief_graph and self.belief_rollout and self._pc and self._looped
 
     def _step_table(self, tag: tuple[int, ...], horizon: int, js: tuple[int, ...]) -> Tensor:
         """(max(horizon, 2), len(js)) int64: the tag keys of ``tag + (t, j)`` (``tag + (t,)`` for j < 0) for
@@ -643,6 +651,7 @@ class CompiledRollout:
         # (dynamo's skip_guard_eval_unsafe stance for steps 1.. was measured: no gain beyond noise, not used)
         if self._pc:  # the controller's gains and the (unused) action input: the same for every step
             u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
+        if self._pc and self._looped:
             hz, dtab = self._scalar(horizon, torch.int64), self._discount_table(horizon, dt)
             if state:
                 mT, ret, alive = self._state_loop(mT, u_in, use_pol, kp, kd, keys, tks, hz, dtab, steps, ret,
