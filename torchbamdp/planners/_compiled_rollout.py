@@ -417,8 +417,7 @@ class CompiledRollout:
 
         return state_step
 
-    @staticmethod
-    def _make_loop(step, *, state: bool):
+    def _make_loop(self, step, *, state: bool):
         """fn(..., horizon () int64, discs (T,), ...) -> the carried values after ``horizon`` calls of ``step``
         (the belief or state step) with t = 0, 1, ..., the discount gamma^t read from ``discs`` at t: a
         ``while_loop`` over the step, so a roll-out is one compiled call instead of one per step (each call's
@@ -429,6 +428,11 @@ class CompiledRollout:
             from torch._higher_order_ops.while_loop import while_loop
         except ImportError:  # an older torch: the roll-out calls the step graph once per step
             return None
+        if not self.compiled:  # uncompiled (the tests' equality checks): the same loop in Python (the eager
+            def while_loop(cond, body, carried):  # while_loop operator checks every iteration: 3-10x slower)
+                while bool(cond(*carried)):
+                    carried = body(*carried)
+                return carried
 
         if state:
             def state_loop(s, u_in, use_pol, kp, kd, keys, tk, horizon, discs, steps, ret, alive, lq, gold):
