@@ -1,4 +1,5 @@
-"""Shared test fixtures: a spring model built with LinearGaussianModel (the README example)."""
+"""Shared test fixtures: a spring model built with LinearGaussianModel (the README example); an eigh that
+fails on marked rows."""
 
 import torch
 
@@ -19,3 +20,19 @@ def make_spring(**kw):
                 position_index=(0,), velocity_index=(1,), process_noise_std=0.01, measurement_noise_std=0.05)
     opts.update(kw)
     return LinearGaussianModel(spring_A, torch.tensor([[0.0], [DT]], dtype=torch.float64), torch.tensor([[1.0, 0.0]], dtype=torch.float64), **opts)
+
+
+EIGH_FAIL_MARKER = 12345.0
+
+
+def fail_eigh_on_marker(monkeypatch, marker: float = EIGH_FAIL_MARKER) -> None:
+    """Make torch.linalg.eigh raise "failed to converge" (as it did on an ill-conditioned planar belief, Fig.
+    mass2D) for any matrix batch holding ``marker``; every other call is the real eigh."""
+    real = torch.linalg.eigh
+
+    def flaky(a, *args, **kw):
+        if bool((a == marker).any()):
+            raise torch._C._LinAlgError("linalg.eigh: The algorithm failed to converge")
+        return real(a, *args, **kw)
+
+    monkeypatch.setattr(torch.linalg, "eigh", flaky)

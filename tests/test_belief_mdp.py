@@ -101,18 +101,12 @@ def test_a_row_whose_eigh_fails_gets_nan_not_an_exception(monkeypatch):
     # ill-conditioned row of the batch. Simulated here: eigh raises for any matrix holding the marker value.
     import torchbamdp.belief_mdp as bm
     from torchbamdp.random import RowRNG
-    real = torch.linalg.eigh
-
-    def flaky(a, *args, **kw):
-        if bool((a == 12345.0).any()):
-            raise torch._C._LinAlgError("linalg.eigh: The algorithm failed to converge")
-        return real(a, *args, **kw)
-
-    monkeypatch.setattr(torch.linalg, "eigh", flaky)
+    from helpers import EIGH_FAIL_MARKER, fail_eigh_on_marker
+    fail_eigh_on_marker(monkeypatch)
     cov = torch.eye(3, dtype=torch.float64).repeat(4, 1, 1)
     cov[1] = torch.diag(torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64))  # not PSD: clipped spectrum
     cov[2] = cov[1].clone()
-    cov[2, 0, 0] = 12345.0  # not PSD, and eigh "fails" on it
+    cov[2, 0, 0] = EIGH_FAIL_MARKER  # not PSD, and eigh "fails" on it
     cov[3, 0, 0] = float("inf")  # not finite
     mean = torch.zeros(4, 3, dtype=torch.float64)
     s = bm.sample_gaussian(mean, cov, RowRNG.from_generator(torch.Generator().manual_seed(0), 4), (1,))

@@ -384,18 +384,12 @@ def test_ukf_sigma_factor_when_eigh_fails_on_one_row_keeps_the_others(monkeypatc
     # smallmat.eig_root) works row by row: a row whose eigh does not converge gets NaN points, every other row
     # its own factor (before, one failing row turned every row of the eigh branch to NaN).
     from torchbamdp.filters import ukf as ukf_mod
-    real = torch.linalg.eigh
-
-    def flaky(a, *args, **kw):
-        if bool((a == 12345.0).any()):
-            raise torch._C._LinAlgError("linalg.eigh: The algorithm failed to converge")
-        return real(a, *args, **kw)
-
-    monkeypatch.setattr(torch.linalg, "eigh", flaky)
+    from helpers import EIGH_FAIL_MARKER, fail_eigh_on_marker
+    fail_eigh_on_marker(monkeypatch)
     cov = torch.eye(3, dtype=torch.float64).repeat(4, 1, 1)
     cov[1] = torch.diag(torch.tensor([2.0, -1.0, 1.0], dtype=torch.float64))  # not PSD: the eigh branch
     cov[2] = cov[1].clone()
-    cov[2, 0, 0] = 12345.0  # the eigh branch, and eigh "fails" on it
+    cov[2, 0, 0] = EIGH_FAIL_MARKER  # the eigh branch, and eigh "fails" on it
     cov[3, 0, 0] = float("inf")  # not finite: not finite points
     L = ukf_mod._sqrt_psd(cov)
     torch.testing.assert_close(L[0], torch.eye(3, dtype=torch.float64))

@@ -572,6 +572,12 @@ class CompiledRollout:
         """Batch-first (R, S), (R, S, S) -> contiguous batch-last (S, R), (S, S, R)."""
         return mean.T.contiguous(), (cov.permute(1, 2, 0).contiguous() if cov is not None else None)
 
+    def _expand_keys(self, tag: tuple[int, ...]) -> Tensor:
+        """(2, 3) int64: G's tag keys of ``tag + (j,)``, j = 1, 2, 3 (its step 0), twice (a table of one row
+        would be specialised by dynamo)."""
+        return torch.tensor([[_tag_key(tag + (j,)) for j in (1, 2, 3)]] * 2, dtype=torch.int64,
+                            device=self.planner.model.device)
+
     def expand(self, mean: Tensor, cov: Tensor, u: Tensor, keys: Tensor, tag: tuple[int, ...]):
         """G(b, u) on R rows with the draws at ``tag``: (new mean (R, S) = mean where invalid, new cov, reward
         (R,), valid (R,), needs_eager (R,) bool: the rows that needed an eager fallback)."""
@@ -580,8 +586,7 @@ class CompiledRollout:
         if pad:
             mean, cov, u, keys = self._pad(mean, cov, u, keys)
         Rp = mean.shape[0]
-        tk = torch.tensor([[_tag_key(tag + (j,)) for j in (1, 2, 3)]] * 2, dtype=torch.int64,
-                          device=dev)  # two rows: a table of one row would be specialised
+        tk = self._expand_keys(tag)
         kp, kd = self._gains(dt)  # the roll-out's gains (unused here: the action is given)
         mT, cT = self._soa(mean, cov)
         nm, nc, _, ok, r, fb = self._belief(
@@ -621,7 +626,7 @@ class CompiledRollout:
             mean, cov, u, keys, steps = self._pad(mean, cov, u, keys, steps)
         Rp = mean.shape[0]
         horizon = int(steps.max()) if steps.numel() else 0
-        tk_g = torch.tensor([[_tag_key(tag + (j,)) for j in (1, 2, 3)]] * 2, dtype=torch.int64, device=dev)
+        tk_g = self._expand_keys(tag)
         tk_r = self._step_table(rollout_tag, horizon, (1, 2, 3))
         u0, _, kp, kd = self._policy(mean, None, Rp)
         mT, cT = self._soa(mean, cov)
@@ -651,7 +656,6 @@ class CompiledRollout:
         lq, lr, Q, Rm, lb, ub, gold = self._consts()
         tks = self._step_table(tag, horizon, (-1,) if state else (1, 2, 3))  # indexed by t inside the graph
         mT, cT = self._soa(mean, cov)
-        discs = self._discounts(horizon, dt)
         # (dynamo's skip_guard_eval_unsafe stance for steps 1.. was measured: no gain beyond noise, not used)
         if self._pc:  # the controller's gains and the (unused) action input: the same for every step
             u_in, use_pol, kp, kd = self._policy(mean, None, Rp)
@@ -664,6 +668,7 @@ class CompiledRollout:
                 mT, cT, ret, alive, fb = self._belief_loop(mT, cT, u_in, use_pol, kp, kd, keys, tks, hz, dtab,
                                                            steps, ret, alive, fb, lq, lr, Q, Rm, lb, ub, gold)
             return (ret[:1] if pad else ret), (fb[:1] if pad else fb)
+        discs = self._discounts(horizon, dt)  # one step call per step: gamma^t passed in
         for t in range(horizon):
             if not self._pc:  # another roll-out policy acts outside the graph, on batch-first views
                 u_in, use_pol, kp, kd = self._policy(mT.T, None if state else cT.permute(2, 0, 1), Rp)
