@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import pytest
@@ -246,12 +247,19 @@ def test_w1_builds_the_tree_of_a_line_by_line_port_of_mcts_jl(name, cfg):
     ("planar-manipulation", DPWConfig.paper_planar(100, depth=4, simulations_in_flight=5)),
 ])
 def test_numba_descents_give_bit_identical_plans_to_the_torch_reference(name, cfg):
+    # The numba kernels (descents, with the child-choice draws made inside, and the backup's gathers and
+    # scatters) against the torch reference: the same plans and the same whole trees, bit for bit.
     sc = tb.default_scenario(name)
     model = sc.make_model()
-    out = {}
+    out, trees = {}, {}
     for d in ("torch", "numba"):
-        out[d] = MCTSDPW(model, cfg.replace(descent=d)).plan(sc.initial_belief(3),
-                                                          generator=torch.Generator().manual_seed(5))
+        pl = MCTSDPW(model, cfg.replace(descent=d))
+        out[d] = pl.plan(sc.initial_belief(3), generator=torch.Generator().manual_seed(5))
+        trees[d] = pl.plan(sc.initial_belief(3), generator=torch.Generator().manual_seed(6),
+                           return_tree=True).info["tree"]
+    for f in dataclasses.fields(trees["torch"]):
+        x, y = getattr(trees["torch"], f.name), getattr(trees["numba"], f.name)
+        assert torch.equal(x.nan_to_num(), y.nan_to_num()), f.name
     a, b = out["torch"], out["numba"]
     assert torch.equal(a.action, b.action) and torch.equal(a.value, b.value)
     assert torch.equal(a.info["root_n"], b.info["root_n"]) and torch.equal(a.info["tree_size"], b.info["tree_size"])

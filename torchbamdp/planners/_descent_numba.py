@@ -1,4 +1,5 @@
-"""The descents of one MCTS-DPW wave, for all B trees and W simulations, as one compiled CPU loop (numba).
+"""The descents of one MCTS-DPW wave, for all B trees and W simulations, as one compiled CPU loop (numba),
+and the gathers and scatters of the wave's backup.
 
 The same selection, widening and in-flight rule as ``MCTSDPW._descend_torch`` (the reference), on numpy
 views of the same flat tree storage (shapes in :class:`~torchbamdp.planners.mcts_dpw.SearchTree`), mutated
@@ -16,27 +17,46 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["descend_wave"]
+__all__ = ["descend_wave", "backup_levels", "backup_scatter"]
+
+# splitmix64's finaliser and the golden-ratio step of :mod:`torchbamdp.random` (int64, wrapping arithmetic)
+_M1 = -4658895280553007687
+_M2 = -7723592293110705685
+_GOLD = -7046029254386353131
+
+
+@njit(cache=True, inline="always")
+def _srl(z, k):
+    return (z >> k) & ((1 << (64 - k)) - 1)
+
+
+@njit(cache=True, inline="always")
+def _mix(z):
+    z = (z ^ _srl(z, 30)) * _M1
+    z = (z ^ _srl(z, 27)) * _M2
+    return z ^ _srl(z, 31)
 
 
 @njit(cache=True, error_model="numpy")
 def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_done, edge_id, child_tab,
                  terminal, reward, tval, parent, pslot, depth, n_nodes, n_edges,
-                 pick, widen_a, widen_s, log_n, n1, ka, ks, c, gamma, in_flight_rule,
+                 keys, child_h0, it0, w, depth_max, widen_a, widen_s, log_n, n1, ka, ks, c, gamma, in_flight_rule,
                  path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, void, root_unreturned):
     """Run the w descents of a wave in each of the B trees, one after another within a tree.
 
     Tree arrays (flat over B * N1 nodes, mutated): visits, nact, vsum, vcnt, reward, tval (B*N1,) float64;
     qmean, nsa, ndone (B*N1, Ka) float64; nchild, nchild_done, edge_id (B*N1, Ka) int64; child_tab
     (B*N1, Ks) int64; terminal (B*N1,) bool; parent, pslot, depth (B*N1,) int64; n_nodes, n_edges (B,) int64.
-    pick (B, w, D) float64: uniform draws choosing an existing child per level. widen_a, widen_s, log_n
+    keys (B,) int64: the rows' :class:`~torchbamdp.random.RowRNG` keys; descent j of the wave chooses an existing
+    child at level l with ``RowRNG(keys).uniform((TAG_CHILD, it0 + j), D)[:, l]``, computed here when needed
+    (``child_h0`` = ``_tag_key((TAG_CHILD,))``, the same integer hash: the same numbers as the torch
+    reference's ``_uniform_tags``). w descents per tree, depth_max = D levels. widen_a, widen_s, log_n
     (n + 1,) float64: k_a N^alpha_a, k_s N^alpha_s, log N by count. Outputs (written): path_f, path_s
     (B, w, D) int64, path_r (B, w, D) float64, exp_level, exp_f, exp_slot, new_f (B, w) int64, void (B, w)
     bool, root_unreturned (B, Ka) float64 (incremented).
     """
-    B = pick.shape[0]
-    w = pick.shape[1]
-    D = pick.shape[2]
+    B = keys.shape[0]
+    D = depth_max
     trash = n1 - 1
     neg_inf = -math.inf
     for b in range(B):
@@ -53,6 +73,9 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
             void[b, j] = False
             node = 0
             dead_level = -1
+            # this descent's stream: _tag_key((it0 + j,), child_h0) mixed with the row key (RowRNG._bits)
+            tk = _mix(child_h0 + (it0 + j) * _GOLD + 1)
+            row_base = _mix(keys[b] + tk)
             for lv in range(D):
                 f = base + node
                 if terminal[f]:
@@ -101,7 +124,8 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
                     exp_f[b, j] = f
                     exp_slot[b, j] = a
                     break
-                jj = min(int(pick[b, j, lv] * ncd), ncd - 1)
+                pk = float(_srl(_mix(row_base + lv * _GOLD), 11)) * (2.0 ** -53)
+                jj = min(int(pk * ncd), ncd - 1)
                 child = child_tab[base + edge_id[f, a], jj]
                 path_r[b, j, lv] = reward[base + child] + gamma * tval[base + child]
                 node = child
@@ -139,8 +163,70 @@ def warm_up() -> None:
     descend_wave(f8.copy(), f8.copy(), f8k.copy(), f8k.copy(), f8k.copy(), f8.copy(), f8.copy(), i8k * 0,
                  i8k * 0, i8k.copy(), i8k * 0, np.zeros(2, dtype=np.bool_), f8.copy(), f8.copy(), i8.copy(),
                  i8.copy(), i8.copy(), np.ones(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
-                 np.zeros((1, 1, 1)), np.zeros(3), np.zeros(3), np.zeros(3), 2, 1, 1, 1.0, 0.99, True,
+                 np.zeros(1, dtype=np.int64), 1, 0, 1, 1, np.zeros(3), np.zeros(3), np.zeros(3), 2, 1, 1, 1.0, 0.99,
+                 True,
                  np.zeros((1, 1, 1), dtype=np.int64), np.zeros((1, 1, 1), dtype=np.int64), np.zeros((1, 1, 1)),
                  np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.int64),
                  np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.int64),
                  np.zeros((1, 1), dtype=np.bool_), np.zeros((1, 1)))
+    pf, pr = np.ones((1, 1, 1), dtype=np.int64), np.zeros((1, 1))
+    used = backup_levels(pf, np.zeros((1, 1, 1)), np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1)), 3, pr)
+    backup_scatter(pr, pf, np.zeros((1, 1, 1), dtype=np.int64), used, np.zeros((2, 1)), np.zeros((2, 1)),
+                   np.zeros((2, 1)), np.zeros(2), np.zeros(2), True)
+
+
+@njit(cache=True)
+def backup_levels(path_f, path_r, exp_level, leaf_q, n1, pr):
+    """The backup's inputs: the deepest level used by any descent of the wave (path_f (B, w, D) int64 not the
+    tree's trash node; 0 when none), and pr (B * w, D) float64 (written for the levels used) = path_r with
+    the leaf return leaf_q (B, w) at the expanded level (exp_level (B, w) >= 0), as ``MCTSDPW._backup``."""
+    B, w, D = path_f.shape
+    used = 0
+    for b in range(B):
+        trash = b * n1 + n1 - 1
+        for j in range(w):
+            k = 0
+            for lv in range(D):
+                if path_f[b, j, lv] != trash:
+                    k += 1
+            if k > used:
+                used = k
+    for b in range(B):
+        for j in range(w):
+            r = b * w + j
+            for lv in range(used):
+                pr[r, lv] = path_r[b, j, lv]
+            el = exp_level[b, j]
+            if el >= 0:
+                pr[r, el] = leaf_q[b, j]
+    return used
+
+
+@njit(cache=True)
+def backup_scatter(q, path_f, path_s, used, qsum, ndone, qmean, vsum, vcnt, in_flight_rule):
+    """Scatter the discounted path returns q (B * w, >= used) float64 into the tree: qsum, ndone (B*N1, Ka) +=
+    (in the row-major order of index_put_'s serial accumulation, so the same sums), then qmean = qsum /
+    max(ndone, 1) at every touched edge, and (in-flight rule) the node values vsum, vcnt (B*N1,)."""
+    B, w, D = path_f.shape
+    for b in range(B):
+        for j in range(w):
+            r = b * w + j
+            for lv in range(used):
+                f = path_f[b, j, lv]
+                s = path_s[b, j, lv]
+                qsum[f, s] += q[r, lv]
+                ndone[f, s] += 1.0
+    for b in range(B):
+        for j in range(w):
+            for lv in range(used):
+                f = path_f[b, j, lv]
+                s = path_s[b, j, lv]
+                qmean[f, s] = qsum[f, s] / max(ndone[f, s], 1.0)
+    if in_flight_rule:
+        for b in range(B):
+            for j in range(w):
+                r = b * w + j
+                for lv in range(used):
+                    f = path_f[b, j, lv]
+                    vsum[f] += q[r, lv]
+                    vcnt[f] += 1.0

@@ -30,19 +30,22 @@ from .tree import Tree
 __all__ = ["MCTSDPW", "SearchTree", "Wave", "numba_available"]
 
 _TAG_ROOT_ACTIONS, _TAG_CHILD, _TAG_EXPAND, _TAG_ACTIONS, _TAG_ROLLOUT, _TAG_ROOT_VALUE = 11, 12, 13, 14, 15, 16
+_CHILD_H0 = _tag_key((_TAG_CHILD,))  # the prefix key of the child-choice tags (_TAG_CHILD, iteration)
 
 
 @functools.lru_cache(maxsize=None)
 def _numba_kernel():
+    """The numba kernels' module (:mod:`._descent_numba`: ``descend_wave``, ``backup_levels``,
+    ``backup_scatter``), or None when numba does not import."""
     try:
-        from ._descent_numba import descend_wave
+        from . import _descent_numba
     except Exception:  # numba missing or broken: the torch path
         return None
-    return descend_wave
+    return _descent_numba
 
 
 def numba_available() -> bool:
-    """True when the numba descent kernel imports."""
+    """True when the numba descent and backup kernels import."""
     return _numba_kernel() is not None
 
 
@@ -129,6 +132,44 @@ class SearchTree:
     def trash(self) -> Tensor:
         """(B,) flat index of each tree's trash node."""
         return self.base + (self.n1 - 1)
+
+    # numpy views for the numba descent kernel, made once per tree (the storage is mutated in place, never
+    # replaced, so the views stay valid across waves, calls and :meth:`reset`)
+    _KERNEL_FIELDS = ("visits", "nact", "qmean", "nsa", "ndone", "vsum", "vcnt", "nchild", "nchild_done", "edge_id",
+                      "child_tab", "terminal", "reward", "tval", "parent", "pslot", "depth", "n_nodes", "n_edges")
+
+    def numpy_views(self) -> tuple:
+        """The kernel's tree arrays (``_KERNEL_FIELDS``) as numpy views of this tree's CPU tensors."""
+        v = self.__dict__.get("_np_views")
+        if v is None:
+            v = self.__dict__["_np_views"] = tuple(getattr(self, k).numpy() for k in self._KERNEL_FIELDS)
+        return v
+
+    def numpy_tables(self, tables: tuple[Tensor, ...]) -> tuple:
+        """numpy views of the widening tables (kept with the tensors they view)."""
+        c = self.__dict__.get("_np_tables")
+        if c is None or c[0] is not tables:
+            c = self.__dict__["_np_tables"] = (tables, tuple(x.numpy() for x in tables))
+        return c[1]
+
+    def wave_buffers(self, w: int, D: int) -> tuple["Wave", tuple]:
+        """(a :class:`Wave` of fresh-per-shape output tensors (B, w, ...), their numpy views in the kernel's
+        order), reused by every wave of width w: a wave's outputs are consumed by its expansion and backup
+        before the next wave is descended."""
+        cache = self.__dict__.setdefault("_wave_bufs", {})
+        hit = cache.get((w, D))
+        if hit is None:
+            B, i64 = self.n_nodes.shape[0], torch.int64
+            dev, dt = self.mean.device, self.mean.dtype
+            wave = Wave(path_f=torch.empty(B, w, D, dtype=i64, device=dev),
+                        path_s=torch.empty(B, w, D, dtype=i64, device=dev),
+                        path_r=torch.empty(B, w, D, dtype=dt, device=dev),
+                        exp_level=torch.empty(B, w, dtype=i64, device=dev), exp_f=torch.empty(B, w, dtype=i64, device=dev),
+                        exp_slot=torch.empty(B, w, dtype=i64, device=dev), new_f=torch.empty(B, w, dtype=i64, device=dev),
+                        void=torch.empty(B, w, dtype=torch.bool, device=dev))
+            hit = cache[(w, D)] = (wave, tuple(getattr(wave, k).numpy() for k in (
+                "path_f", "path_s", "path_r", "exp_level", "exp_f", "exp_slot", "new_f", "void")))
+        return hit
 
 
 @dataclass(frozen=True)
@@ -351,35 +392,29 @@ class MCTSDPW:
         return k
 
     # ---------------------------------------------------------------------------------------------- search
-    def _descend(self, tree: SearchTree, pick: Tensor, tables: tuple[Tensor, Tensor, Tensor],
+    def _descend(self, tree: SearchTree, rng: RowRNG, it: int, w: int, tables: tuple[Tensor, Tensor, Tensor],
                  root_unreturned: Tensor, in_flight: bool) -> Wave:
         """Selection and widening of one wave: w descents per tree, one after another, new children allocated
-        (their beliefs are computed by :meth:`_expand`). pick: (B, w, D) uniform draws for the child choice."""
+        (their beliefs are computed by :meth:`_expand`). Descent j draws its child choices from ``rng`` at the tag
+        ``(_TAG_CHILD, it + j)`` (uniform (B, D), one per level)."""
         kernel = self._kernel(tree.mean.device)
         if kernel is not None:
-            return self._descend_numba(kernel, tree, pick, tables, root_unreturned, in_flight)
+            return self._descend_numba(kernel, tree, rng, it, w, tables, root_unreturned, in_flight)
+        pick = _uniform_tags(rng, [(_TAG_CHILD, it + j) for j in range(w)], self.config.depth,
+                             tree.mean.dtype)  # (B, w, D)
         return self._descend_torch(tree, pick, tables, root_unreturned, in_flight)
 
-    def _descend_numba(self, kernel, tree: SearchTree, pick: Tensor, tables, root_unreturned: Tensor,
-                       in_flight: bool) -> Wave:
+    def _descend_numba(self, kernel, tree: SearchTree, rng: RowRNG, it: int, w: int, tables,
+                       root_unreturned: Tensor, in_flight: bool) -> Wave:
         cfg = self.config
-        B, w, D = pick.shape
-        i64 = torch.int64
-        out = dict(path_f=torch.empty(B, w, D, dtype=i64), path_s=torch.empty(B, w, D, dtype=i64),
-                   path_r=torch.empty(B, w, D, dtype=pick.dtype), exp_level=torch.empty(B, w, dtype=i64),
-                   exp_f=torch.empty(B, w, dtype=i64), exp_slot=torch.empty(B, w, dtype=i64),
-                   new_f=torch.empty(B, w, dtype=i64), void=torch.empty(B, w, dtype=torch.bool))
         t = tree
+        B, D = t.n_nodes.shape[0], cfg.depth
+        out = t.wave_buffers(w, D)
         Ka, Ks = t.nsa.shape[1], t.child_tab.shape[1]
-        kernel(t.visits.numpy(), t.nact.numpy(), t.qmean.numpy(), t.nsa.numpy(), t.ndone.numpy(), t.vsum.numpy(),
-               t.vcnt.numpy(), t.nchild.numpy(), t.nchild_done.numpy(), t.edge_id.numpy(), t.child_tab.numpy(),
-               t.terminal.numpy(), t.reward.numpy(), t.tval.numpy(), t.parent.numpy(), t.pslot.numpy(),
-               t.depth.numpy(), t.n_nodes.numpy(), t.n_edges.numpy(), pick.numpy(), tables[0].numpy(),
-               tables[1].numpy(), tables[2].numpy(), t.n1, Ka, Ks, float(cfg.exploration), float(cfg.discount),
-               in_flight, out["path_f"].numpy(), out["path_s"].numpy(), out["path_r"].numpy(),
-               out["exp_level"].numpy(), out["exp_f"].numpy(), out["exp_slot"].numpy(), out["new_f"].numpy(),
-               out["void"].numpy(), root_unreturned.numpy())
-        return Wave(**out)
+        tab = t.numpy_tables(tables)
+        kernel.descend_wave(*t.numpy_views(), rng.keys.numpy(), _CHILD_H0, it, w, D, *tab, t.n1, Ka, Ks,
+               float(cfg.exploration), float(cfg.discount), in_flight, *out[1], root_unreturned.numpy())
+        return out[0]
 
     def _descend_torch(self, tree: SearchTree, pick: Tensor, tables, root_unreturned: Tensor,
                        in_flight: bool) -> Wave:
@@ -589,7 +624,41 @@ class MCTSDPW:
 
     def _backup(self, tree: SearchTree, wave: Wave, leaf_q: Tensor, in_flight: bool) -> None:
         """Discounted returns of every path, q_l = sum_{k >= l} gamma^(k-l) r'_k with the leaf return at the
-        expanded level, scattered into Q and the node values; void descents back up nothing."""
+        expanded level, scattered into Q and the node values; void descents back up nothing. On CPU with numba
+        the gathers and scatters are two kernel calls around the same matrix product (the same sums, in the same
+        order: the same bits as the torch reference :meth:`_backup_torch`)."""
+        kernel = self._kernel(tree.mean.device)
+        if kernel is None:
+            return self._backup_torch(tree, wave, leaf_q, in_flight)
+        t = tree
+        B, w, D = wave.path_r.shape
+        pr = t.__dict__.get("_backup_pr")
+        if pr is None or pr.shape[0] < B * w or pr.shape[1] < D:
+            pr = t.__dict__["_backup_pr"] = torch.empty(B * w, D, dtype=t.mean.dtype)
+        pf, prn = wave.path_f.numpy(), pr.numpy()
+        used = kernel.backup_levels(pf, wave.path_r.numpy(), wave.exp_level.numpy(), leaf_q.numpy(), t.n1, prn)
+        if used <= 0:
+            return
+        q = pr[:B * w, :used].contiguous() @ self._backup_discounts(used, t.mean.dtype)  # (R, used)
+        v = t.numpy_views()
+        F = SearchTree._KERNEL_FIELDS
+        kernel.backup_scatter(q.numpy(), pf, wave.path_s.numpy(), used, t.qsum.numpy(), v[F.index("ndone")],
+                              v[F.index("qmean")], v[F.index("vsum")], v[F.index("vcnt")], in_flight)
+
+    def _backup_discounts(self, used: int, dt) -> Tensor:
+        """(used, used) [k, l] = gamma^(k-l) for k >= l, else 0 (cached per size)."""
+        key = (used, dt, float(self.config.discount))
+        cache = self.__dict__.setdefault("_disc_tabs", {})
+        d = cache.get(key)
+        if d is None:
+            lev = torch.arange(used, dtype=dt)
+            g = self.config.discount
+            d = cache[key] = torch.where(lev.unsqueeze(1) >= lev.unsqueeze(0), g ** (lev.unsqueeze(1) - lev.unsqueeze(0)),
+                                         torch.zeros((), dtype=dt))
+        return d
+
+    def _backup_torch(self, tree: SearchTree, wave: Wave, leaf_q: Tensor, in_flight: bool) -> None:
+        """The reference backup as tensor operations (any device)."""
         t = tree
         B, w, D = wave.path_r.shape
         used = int((wave.path_f != t.trash.view(B, 1, 1)).sum(2).max()) if B * w else 0  # deepest level used
@@ -679,9 +748,8 @@ class MCTSDPW:
             w = min(W, n_iter - it)
             if cfg.wave_growth is not None:  # waves that grow with the completed simulations (DPWConfig)
                 w = min(w, max(1, int(cfg.wave_growth * it)))
-            pick = _uniform_tags(rng, [(_TAG_CHILD, it + j) for j in range(w)], D, dt)  # (B, w, D)
             root_un = torch.zeros(B, Ka, dtype=dt, device=dev)
-            wave = self._descend(tree, pick, tables, root_un, in_flight)
+            wave = self._descend(tree, rng, it, w, tables, root_un, in_flight)
             leaf_q = self._expand(tree, wave, rng_w, wave_no)
             self._backup(tree, wave, leaf_q, in_flight)
             void += wave.void.sum(1)
