@@ -572,11 +572,24 @@ class CompiledRollout:
         """Batch-first (R, S), (R, S, S) -> contiguous batch-last (S, R), (S, S, R)."""
         return mean.T.contiguous(), (cov.permute(1, 2, 0).contiguous() if cov is not None else None)
 
+    def _key_table(self, key: tuple, make) -> Tensor:
+        """The int64 tag-key table ``make()`` (a list of rows), cached under ``key``: the tables depend only on the
+        tags (never on the rows' keys), so every plan call after the first reuses them (a wave's tags are
+        (purpose, wave number)); at most ``_KEY_TABLES_MAX`` are kept."""
+        tabs = self.__dict__.setdefault("_key_tables", {})
+        x = tabs.get(key)
+        if x is None:
+            if len(tabs) >= self._KEY_TABLES_MAX:
+                tabs.clear()
+            x = tabs[key] = torch.tensor(make(), dtype=torch.int64, device=self.planner.model.device)
+        return x
+
+    _KEY_TABLES_MAX = 8192
+
     def _expand_keys(self, tag: tuple[int, ...]) -> Tensor:
         """(2, 3) int64: G's tag keys of ``tag + (j,)``, j = 1, 2, 3 (its step 0), twice (a table of one row
         would be specialised by dynamo)."""
-        return torch.tensor([[_tag_key(tag + (j,)) for j in (1, 2, 3)]] * 2, dtype=torch.int64,
-                            device=self.planner.model.device)
+        return self._key_table(("g", tag), lambda: [[_tag_key(tag + (j,)) for j in (1, 2, 3)]] * 2)
 
     def expand(self, mean: Tensor, cov: Tensor, u: Tensor, keys: Tensor, tag: tuple[int, ...]):
         """G(b, u) on R rows with the draws at ``tag``: (new mean (R, S) = mean where invalid, new cov, reward
@@ -609,10 +622,11 @@ class CompiledRollout:
         """(max(horizon, 2), len(js)) int64: the tag keys of ``tag + (t, j)`` (``tag + (t,)`` for j < 0) for
         t < max(horizon, 2) (at least two rows: a size-1 dimension is specialised by dynamo and would compile
         again)."""
-        h0 = _tag_key(tag)  # the tag's prefix key, continued per step and draw (the same keys)
-        hts = [_tag_key((t,), h0) for t in range(max(horizon, 2))]
-        return torch.tensor([[ht if j < 0 else _tag_key((j,), ht) for j in js] for ht in hts], dtype=torch.int64,
-                            device=self.planner.model.device)
+        def make():
+            h0 = _tag_key(tag)  # the tag's prefix key, continued per step and draw (the same keys)
+            hts = [_tag_key((t,), h0) for t in range(max(horizon, 2))]
+            return [[ht if j < 0 else _tag_key((j,), ht) for j in js] for ht in hts]
+        return self._key_table(("steps", tag, max(horizon, 2), js), make)
 
     def expand_rollout(self, mean: Tensor, cov: Tensor, u: Tensor, keys: Tensor, tag: tuple[int, ...],
                        steps: Tensor, rollout_tag: tuple[int, ...]):

@@ -41,7 +41,8 @@ def _mix(z):
 def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_done, edge_id, child_tab,
                  terminal, reward, tval, parent, pslot, depth, n_nodes, n_edges,
                  keys, child_h0, it0, w, depth_max, widen_a, widen_s, log_n, n1, ka, ks, c, gamma, in_flight_rule,
-                 path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, void, root_unreturned):
+                 path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, void, root_unreturned,
+                 propose, keys_w, w_full, act_h, actions, u_max):
     """Run the w descents of a wave in each of the B trees, one after another within a tree.
 
     Tree arrays (flat over B * N1 nodes, mutated): visits, nact, vsum, vcnt, reward, tval (B*N1,) float64;
@@ -54,6 +55,10 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
     (n + 1,) float64: k_a N^alpha_a, k_s N^alpha_s, log N by count. Outputs (written): path_f, path_s
     (B, w, D) int64, path_r (B, w, D) float64, exp_level, exp_f, exp_slot, new_f (B, w) int64, void (B, w)
     bool, root_unreturned (B, Ka) float64 (incremented).
+    propose: also draw each new child's Ka uniform candidate actions (``DPWConfig.action_proposal="uniform"``):
+    actions (B*N1, Ka, U) float64 of the new child = (2 u - 1) u_max (u_max (U,)), u =
+    ``RowRNG(keys_w[b * w_full + j]).uniform(TAG_ACTIONS, wave), Ka, U)`` with act_h its tag key: the numbers of
+    ``MCTSDPW._propose`` on descent j's stream (keys_w (B * w_full,) int64).
     """
     B = keys.shape[0]
     D = depth_max
@@ -154,6 +159,12 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
                 child_tab[base + e, nchild[ef, es]] = nid
                 nchild[ef, es] += 1
                 new_f[b, j] = nf
+                if propose:
+                    U = u_max.shape[0]
+                    abase = _mix(keys_w[b * w_full + j] + act_h)
+                    for i in range(ka * U):
+                        u = float(_srl(_mix(abase + i * _GOLD), 11)) * (2.0 ** -53)
+                        actions[nf, i // U, i % U] = (2.0 * u - 1.0) * u_max[i % U]
 
 
 def warm_up() -> None:
@@ -168,7 +179,8 @@ def warm_up() -> None:
                  np.zeros((1, 1, 1), dtype=np.int64), np.zeros((1, 1, 1), dtype=np.int64), np.zeros((1, 1, 1)),
                  np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.int64),
                  np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.int64),
-                 np.zeros((1, 1), dtype=np.bool_), np.zeros((1, 1)))
+                 np.zeros((1, 1), dtype=np.bool_), np.zeros((1, 1)), True, np.zeros(1, dtype=np.int64), 1, 0,
+                 np.zeros((2, 1, 1)), np.ones(1))
     pf, pr = np.ones((1, 1, 1), dtype=np.int64), np.zeros((1, 1))
     used = backup_levels(pf, np.zeros((1, 1, 1)), np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1)), 3, pr)
     backup_scatter(pr, pf, np.zeros((1, 1, 1), dtype=np.int64), used, np.zeros((2, 1)), np.zeros((2, 1)),

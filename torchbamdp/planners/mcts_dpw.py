@@ -145,6 +145,13 @@ class SearchTree:
             v = self.__dict__["_np_views"] = tuple(getattr(self, k).numpy() for k in self._KERNEL_FIELDS)
         return v
 
+    def u_max_np(self, u_max: Tensor):
+        """(U,) float64 numpy copy of the action bound (for the kernel's proposals), kept while it is the same."""
+        c = self.__dict__.get("_np_umax")
+        if c is None or c[0] is not u_max or c[1] != u_max._version:
+            c = self.__dict__["_np_umax"] = (u_max, u_max._version, u_max.detach().to(torch.float64).cpu().numpy().copy())
+        return c[2]
+
     def numpy_tables(self, tables: tuple[Tensor, ...]) -> tuple:
         """numpy views of the widening tables (kept with the tensors they view)."""
         c = self.__dict__.get("_np_tables")
@@ -393,28 +400,41 @@ class MCTSDPW:
 
     # ---------------------------------------------------------------------------------------------- search
     def _descend(self, tree: SearchTree, rng: RowRNG, it: int, w: int, tables: tuple[Tensor, Tensor, Tensor],
-                 root_unreturned: Tensor, in_flight: bool) -> Wave:
+                 root_unreturned: Tensor, in_flight: bool, rng_w: RowRNG, wave_no: int) -> Wave:
         """Selection and widening of one wave: w descents per tree, one after another, new children allocated
         (their beliefs are computed by :meth:`_expand`). Descent j draws its child choices from ``rng`` at the tag
-        ``(_TAG_CHILD, it + j)`` (uniform (B, D), one per level)."""
+        ``(_TAG_CHILD, it + j)`` (uniform (B, D), one per level). The numba kernel also draws the new children's
+        uniform candidate actions (:meth:`_kernel_proposes`; descent j's stream of ``rng_w``, the tag
+        ``(_TAG_ACTIONS, wave_no)``: the numbers :meth:`_propose` draws in :meth:`_expand` otherwise)."""
         kernel = self._kernel(tree.mean.device)
         if kernel is not None:
-            return self._descend_numba(kernel, tree, rng, it, w, tables, root_unreturned, in_flight)
+            return self._descend_numba(kernel, tree, rng, it, w, tables, root_unreturned, in_flight, rng_w,
+                                       wave_no)
         pick = _uniform_tags(rng, [(_TAG_CHILD, it + j) for j in range(w)], self.config.depth,
                              tree.mean.dtype)  # (B, w, D)
         return self._descend_torch(tree, pick, tables, root_unreturned, in_flight)
 
     def _descend_numba(self, kernel, tree: SearchTree, rng: RowRNG, it: int, w: int, tables,
-                       root_unreturned: Tensor, in_flight: bool) -> Wave:
+                       root_unreturned: Tensor, in_flight: bool, rng_w: RowRNG, wave_no: int) -> Wave:
         cfg = self.config
         t = tree
         B, D = t.n_nodes.shape[0], cfg.depth
         out = t.wave_buffers(w, D)
         Ka, Ks = t.nsa.shape[1], t.child_tab.shape[1]
         tab = t.numpy_tables(tables)
+        kw = rng_w.keys
         kernel.descend_wave(*t.numpy_views(), rng.keys.numpy(), _CHILD_H0, it, w, D, *tab, t.n1, Ka, Ks,
-               float(cfg.exploration), float(cfg.discount), in_flight, *out[1], root_unreturned.numpy())
+                            float(cfg.exploration), float(cfg.discount), in_flight, *out[1], root_unreturned.numpy(),
+                            self._kernel_proposes(t), kw.numpy(), kw.shape[0] // B,
+                            _tag_key((_TAG_ACTIONS, wave_no)), t.actions.numpy(), t.u_max_np(self.model.u_max))
+        # (uniform proposals of a float64 tree: ``_kernel_proposes``; otherwise the kernel only allocates)
         return out[0]
+
+    def _kernel_proposes(self, tree: SearchTree) -> bool:
+        """True when the numba descent kernel draws the new children's candidate actions (uniform proposals:
+        they do not depend on the child's belief; float64 trees and bounds, the kernel's arithmetic)."""
+        return (self.config.action_proposal == "uniform" and tree.mean.dtype == torch.float64
+                and self.model.u_max.dtype == torch.float64 and self._kernel(tree.mean.device) is not None)
 
     def _descend_torch(self, tree: SearchTree, pick: Tensor, tables, root_unreturned: Tensor,
                        in_flight: bool) -> Wave:
@@ -553,7 +573,8 @@ class MCTSDPW:
         else:
             m1, c1, r1, ok, v = fused
         t.mean[nf], t.cov[nf], t.reward[nf] = m1, c1, r1
-        t.actions[nf] = self._propose(m1, c1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
+        if not self._kernel_proposes(t):  # else drawn by the descent kernel (the same numbers)
+            t.actions[nf] = self._propose(m1, c1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
         bad = ~ok
         pess = torch.zeros_like(r1)
         if bool(bad.any()):
@@ -749,7 +770,7 @@ class MCTSDPW:
             if cfg.wave_growth is not None:  # waves that grow with the completed simulations (DPWConfig)
                 w = min(w, max(1, int(cfg.wave_growth * it)))
             root_un = torch.zeros(B, Ka, dtype=dt, device=dev)
-            wave = self._descend(tree, rng, it, w, tables, root_un, in_flight)
+            wave = self._descend(tree, rng, it, w, tables, root_un, in_flight, rng_w, wave_no)
             leaf_q = self._expand(tree, wave, rng_w, wave_no)
             self._backup(tree, wave, leaf_q, in_flight)
             void += wave.void.sum(1)
