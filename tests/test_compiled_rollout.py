@@ -121,15 +121,16 @@ def test_fallback_redoes_the_rollout_eagerly(monkeypatch):
 
 
 @pytest.mark.slow
-def test_compiled_draws_are_bit_identical_to_rowrng():
-    # Inside an inductor graph: the int64 hash (wrapping multiplication in C++) and the Box-Muller transform
-    # (an opaque ATen op: inductor's own log/cos differ by an ulp) give RowRNG's numbers bit for bit, for any
-    # row count and tag (the tag keys are data: one graph).
+def test_compiled_draws_are_rowrng_draws_to_rounding():
+    # Inside an inductor graph: the int64 hash (wrapping multiplication in C++) gives RowRNG's words bit for bit,
+    # and the Box-Muller transform (inductor's vectorised log/cos) its normals to an ulp or two, for any row
+    # count and tag (the tag keys are data: one graph).
     pytest.importorskip("torch._inductor")
     from torch._dynamo.utils import counters
     gold = cr.gold_table(8)
     fn = torch.compile(lambda k, tk, g: cr.row_normals(k, tk, (3, 3, 2), f64, g))
     graphs = None
+    n_diff = n_all = 0
     for R in (5, 64, 3001):
         rng = RowRNG.from_generator(torch.Generator().manual_seed(R), R)
         torch._dynamo.mark_dynamic(rng.keys, 0)
@@ -137,9 +138,13 @@ def test_compiled_draws_are_bit_identical_to_rowrng():
             tags = [tag + (j,) for j in (1, 2, 3)]
             zs = fn(rng.keys, torch.tensor([_tag_key(t) for t in tags]), gold)
             for z, t, n in zip(zs, tags, (3, 3, 2)):
-                assert torch.equal(z.T, rng.normal(t, n))
+                ref = rng.normal(t, n)
+                torch.testing.assert_close(z.T, ref, rtol=1e-15, atol=1e-15)
+                n_diff += int((z.T != ref).sum())
+                n_all += ref.numel()
             graphs = counters["stats"]["unique_graphs"] if graphs is None else graphs
     assert counters["stats"]["unique_graphs"] == graphs  # no recompile for another row count or tag
+    assert n_diff < 0.2 * n_all  # rounding in a few draws, not another formula
 
 
 @pytest.mark.slow

@@ -13,8 +13,8 @@ per wave). Inductor's settings are :data:`INDUCTOR_OPTIONS`.
   policy's action (a :class:`PositionController`'s gains passed in, or an action computed outside), the
   reward, the standard-normal draws of the transition computed **inside the graph** from the rows'
   :class:`~torchbamdp.random.RowRNG` keys and the tag keys passed as int64 data (no tag value recompiles;
-  bit-identical to ``RowRNG.normal``: the integer hash is compiled, the Box-Muller transform is the opaque
-  ATen op :func:`box_muller`), the transition sample, the EKF predict and update with Jacobians by
+  the integer hash compiled bit for bit, the Box-Muller transform :func:`box_muller` fused into the step's
+  kernel, equal to ``RowRNG.normal`` to an ulp), the transition sample, the EKF predict and update with Jacobians by
   reverse-mode autograd traced in the graph (``torch.func.vjp`` of the model's batch-first
   ``dynamics``/``observe``, one pullback per output: rows are independent), the bounds, the validity of the new
   belief (:func:`~torchbamdp.belief.valid_moments`' rule), and the roll-out's bookkeeping (discounted return,
@@ -97,8 +97,8 @@ def gold_table(n: int, device=None) -> Tensor:
 def row_normal(keys: Tensor, tag_key: Tensor, n: int, dtype: torch.dtype, gold: Tensor) -> Tensor:
     """``RowRNG(keys).normal(tag, n)`` **transposed**, (n, R), with the tag's key ``_tag_key(tag)`` given as an
     int64 0-d tensor (traceable: inside a compiled graph the tag is data, not a constant) and ``gold`` =
-    :func:`gold_table` of at least 2 n entries. The same integer hash and Box-Muller transform as
-    :meth:`RowRNG.normal`, bit for bit."""
+    :func:`gold_table` of at least 2 n entries. The same integer hash and Box-Muller expression as
+    :meth:`RowRNG.normal`: bit for bit uncompiled, to an ulp compiled (:func:`box_muller`)."""
     base = _mix(keys + tag_key)  # (R,)
     bits = _mix(base.unsqueeze(0) + gold[:2 * n].unsqueeze(1))  # (2n, R)
     u1 = (_srl(bits[:n], 11).to(dtype) + 1.0) * (2.0 ** -53)  # (0, 1]
@@ -109,7 +109,7 @@ def row_normal(keys: Tensor, tag_key: Tensor, n: int, dtype: torch.dtype, gold: 
 def row_normals(keys: Tensor, tag_keys: Tensor, ns: tuple[int, ...], dtype: torch.dtype, gold: Tensor
                 ) -> list[Tensor]:
     """[:func:`row_normal` (keys, tag_keys[i], ns[i]) for each i], the Box-Muller transforms of all of them in
-    one :func:`box_muller` call (elementwise, so the same numbers)."""
+    one :func:`box_muller` expression (elementwise, so the same numbers)."""
     u1s, u2s = [], []
     for i, n in enumerate(ns):
         bits = _mix(_mix(keys + tag_keys[i]).unsqueeze(0) + gold[:2 * n].unsqueeze(1))  # (2n, R)
@@ -118,31 +118,13 @@ def row_normals(keys: Tensor, tag_keys: Tensor, ns: tuple[int, ...], dtype: torc
     return list(box_muller(torch.cat(u1s), torch.cat(u2s)).split(list(ns)))
 
 
-def _box_muller_aten(u1: Tensor, u2: Tensor) -> Tensor:
-    # the same operations as sqrt(-2 log u1) * cos(2 pi u2), in place on two fresh tensors (2 allocations, not 6)
-    out = torch.log(u1).mul_(-2.0).sqrt_()
-    return out.mul_(torch.mul(u2, 2.0 * math.pi).cos_())
-
-
-# A plain operator definition (no ``torch.library.custom_op``): that wrapper's autograd and redispatch layers
-# cost ~25 us per call on this CPU, paid once per compiled step (measured 40 -> 20 us per call at R = 2). The
-# draws are never differentiated (they come from integer hashes), so the op has no autograd formula.
-_LIB = torch.library.Library("torchbamdp", "DEF")
-_LIB.define("box_muller(Tensor u1, Tensor u2) -> Tensor")
-_LIB.impl("box_muller", _box_muller_aten, "CompositeExplicitAutograd")
-
-
-@torch.library.register_fake("torchbamdp::box_muller", lib=_LIB)
-def _(u1: Tensor, u2: Tensor) -> Tensor:
-    return torch.empty_like(u1)
-
-
 def box_muller(u1: Tensor, u2: Tensor) -> Tensor:
-    """sqrt(-2 log u1) cos(2 pi u2) by ATen's kernels, as :meth:`RowRNG.normal` computes it. An opaque op inside
-    a compiled graph (``torch.ops.torchbamdp.box_muller``): inductor's own log/cos/sqrt (SLEEF) differ from
-    ATen's by an ulp, so the transform stays ATen's and the compiled draws are bit-identical to the eager ones
-    (the integer hash before it is compiled and fused)."""
-    return torch.ops.torchbamdp.box_muller(u1, u2)
+    """sqrt(-2 log u1) cos(2 pi u2), the expression of :meth:`RowRNG.normal` (so the uncompiled steps draw its
+    numbers bit for bit). Compiled, inductor fuses it with the integer hash into the step's kernel, and its
+    vectorised log/cos (SLEEF) differ from ATen's (MKL's vector math) by an ulp in ~3% of the draws (measured:
+    at most 4.5e-16 relative); an opaque ATen op kept the draws bit-identical but cost ~20-30 us per step (its
+    own dispatch, six unfused passes, and the kernel boundary around it: docs/benchmarks.md, "Session 6")."""
+    return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)
 
 
 # ---- batch-last ("structure of arrays") small-matrix algebra: a matrix batch is (n, m, R), a vector batch
@@ -152,6 +134,12 @@ def box_muller(u1: Tensor, u2: Tensor) -> Tensor:
 def _mm(a: Tensor, b: Tensor) -> Tensor:
     """a (n, k, R) @ b (k, m, R) -> (n, m, R): a broadcast product and a sum over k (fused by inductor)."""
     return (a.unsqueeze(2) * b.unsqueeze(0)).sum(1)
+
+
+def _mv(a: Tensor, b: Tensor) -> Tensor:
+    """a (n, k) @ b (k, R) -> (n, R) as a broadcast product and a sum over k (fused into the step's kernel; a
+    library matrix product there was a separate call, ~40 us at R = 600, for 3 x 3 noise factors)."""
+    return (a.unsqueeze(-1) * b.unsqueeze(0)).sum(1)
 
 
 def _tr(a: Tensor) -> Tensor:
@@ -348,10 +336,10 @@ class CompiledRollout:
             scale = torch.diagonal(cov, dim1=0, dim2=1).amax(-1).clamp_min(1.0)  # (R,)
             Lc, pd = _chol(cov + (1e-12 * scale) * eye)
             s = m.clamp_params((mean + _mm(Lc, z1.unsqueeze(1)).squeeze(1)).T)  # (R, S)
-            s_next = m.clamp_params(m.dynamics(s, u) + (lq @ z2).T)
+            s_next = m.clamp_params(m.dynamics(s, u) + _mv(lq, z2).T)
             o = m.observe(s_next, u).T  # (Z, R)
             if lr is not None:
-                o = o + lr @ zs[2]
+                o = o + _mv(lr, zs[2])
             # EKF predict
             fm, F = _value_and_jac(m.dynamics, mean, u)  # (S, R), (S, S, R)
             pc = _sym(_mm(_mm(F, cov), _tr(F)) + Q.unsqueeze(-1))
@@ -407,7 +395,7 @@ class CompiledRollout:
             zero = torch.zeros_like(r)
             ret = ret + torch.where(live, disc * r, zero)
             z = row_normal(keys, tk.index_select(0, t.reshape(1))[0, 0], S, s.dtype, gold)  # (S, R)
-            sn = m.clamp_params(m.dynamics(s.T, u) + (lq @ z).T).T
+            sn = m.clamp_params(m.dynamics(s.T, u) + _mv(lq, z).T).T
             ok = torch.isfinite(sn).all(0)
             broke = live & ~ok & (steps > t + 1)
             ret = ret + torch.where(broke, disc * gamma * pess(s, steps - t - 1), zero)
