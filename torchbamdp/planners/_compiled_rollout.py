@@ -57,7 +57,8 @@ from ..filters.smallmat import UNROLL
 from ..random import _GOLD, _mix, _srl, _tag_key
 from .rollout import PositionController
 
-__all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "gold_table", "BELIEF_ROLLOUT_MAX_STATE"]
+__all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "gold_table", "BELIEF_ROLLOUT_MAX_STATE",
+           "CPP_WRAPPER_MAX_STATE"]
 
 
 #: The largest augmented state whose belief roll-out is compiled by default (``CompiledRollout.belief_rollout``):
@@ -80,6 +81,15 @@ INDUCTOR_OPTIONS: dict = {
     "force_pointwise_cat": True,
     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.while_loop": torch.__version__},
 }
+
+
+#: The largest augmented state (and observation) whose compiled steps use inductor's C++ wrapper
+#: (``cpp_wrapper``): there every small-matrix operation is unrolled (:data:`~torchbamdp.filters.smallmat.UNROLL`),
+#: so the step has no library call, and the roll-out's ``while_loop`` then runs in C++ rather than in a Python
+#: wrapper that allocates each step's ~30 buffers and calls its kernels one by one (measured 1D B = 1: 1.15x, B = 30
+#: unchanged; docs/benchmarks.md, "Session 6"). Larger states (planar, S = 9: LAPACK factorisations inside the
+#: graph) keep the Python wrapper. ``TORCHBAMDP_INDUCTOR_OPTIONS='{"cpp_wrapper": false}'`` turns it off.
+CPP_WRAPPER_MAX_STATE = UNROLL
 
 
 def compile_requested() -> bool:
@@ -254,6 +264,8 @@ class CompiledRollout:
         # Static shapes except the row dimension (and the step table's length), marked dynamic at the first call
         # (``dynamic=True`` would also make the state size and the closure's indices symbolic: slower code)
         opts = dict(INDUCTOR_OPTIONS)
+        if max(m.s_dim, m.z_dim) <= CPP_WRAPPER_MAX_STATE:
+            opts["cpp_wrapper"] = True
         if os.environ.get("TORCHBAMDP_INDUCTOR_OPTIONS"):  # benchmarks: other inductor settings, as JSON
             import json
             opts.update(json.loads(os.environ["TORCHBAMDP_INDUCTOR_OPTIONS"]))
