@@ -58,6 +58,35 @@ def test_row_normals_are_rowrng_normals_transposed():
         assert torch.equal(cr.row_normal(rng.keys, tk[2], 2, f64, gold).T, rng.normal(tags[2], 2))
 
 
+def test_the_cpp_wrapper_is_used_where_the_step_has_no_library_call(monkeypatch):
+    # 1D (S = 3, Z = 2: every factorisation unrolled) runs the loop in inductor's C++ wrapper; planar (S = 9: LAPACK
+    # inside the graph) keeps the Python wrapper; TORCHBAMDP_INDUCTOR_OPTIONS overrides either.
+    _, _, pl1 = _setup("double-integrator", monkeypatch, compile=False)
+    _, _, pl2 = _setup("planar-manipulation", monkeypatch, compile=False)
+    assert pl1.__dict__["_compiled"].options.get("cpp_wrapper") is True
+    assert "cpp_wrapper" not in pl2.__dict__["_compiled"].options
+    monkeypatch.setenv("TORCHBAMDP_INDUCTOR_OPTIONS", '{"cpp_wrapper": false}')
+    assert cr.CompiledRollout(pl1, compile=False).options["cpp_wrapper"] is False
+
+
+def test_a_failure_with_the_cpp_wrapper_retries_with_the_python_wrapper(monkeypatch):
+    # A model whose step the C++ wrapper cannot compile: one warning, the graphs rebuilt without it, the same plan.
+    sc, model, pl = _setup("double-integrator", monkeypatch, compile=False, n_iterations=40, simulations_in_flight=5)
+    orig = cr.CompiledRollout.expand_rollout
+
+    def fails_with_cpp(self, *a):
+        if self.options.get("cpp_wrapper"):
+            raise RuntimeError("C++ wrapper: no shim for this op")
+        return orig(self, *a)
+
+    monkeypatch.setattr(cr.CompiledRollout, "expand_rollout", fails_with_cpp)
+    with pytest.warns(RuntimeWarning, match="retrying with its Python wrapper"):
+        eager, fused = _plans(pl, sc, monkeypatch, 3, 4)
+    comp = pl.__dict__["_compiled"]
+    assert isinstance(comp, cr.CompiledRollout) and "cpp_wrapper" not in comp.options and not comp.compiled
+    _assert_same_plan(eager, fused, atol=1e-10)
+
+
 @pytest.mark.parametrize("scenario,mode", [("double-integrator", "belief"), ("double-integrator", "state"),
                                            ("planar-manipulation", "state")])
 def test_uncompiled_steps_plan_like_eager(scenario, mode, monkeypatch):

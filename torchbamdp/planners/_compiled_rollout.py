@@ -238,6 +238,8 @@ class CompiledRollout:
         belief_graph: False keeps the expansion G and the belief roll-out eager (only the state step compiled);
             default True (measured at planar S = 9: the compiled expansion is what brings the state-roll-out
             planner to its target, while its compiled belief roll-out is 0.82x eager, docs/benchmarks.md).
+        cpp_wrapper: inductor's C++ wrapper for the graphs; default: for S, Z <= :data:`CPP_WRAPPER_MAX_STATE`
+            (``MCTSDPW`` retries without it once when compiling or running with it fails).
         belief_rollout: whether the belief roll-out runs through the compiled graph (the expansion G does
             whenever ``belief_graph``); default: for augmented states of at most
             :data:`BELIEF_ROLLOUT_MAX_STATE` entries, where it pays (1D, S = 3: 2.7x eager); planar (S = 9)
@@ -245,7 +247,7 @@ class CompiledRollout:
     """
 
     def __init__(self, planner, *, compile: bool = True, belief_graph: bool | None = None,
-                 belief_rollout: bool | None = None) -> None:
+                 belief_rollout: bool | None = None, cpp_wrapper: bool | None = None) -> None:
         self.planner = planner
         self.compiled = compile
         m, f = planner.model, planner.mdp.filter
@@ -264,7 +266,7 @@ class CompiledRollout:
         # Static shapes except the row dimension (and the step table's length), marked dynamic at the first call
         # (``dynamic=True`` would also make the state size and the closure's indices symbolic: slower code)
         opts = dict(INDUCTOR_OPTIONS)
-        if max(m.s_dim, m.z_dim) <= CPP_WRAPPER_MAX_STATE:
+        if cpp_wrapper if cpp_wrapper is not None else max(m.s_dim, m.z_dim) <= CPP_WRAPPER_MAX_STATE:
             opts["cpp_wrapper"] = True
         if os.environ.get("TORCHBAMDP_INDUCTOR_OPTIONS"):  # benchmarks: other inductor settings, as JSON
             import json
@@ -272,6 +274,7 @@ class CompiledRollout:
         if compile:  # an older torch without one of these settings: leave it out (torch.compile rejects it)
             import torch._inductor.config as icfg
             opts = {k: v for k, v in opts.items() if hasattr(icfg, k)}
+        self.options = dict(opts)  # the inductor settings of this planner's graphs
         wrap = (lambda fn: torch.compile(fn, dynamic=None, options=opts or None)) if compile else (lambda fn: fn)
         belief_step, state_step = self._make_belief_step(), self._make_state_step()
         self._belief_fn = wrap(belief_step)

@@ -300,12 +300,22 @@ class MCTSDPW:
             comp = self.__dict__["_compiled"] = CompiledRollout(self)
         return comp
 
-    def _compiled_call(self, comp, fn, *args):
-        """fn(*args) of the compiled steps, or None after warning once and turning them off when compiling or
-        running them fails (no working compiler: inductor needs a C++ toolchain)."""
+    def _compiled_call(self, comp, name: str, *args):
+        """The compiled steps' method ``name`` (*args), or None after warning once and turning them off when compiling or
+        running them fails (no working compiler: inductor needs a C++ toolchain). Graphs built with inductor's C++
+        wrapper are first rebuilt once without it (``CompiledRollout(cpp_wrapper=False)``) and the call retried."""
         try:
-            return fn(*args)
+            return getattr(comp, name)(*args)
         except Exception as exc:
+            if comp.options.get("cpp_wrapper"):
+                from ._compiled_rollout import CompiledRollout
+                warnings.warn(f"TORCHBAMDP_COMPILE=1: the compiled roll-out failed with inductor's C++ wrapper "
+                              f"({type(exc).__name__}: {str(exc)[:200]}); retrying with its Python wrapper",
+                              RuntimeWarning, stacklevel=3)
+                new = self.__dict__["_compiled"] = CompiledRollout(
+                    self, compile=comp.compiled, belief_graph=comp.belief_graph, belief_rollout=comp.belief_rollout,
+                    cpp_wrapper=False)
+                return self._compiled_call(new, name, *args)
             warnings.warn(f"TORCHBAMDP_COMPILE=1: the compiled roll-out failed ({type(exc).__name__}: "
                           f"{str(exc)[:200]}); using the eager roll-out", RuntimeWarning, stacklevel=3)
             self.__dict__["_compiled"] = False
@@ -320,14 +330,14 @@ class MCTSDPW:
             s = self.model.clamp_params(sample_gaussian(mean, cov, rng, (_TAG_ROLLOUT, wave, -1)))
             comp = self._compiled_rollout() if horizon > 0 else None
             if comp is not None:
-                out = self._compiled_call(comp, comp.rollout, s, None, steps, rng.keys, (_TAG_ROLLOUT, wave),
+                out = self._compiled_call(comp, "rollout", s, None, steps, rng.keys, (_TAG_ROLLOUT, wave),
                                           horizon, True)
                 if out is not None:
                     return out[0]
             return self._rollout_state(s, steps, rng, wave, horizon)
         comp = self._compiled_rollout() if horizon > 0 else None
         if comp is not None and comp.belief_rollout:
-            out = self._compiled_call(comp, comp.rollout, mean, cov, steps, rng.keys, (_TAG_ROLLOUT, wave), horizon)
+            out = self._compiled_call(comp, "rollout", mean, cov, steps, rng.keys, (_TAG_ROLLOUT, wave), horizon)
             if out is not None:
                 ret, redo = out
                 if bool(redo.any()):  # one host read per roll-out; the rows that needed a fallback, eagerly
@@ -603,7 +613,7 @@ class MCTSDPW:
         comp = self._compiled_rollout()
         if comp is None or not comp.fused_expansion:
             return None
-        out = self._compiled_call(comp, comp.expand_rollout, pm, pc, u, rng.keys, (_TAG_EXPAND, wave_no), steps,
+        out = self._compiled_call(comp, "expand_rollout", pm, pc, u, rng.keys, (_TAG_EXPAND, wave_no), steps,
                                   (_TAG_ROLLOUT, wave_no))
         if out is None:
             return None
@@ -624,7 +634,7 @@ class MCTSDPW:
         (the roll-out step's graph with the action given), redone eagerly when a row needed a fallback."""
         comp = self._compiled_rollout()
         if comp is not None and comp.belief_graph:
-            out = self._compiled_call(comp, comp.expand, pm, pc, u, rng.keys, tag)
+            out = self._compiled_call(comp, "expand", pm, pc, u, rng.keys, tag)
             if out is not None:
                 m1, c1, r1, ok, redo = out
                 if bool(redo.any()):  # the rows that needed a fallback, eagerly
