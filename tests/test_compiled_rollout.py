@@ -85,6 +85,14 @@ def test_a_failure_with_the_cpp_wrapper_retries_with_the_python_wrapper(monkeypa
     comp = pl.__dict__["_compiled"]
     assert isinstance(comp, cr.CompiledRollout) and "cpp_wrapper" not in comp.options and not comp.compiled
     _assert_same_plan(eager, fused, atol=1e-10)
+    # failing without the C++ wrapper too (even when the environment asks for it): one retry, then eager
+    monkeypatch.setenv("TORCHBAMDP_INDUCTOR_OPTIONS", '{"cpp_wrapper": true}')
+    monkeypatch.setattr(cr.CompiledRollout, "expand_rollout", lambda self, *a: 1 / 0)
+    sc, model, pl = _setup("double-integrator", monkeypatch, compile=False, n_iterations=40, simulations_in_flight=5)
+    with pytest.warns(RuntimeWarning, match="using the eager roll-out"):
+        eager, fused = _plans(pl, sc, monkeypatch, 3, 4)
+    assert pl.__dict__["_compiled"] is False
+    _assert_same_plan(eager, fused, atol=0.0)
 
 
 @pytest.mark.parametrize("scenario,mode", [("double-integrator", "belief"), ("double-integrator", "state"),

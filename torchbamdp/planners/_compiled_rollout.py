@@ -86,8 +86,8 @@ INDUCTOR_OPTIONS: dict = {
 #: The largest augmented state (and observation) whose compiled steps use inductor's C++ wrapper
 #: (``cpp_wrapper``): there every small-matrix operation is unrolled (:data:`~torchbamdp.filters.smallmat.UNROLL`),
 #: so the step has no library call, and the roll-out's ``while_loop`` then runs in C++ rather than in a Python
-#: wrapper that allocates each step's ~30 buffers and calls its kernels one by one (measured 1D B = 1: 1.15x, B = 30
-#: unchanged; docs/benchmarks.md, "Session 6"). Larger states (planar, S = 9: LAPACK factorisations inside the
+#: wrapper that allocates each step's ~30 buffers and calls its kernels one by one (measured side by side, 1D:
+#: B = 1 1.25-1.7x, B = 30 1.03-1.12x; docs/benchmarks.md, "Session 6"). Larger states (planar, S = 9: LAPACK factorisations inside the
 #: graph) keep the Python wrapper. ``TORCHBAMDP_INDUCTOR_OPTIONS='{"cpp_wrapper": false}'`` turns it off.
 CPP_WRAPPER_MAX_STATE = UNROLL
 
@@ -271,6 +271,8 @@ class CompiledRollout:
         if os.environ.get("TORCHBAMDP_INDUCTOR_OPTIONS"):  # benchmarks: other inductor settings, as JSON
             import json
             opts.update(json.loads(os.environ["TORCHBAMDP_INDUCTOR_OPTIONS"]))
+        if cpp_wrapper is False:  # asked for explicitly (the planner's retry after a C++-wrapper failure)
+            opts.pop("cpp_wrapper", None)
         if compile:  # an older torch without one of these settings: leave it out (torch.compile rejects it)
             import torch._inductor.config as icfg
             opts = {k: v for k, v in opts.items() if hasattr(icfg, k)}

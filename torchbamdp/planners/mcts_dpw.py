@@ -301,9 +301,10 @@ class MCTSDPW:
         return comp
 
     def _compiled_call(self, comp, name: str, *args):
-        """The compiled steps' method ``name`` (*args), or None after warning once and turning them off when compiling or
-        running them fails (no working compiler: inductor needs a C++ toolchain). Graphs built with inductor's C++
-        wrapper are first rebuilt once without it (``CompiledRollout(cpp_wrapper=False)``) and the call retried."""
+        """The compiled steps' method ``name`` (*args), or None after warning once and turning them off when
+        compiling or running them fails (no working compiler: inductor needs a C++ toolchain). Graphs built with
+        inductor's C++ wrapper are first rebuilt once without it (``CompiledRollout(cpp_wrapper=False)``) and the
+        call retried."""
         try:
             return getattr(comp, name)(*args)
         except Exception as exc:
@@ -315,7 +316,8 @@ class MCTSDPW:
                 new = self.__dict__["_compiled"] = CompiledRollout(
                     self, compile=comp.compiled, belief_graph=comp.belief_graph, belief_rollout=comp.belief_rollout,
                     cpp_wrapper=False)
-                return self._compiled_call(new, name, *args)
+                if not new.options.get("cpp_wrapper"):  # (never again with it: no second retry)
+                    return self._compiled_call(new, name, *args)
             warnings.warn(f"TORCHBAMDP_COMPILE=1: the compiled roll-out failed ({type(exc).__name__}: "
                           f"{str(exc)[:200]}); using the eager roll-out", RuntimeWarning, stacklevel=3)
             self.__dict__["_compiled"] = False
