@@ -19,7 +19,9 @@ from numba import njit
 
 __all__ = ["descend_wave", "backup_levels", "backup_scatter"]
 
-# splitmix64's finaliser and the golden-ratio step of :mod:`torchbamdp.random` (int64, wrapping arithmetic)
+# splitmix64's finaliser and the golden-ratio step of :mod:`torchbamdp.random` (int64, wrapping arithmetic),
+# written here rather than imported: numba freezes globals into its on-disk cache, which is keyed by this file only
+# (tests/test_planner.py compares the kernels' draws with RowRNG's, bit for bit)
 _M1 = -4658895280553007687
 _M2 = -7723592293110705685
 _GOLD = -7046029254386353131

@@ -12,7 +12,7 @@ import functools
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor
@@ -174,8 +174,7 @@ class SearchTree:
                         exp_level=torch.empty(B, w, dtype=i64, device=dev), exp_f=torch.empty(B, w, dtype=i64, device=dev),
                         exp_slot=torch.empty(B, w, dtype=i64, device=dev), new_f=torch.empty(B, w, dtype=i64, device=dev),
                         void=torch.empty(B, w, dtype=torch.bool, device=dev))
-            hit = cache[(w, D)] = (wave, tuple(getattr(wave, k).numpy() for k in (
-                "path_f", "path_s", "path_r", "exp_level", "exp_f", "exp_slot", "new_f", "void")))
+            hit = cache[(w, D)] = (wave, tuple(getattr(wave, f.name).numpy() for f in fields(Wave)))
         return hit
 
 
@@ -678,16 +677,16 @@ class MCTSDPW:
         kernel.backup_scatter(q.numpy(), pf, wave.path_s.numpy(), used, t.qsum.numpy(), v[F.index("ndone")],
                               v[F.index("qmean")], v[F.index("vsum")], v[F.index("vcnt")], in_flight)
 
-    def _backup_discounts(self, used: int, dt) -> Tensor:
-        """(used, used) [k, l] = gamma^(k-l) for k >= l, else 0 (cached per size)."""
-        key = (used, dt, float(self.config.discount))
+    def _backup_discounts(self, used: int, dt, device=None) -> Tensor:
+        """(used, used) [k, l] = gamma^(k-l) for k >= l, else 0 (cached per size, dtype and device)."""
+        key = (used, dt, torch.device(device or "cpu"), float(self.config.discount))
         cache = self.__dict__.setdefault("_disc_tabs", {})
         d = cache.get(key)
         if d is None:
-            lev = torch.arange(used, dtype=dt)
+            lev = torch.arange(used, dtype=dt, device=device)
             g = self.config.discount
             d = cache[key] = torch.where(lev.unsqueeze(1) >= lev.unsqueeze(0), g ** (lev.unsqueeze(1) - lev.unsqueeze(0)),
-                                         torch.zeros((), dtype=dt))
+                                         torch.zeros((), dtype=dt, device=device))
         return d
 
     def _backup_torch(self, tree: SearchTree, wave: Wave, leaf_q: Tensor, in_flight: bool) -> None:
@@ -697,11 +696,7 @@ class MCTSDPW:
         used = int((wave.path_f != t.trash.view(B, 1, 1)).sum(2).max()) if B * w else 0  # deepest level used
         if used <= 0:
             return
-        dt = t.mean.dtype
-        lev = torch.arange(used, dtype=dt, device=leaf_q.device)
-        g = self.config.discount
-        disc = torch.where(lev.unsqueeze(1) >= lev.unsqueeze(0), g ** (lev.unsqueeze(1) - lev.unsqueeze(0)),
-                           torch.zeros((), dtype=dt, device=leaf_q.device))  # [k, l] = gamma^(k-l), k >= l
+        disc = self._backup_discounts(used, t.mean.dtype, leaf_q.device)  # [k, l] = gamma^(k-l), k >= l
         R = B * w
         pr = wave.path_r[:, :, :used].reshape(R, used).clone()
         el = wave.exp_level.reshape(R)
