@@ -108,6 +108,35 @@ def test_uncompiled_steps_plan_like_eager(scenario, mode, monkeypatch):
         _assert_same_plan(eager, fused, atol=1e-9, rtol=1e-7 if model.u_dim > 1 else 0.0)
 
 
+def test_the_rollout_gains_are_read_once_per_plan_call_and_a_change_between_calls_counts(monkeypatch):
+    # The compiled steps read the position controller's gains (two host syncs) once per plan call; gains changed
+    # between calls (a tuning step, or a bare ``.data`` edit that bumps no version counter) reach the next call.
+    sc, model, pl = _setup("double-integrator", monkeypatch, compile=False, n_iterations=48,
+                           simulations_in_flight=8, depth=6)
+    pol = pl.rollout_policy
+    reads = {"n": 0}
+    real = pol._gains
+
+    def counted():
+        reads["n"] += 1
+        return real()
+
+    pol._gains = counted
+    eager0, fused0 = _plans(pl, sc, monkeypatch, 2, 3)
+    _assert_same_plan(eager0, fused0, atol=1e-9)
+    reads["n"] = 0
+    with torch.no_grad():
+        pol.log_kp_ratio.data.fill_(0.7)
+    eager1, fused1 = _plans(pl, sc, monkeypatch, 2, 3)
+    _assert_same_plan(eager1, fused1, atol=1e-9)
+    assert not torch.equal(fused0.info["root_q"].nan_to_num(), fused1.info["root_q"].nan_to_num())
+    assert reads["n"] <= 1 + 48  # the eager plan's per-step reads, and the compiled path's one
+    reads["n"] = 0
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    pl.plan(sc.initial_belief(2), generator=torch.Generator().manual_seed(3))
+    assert reads["n"] == 1
+
+
 @pytest.mark.parametrize("looped", [True, False])
 def test_one_call_per_wave_and_per_step_calls_plan_alike(looped, monkeypatch):
     # With the position controller the expansion and its roll-outs are one call (G, then the step in a

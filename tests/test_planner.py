@@ -245,18 +245,22 @@ def test_w1_builds_the_tree_of_a_line_by_line_port_of_mcts_jl(name, cfg):
     ("double-integrator", DPWConfig.paper_1d(n_iterations=80, depth=3)),
     ("double-integrator", DPWConfig.paper_1d(n_iterations=240, depth=6, simulations_in_flight=12)),
     ("planar-manipulation", DPWConfig.paper_planar(100, depth=4, simulations_in_flight=5)),
+    ("diverging", DPWConfig.paper_1d(n_iterations=120, depth=5, simulations_in_flight=10)),
 ])
 def test_numba_descents_give_bit_identical_plans_to_the_torch_reference(name, cfg):
-    # The numba kernels (descents, with the child-choice draws made inside, and the backup's gathers and
-    # scatters) against the torch reference: the same plans and the same whole trees, bit for bit.
-    sc = tb.default_scenario(name)
-    model = sc.make_model()
+    # The numba kernels (descents, with the child-choice draws made inside, the expansion's gathers and writes,
+    # and the backup's gathers and scatters) against the torch reference: the same plans and the same whole
+    # trees, bit for bit ("diverging": the model of the diverged-children test, so terminal children too).
+    sc = tb.default_scenario("double-integrator" if name == "diverging" else name)
+    model = _DivergesForPositiveForce() if name == "diverging" else sc.make_model()
     out, trees = {}, {}
     for d in ("torch", "numba"):
         pl = MCTSDPW(model, cfg.replace(descent=d))
         out[d] = pl.plan(sc.initial_belief(3), generator=torch.Generator().manual_seed(5))
         trees[d] = pl.plan(sc.initial_belief(3), generator=torch.Generator().manual_seed(6),
                            return_tree=True).info["tree"]
+    if name == "diverging":
+        assert bool(trees["numba"].terminal.any())
     for f in dataclasses.fields(trees["torch"]):
         x, y = getattr(trees["torch"], f.name), getattr(trees["numba"], f.name)
         assert torch.equal(x.nan_to_num(), y.nan_to_num()), f.name

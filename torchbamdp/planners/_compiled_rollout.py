@@ -500,10 +500,27 @@ class CompiledRollout:
             x = self._t[key] = torch.tensor(v, dtype=dtype, device=self.planner.model.device)
         return x
 
+    def begin_plan(self) -> None:
+        """``MCTSDPW._plan`` calls this at the start of a plan call and :meth:`end_plan` at its end: in between the
+        roll-out gains are read once (:meth:`_gains`; nothing outside the search runs during a plan, so they
+        cannot change; re-reading them cost two host syncs per compiled call)."""
+        self._plan_gains, self._plan_consts, self._in_plan = None, None, True
+
+    def end_plan(self) -> None:
+        self._plan_gains, self._plan_consts, self._in_plan = None, None, False
+
+    _plan_gains, _plan_consts, _in_plan = None, None, False
+
     def _gains(self, dt) -> tuple[Tensor, Tensor]:
-        """(kp, kd) (U,): the position controller's gains, or zeros (unused) for another roll-out policy."""
+        """(kp, kd) (U,): the position controller's gains (read once per plan call, :meth:`begin_plan`), or zeros
+        (unused) for another roll-out policy."""
         if self._pc:
-            return self.planner.rollout_policy._gains()
+            g = self._plan_gains
+            if g is None:
+                g = self.planner.rollout_policy._gains()
+                if self._in_plan:
+                    self._plan_gains = g
+            return g
         U = self.planner.model.u_dim
         z = self._t.get(("zeros", U, dt))
         if z is None:
@@ -516,7 +533,7 @@ class CompiledRollout:
         p, dt = self.planner, mean.dtype
         U = p.model.u_dim
         if self._pc:
-            kp, kd = p.rollout_policy._gains()
+            kp, kd = self._gains(dt)
             z = self._t.get(("u0", R, U, dt))
             if z is None:
                 if len(self._t) > 256:
@@ -528,22 +545,31 @@ class CompiledRollout:
         return u.contiguous(), self._scalar(False, torch.bool), *self._gains(dt)
 
     def _consts(self):
+        """(lq, lr, Q, R, lb, ub, gold): the noise factors, noise covariances, bounds and the hash table (read once
+        per plan call, :meth:`begin_plan`)."""
+        if self._plan_consts is not None:
+            return self._plan_consts
         p = self.planner
         lq, lr = p.mdp._noise_factors()
         Q, R, _, lb, ub = p.mdp.filter._noise()
-        return lq, lr, Q, R, lb, ub, self._gold
+        out = (lq, lr, Q, R, lb, ub, self._gold)
+        if self._in_plan:
+            self._plan_consts = out
+        return out
 
     def _call(self, name: str, fn, rows: tuple[int, ...], args: tuple):
         """fn(*args); at the first call of each graph, the row dimension (the last of the arguments at
         positions ``rows``) is marked dynamic, so one graph serves every row count (and step-table length)."""
-        with torch.no_grad():  # the search is not differentiated (a graph would compile a backward too)
-            if name not in self._marked:
-                for i in rows:
-                    torch._dynamo.mark_dynamic(args[i], args[i].ndim - 1 if i in self._last[name] else 0)
-                out = fn(*args)
-                self._marked.add(name)
-                return out
-            return fn(*args)
+        if torch.is_grad_enabled():  # the search is not differentiated (a graph would compile a backward too)
+            with torch.no_grad():
+                return self._call(name, fn, rows, args)
+        if name not in self._marked:
+            for i in rows:
+                torch._dynamo.mark_dynamic(args[i], args[i].ndim - 1 if i in self._last[name] else 0)
+            out = fn(*args)
+            self._marked.add(name)
+            return out
+        return fn(*args)
 
     _last = {"belief": (0, 1), "state": (0,), "belief_loop": (0, 1), "state_loop": (0,), "expand_loop": (0, 1)}
     # (arguments whose row dimension is the last)

@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["descend_wave", "backup_levels", "backup_scatter"]
+__all__ = ["descend_wave", "backup_levels", "backup_scatter", "expand_gather", "expand_scatter"]
 
 # splitmix64's finaliser and the golden-ratio step of :mod:`torchbamdp.random` (int64, wrapping arithmetic),
 # written here rather than imported: numba freezes globals into its on-disk cache, which is keyed by this file only
@@ -244,3 +244,62 @@ def backup_scatter(q, path_f, path_s, used, qsum, ndone, qmean, vsum, vcnt, in_f
                     f = path_f[b, j, lv]
                     vsum[f] += q[r, lv]
                     vcnt[f] += 1.0
+
+
+@njit(cache=True)
+def expand_gather(exp_level, exp_f, exp_slot, new_f, keys_w, w_full, actions, mean, cov, depth_max, rollout_depth,
+                  idx, ef, es, nf, keys, u, pm, pc, steps):
+    """The expanding descents of a wave, in row-major (b, j) order (``MCTSDPW._expand``'s ``nonzero``): for each,
+    idx (flat b * w + j), ef, es (the expanded edge's node and slot), nf (the new child's node), keys (its
+    RowRNG stream: keys_w[b * w_full + j]), u (its edge's action), pm, pc (the parent's mean and covariance) and
+    steps (the roll-out length: depth_max - level - 1, or rollout_depth when >= 0). Returns their number R; the
+    outputs' first R rows are written."""
+    B, w = exp_level.shape
+    S = mean.shape[1]
+    U = actions.shape[2]
+    R = 0
+    for b in range(B):
+        for j in range(w):
+            el = exp_level[b, j]
+            if el < 0:
+                continue
+            f = exp_f[b, j]
+            s = exp_slot[b, j]
+            idx[R] = b * w + j
+            ef[R] = f
+            es[R] = s
+            nf[R] = new_f[b, j]
+            keys[R] = keys_w[b * w_full + j]
+            for k in range(U):
+                u[R, k] = actions[f, s, k]
+            for k in range(S):
+                pm[R, k] = mean[f, k]
+                for l in range(S):
+                    pc[R, k, l] = cov[f, k, l]
+            steps[R] = depth_max - el - 1 if rollout_depth < 0 else rollout_depth
+            R += 1
+    return R
+
+
+@njit(cache=True)
+def expand_scatter(R, idx, ef, es, nf, m1, c1, r1, ok, v, pess, gamma, mean, cov, reward, vsum, vcnt, nchild_done,
+                   leaf):
+    """Write the R new children of a wave into the tree (mean, cov, reward of the incoming transition, vsum = its
+    value: the roll-out return v where its belief is valid (ok), else the pessimistic value pess; vcnt = 1),
+    count them done on their edges (nchild_done), and set the leaf returns leaf (B * w,) = r1 + gamma * value at
+    the expanding descents, 0 elsewhere (``MCTSDPW._expand``'s writes, the same arithmetic)."""
+    S = mean.shape[1]
+    for i in range(leaf.shape[0]):
+        leaf[i] = 0.0
+    for i in range(R):
+        n = nf[i]
+        for k in range(S):
+            mean[n, k] = m1[i, k]
+            for l in range(S):
+                cov[n, k, l] = c1[i, k, l]
+        reward[n] = r1[i]
+        val = v[i] if ok[i] else pess[i]
+        vsum[n] = val
+        vcnt[n] = 1.0
+        nchild_done[ef[i], es[i]] += 1
+        leaf[idx[i]] = r1[i] + gamma * val

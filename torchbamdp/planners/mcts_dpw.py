@@ -288,7 +288,19 @@ class MCTSDPW:
 
     def _compiled_rollout(self):
         """The compiled steps (:mod:`._compiled_rollout`) when ``TORCHBAMDP_COMPILE=1`` asks for them and they
-        compute what the eager steps do, else None (eager, the reference)."""
+        compute what the eager steps do, else None (eager, the reference); looked up once per plan call (the
+        environment, the model and the filter do not change during one), and told when the call starts
+        (:meth:`CompiledRollout.begin_plan`)."""
+        memo = self.__dict__.get("_plan_memo")
+        if memo is None:
+            return self._find_compiled_rollout()
+        if "comp" not in memo:
+            comp = memo["comp"] = self._find_compiled_rollout()
+            if comp is not None:
+                comp.begin_plan()
+        return memo["comp"]
+
+    def _find_compiled_rollout(self):
         from ._compiled_rollout import CompiledRollout, compile_requested
         if not compile_requested() or not CompiledRollout.usable(self):
             return None
@@ -315,11 +327,13 @@ class MCTSDPW:
                 new = self.__dict__["_compiled"] = CompiledRollout(
                     self, compile=comp.compiled, belief_graph=comp.belief_graph, belief_rollout=comp.belief_rollout,
                     cpp_wrapper=False)
+                self.__dict__.get("_plan_memo", {}).pop("comp", None)
                 if not new.options.get("cpp_wrapper"):  # (never again with it: no second retry)
                     return self._compiled_call(new, name, *args)
             warnings.warn(f"TORCHBAMDP_COMPILE=1: the compiled roll-out failed ({type(exc).__name__}: "
                           f"{str(exc)[:200]}); using the eager roll-out", RuntimeWarning, stacklevel=3)
             self.__dict__["_compiled"] = False
+            self.__dict__.get("_plan_memo", {}).pop("comp", None)
             return None
 
     def _rollout(self, mean: Tensor, cov: Tensor, steps: Tensor, rng: RowRNG, wave: int) -> Tensor:
@@ -444,8 +458,14 @@ class MCTSDPW:
     def _kernel_proposes(self, tree: SearchTree) -> bool:
         """True when the numba descent kernel draws the new children's candidate actions (uniform proposals:
         they do not depend on the child's belief; float64 trees and bounds, the kernel's arithmetic)."""
-        return (self.config.action_proposal == "uniform" and tree.mean.dtype == torch.float64
-                and self.model.u_max.dtype == torch.float64 and self._kernel(tree.mean.device) is not None)
+        memo = self.__dict__.get("_plan_memo")
+        if memo is not None and "proposes" in memo:
+            return memo["proposes"]
+        out = (self.config.action_proposal == "uniform" and tree.mean.dtype == torch.float64
+               and self.model.u_max.dtype == torch.float64 and self._kernel(tree.mean.device) is not None)
+        if memo is not None:
+            memo["proposes"] = out
+        return out
 
     def _descend_torch(self, tree: SearchTree, pick: Tensor, tables, root_unreturned: Tensor,
                        in_flight: bool) -> Wave:
@@ -559,48 +579,90 @@ class MCTSDPW:
         """Beliefs, rewards, candidate actions and values of the wave's new children: one batched G over the
         expanding rows, validity by :func:`valid_moments` (diverged children terminal, pessimistic value),
         one batched roll-out. Returns the leaf returns (B, w): r + gamma * V at the expanded level (0 where
-        no child was made)."""
+        no child was made). On CPU with numba the gathers of the expanding rows and the writes of the new
+        children are two kernel calls (``expand_gather`` / ``expand_scatter``: the same values, bit for bit)."""
         cfg, t = self.config, tree
         B, w = wave.exp_level.shape
-        D = cfg.depth
         gamma = cfg.discount
-        has = (wave.exp_level >= 0).reshape(-1)
-        leaf = torch.zeros(B * w, dtype=t.mean.dtype, device=t.mean.device)
-        idx = has.nonzero().squeeze(1)
-        if idx.numel() == 0:
-            return leaf.view(B, w)
-        ef = wave.exp_f.reshape(-1)[idx]
-        es = wave.exp_slot.reshape(-1)[idx]
-        nf = wave.new_f.reshape(-1)[idx]
-        el = wave.exp_level.reshape(-1)[idx]
-        rng = RowRNG(rng_w.keys.view(B, -1)[:, :w].reshape(-1)[idx])
-        u = t.actions[ef, es]
-        pm, pc = t.mean[ef], t.cov[ef]
-        left = D - el - 1  # tree depth left below the child
-        steps = left if cfg.rollout_depth is None else torch.full_like(left, cfg.rollout_depth)
+        kernel = self._kernel(t.mean.device)
+        g = self._expand_gather_numba(kernel, t, wave, rng_w) if kernel is not None else self._expand_gather(
+            t, wave, rng_w)
+        if g is None:
+            return torch.zeros(B, w, dtype=t.mean.dtype, device=t.mean.device)
+        idx, ef, es, nf, rng, u, pm, pc, steps = g
         fused = self._expand_rollout_compiled(pm, pc, u, rng, wave_no, steps)
         if fused is None:
             m1, c1, r1, ok = self._generate_checked(pm, pc, u, rng, (_TAG_EXPAND, wave_no))
         else:
             m1, c1, r1, ok, v = fused
-        t.mean[nf], t.cov[nf], t.reward[nf] = m1, c1, r1
         if not self._kernel_proposes(t):  # else drawn by the descent kernel (the same numbers)
             t.actions[nf] = self._propose(m1, c1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
         bad = ~ok
         pess = torch.zeros_like(r1)
-        if bool(bad.any()):
+        if not bool(ok.numpy().all() if ok.device.type == "cpu" else ok.all()):
             pess = torch.where(bad, self._pessimistic(pm, steps), pess)
             t.terminal[nf] = bad
             t.tval[nf] = pess
-        steps = torch.where(ok, steps, torch.zeros_like(steps))
         if fused is None:
-            v = self._rollout(m1, c1, steps, rng, wave_no)
+            v = self._rollout(m1, c1, torch.where(ok, steps, torch.zeros_like(steps)), rng, wave_no)
+        if kernel is not None:
+            leaf = t.__dict__["_expand_bufs"][w][-1]
+            f = SearchTree._KERNEL_FIELDS
+            views = t.numpy_views()
+            kernel.expand_scatter(idx.shape[0], idx.numpy(), ef.numpy(), es.numpy(), nf.numpy(), m1.numpy(),
+                                  c1.numpy(), r1.numpy(), ok.numpy(), v.numpy(), pess.numpy(), float(gamma),
+                                  t.mean.numpy(), t.cov.numpy(), views[f.index("reward")], views[f.index("vsum")],
+                                  views[f.index("vcnt")], views[f.index("nchild_done")], leaf.numpy())
+            return leaf.view(B, w)
+        t.mean[nf], t.cov[nf], t.reward[nf] = m1, c1, r1
         v = torch.where(ok, v, pess)
         t.vsum[nf] = v
         t.vcnt[nf] = 1.0
         t.nchild_done.index_put_((ef, es), torch.ones_like(ef), accumulate=True)
+        leaf = torch.zeros(B * w, dtype=t.mean.dtype, device=t.mean.device)
         leaf[idx] = r1 + gamma * v
         return leaf.view(B, w)
+
+    def _expand_gather(self, t: SearchTree, wave: Wave, rng_w: RowRNG):
+        """The expanding descents of a wave (torch, the reference of :meth:`_expand_gather_numba`): (flat index in
+        (B * w,), edge node, edge slot, new node (R,), their RowRNG streams, actions (R, U), parent means (R, S),
+        covariances (R, S, S), roll-out lengths (R,)), or None when no descent expands."""
+        B, w = wave.exp_level.shape
+        has = (wave.exp_level >= 0).reshape(-1)
+        idx = has.nonzero().squeeze(1)
+        if idx.numel() == 0:
+            return None
+        ef = wave.exp_f.reshape(-1)[idx]
+        es = wave.exp_slot.reshape(-1)[idx]
+        nf = wave.new_f.reshape(-1)[idx]
+        el = wave.exp_level.reshape(-1)[idx]
+        rng = RowRNG(rng_w.keys.view(B, -1)[:, :w].reshape(-1)[idx])
+        left = self.config.depth - el - 1  # tree depth left below the child
+        steps = left if self.config.rollout_depth is None else torch.full_like(left, self.config.rollout_depth)
+        return idx, ef, es, nf, rng, t.actions[ef, es], t.mean[ef], t.cov[ef], steps
+
+    def _expand_gather_numba(self, kernel, t: SearchTree, wave: Wave, rng_w: RowRNG):
+        """:meth:`_expand_gather` as one numba call into buffers kept per wave width (views of their first R
+        rows; the wave's expansion consumes them before the next wave)."""
+        B, w = wave.exp_level.shape
+        bufs = t.__dict__.setdefault("_expand_bufs", {})
+        b = bufs.get(w)
+        if b is None:
+            S, U = t.mean.shape[1], t.actions.shape[2]
+            i64, dt, n = torch.int64, t.mean.dtype, B * w
+            b = bufs[w] = (torch.empty(n, dtype=i64), torch.empty(n, dtype=i64), torch.empty(n, dtype=i64),
+                           torch.empty(n, dtype=i64), torch.empty(n, dtype=i64), torch.empty(n, U, dtype=dt),
+                           torch.empty(n, S, dtype=dt), torch.empty(n, S, S, dtype=dt), torch.empty(n, dtype=i64),
+                           torch.empty(n, dtype=dt))  # (the last: the leaf returns, written by expand_scatter)
+        kw = rng_w.keys
+        rd = self.config.rollout_depth
+        R = kernel.expand_gather(wave.exp_level.numpy(), wave.exp_f.numpy(), wave.exp_slot.numpy(), wave.new_f.numpy(),
+                                 kw.numpy(), kw.shape[0] // B, t.actions.numpy(), t.mean.numpy(), t.cov.numpy(),
+                                 self.config.depth, -1 if rd is None else int(rd), *(x.numpy() for x in b[:9]))
+        if R == 0:
+            return None
+        idx, ef, es, nf, keys, u, pm, pc, steps = (x[:R] for x in b[:9])
+        return idx, ef, es, nf, RowRNG(keys), u, pm, pc, steps
 
     def _expand_rollout_compiled(self, pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, wave_no: int,
                                  steps: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None:
@@ -735,8 +797,15 @@ class MCTSDPW:
         """
         # The search is not differentiated: no graph through the tree even when the roll-out gains or the model
         # require grad (the EKF's Jacobians enable grad locally).
-        with torch.no_grad():
-            return self._plan(belief, generator, row_ids, return_tree)
+        memo = self.__dict__["_plan_memo"] = {}  # what cannot change during a call, looked up once (_memo)
+        try:
+            with torch.no_grad():
+                return self._plan(belief, generator, row_ids, return_tree)
+        finally:
+            comp = memo.get("comp")
+            if comp:
+                comp.end_plan()
+            self.__dict__.pop("_plan_memo", None)
 
     def _plan(self, belief: Belief, generator, row_ids, return_tree: bool) -> PlanResult:
         t_start = time.perf_counter()
