@@ -49,8 +49,10 @@ def main(argv=None) -> int:
         res = planner.plan(belief, generator=torch.Generator().manual_seed(k))
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
+    from torchbamdp.runtime import malloc_library
     print(json.dumps(dict(label=a.label, preset=a.preset, n=a.n, W=a.W, B=a.B, mode=a.mode, reps=a.reps,
-                          compiled=os.environ["TORCHBAMDP_COMPILE"],
+                          compiled=os.environ["TORCHBAMDP_COMPILE"], malloc=malloc_library(),
+                          threads=torch.get_num_threads(),
                           wall_ms=round(1e3 * statistics.median(wall), 1), cpu_ms=round(1e3 * statistics.median(cpu), 1),
                           tree_ms=round(1e3 * statistics.median(wall) / a.B, 2),
                           value_sum=float(res.value.sum()), action_sum=float(res.action.sum()))))

@@ -424,9 +424,10 @@ def main(argv=None) -> int:
     import platform
     cmd = "python " + " ".join([os.path.relpath(__file__, ROOT)] + (argv if argv is not None else sys.argv[1:]))
     print(f"command: cd {ROOT} && {cmd}")
+    from torchbamdp.runtime import malloc_library
     print(f"machine: torch {torch.__version__}, torch threads {torch.get_num_threads()}, "
-          f"{os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, python {platform.python_version()}",
-          flush=True)
+          f"{os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, python {platform.python_version()}, "
+          f"malloc {malloc_library()} (rows run in subprocesses with this environment)", flush=True)
     t0 = time.perf_counter()
     flags = ["--quick"] if args.quick else []
     flags += ["--max-call-s", str(args.max_call_s)]

@@ -48,6 +48,7 @@ def test_round_trip_equals_the_trajectory(tmp_path):
         assert log.run["seed"] == 2 and log.run["trial"] == i
         assert log.config["planner"]["n_iterations"] == 20 and log.config["scenario"]["process_noise_std"] == 0.5
         assert log.config["filter"]["bound_mode"] == "project" and "versions" in log.run
+        assert log.run["versions"]["malloc"] in ("system", "tcmalloc", "jemalloc", "mimalloc", "unknown")
         q = log.planner[0]
         assert len(q["root_q"]) == DPWConfig.paper_1d(n_iterations=20).action_slots and q["tree_size"] == 21
         df = read_run(p, dataframe=True)

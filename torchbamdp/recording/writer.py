@@ -90,8 +90,10 @@ def _versions() -> dict:
 
     import torch
 
+    from ..runtime import malloc_library
+
     out = {"torchbamdp": _pkg_version(), "torch": torch.__version__, "numpy": numpy.__version__,
-           "python": platform.python_version()}
+           "python": platform.python_version(), "malloc": malloc_library()}
     try:
         import mcap
 
