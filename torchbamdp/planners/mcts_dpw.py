@@ -584,7 +584,8 @@ class MCTSDPW:
         cfg, t = self.config, tree
         B, w = wave.exp_level.shape
         gamma = cfg.discount
-        kernel = self._kernel(t.mean.device)
+        # (float64 trees: the kernel's arithmetic, r + gamma V, is float64's; a float32 tree takes the torch path)
+        kernel = self._kernel(t.mean.device) if t.mean.dtype == torch.float64 else None
         g = self._expand_gather_numba(kernel, t, wave, rng_w) if kernel is not None else self._expand_gather(
             t, wave, rng_w)
         if g is None:
