@@ -501,9 +501,10 @@ class CompiledRollout:
         return x
 
     def begin_plan(self) -> None:
-        """``MCTSDPW._plan`` calls this at the start of a plan call and :meth:`end_plan` at its end: in between the
-        roll-out gains are read once (:meth:`_gains`; nothing outside the search runs during a plan, so they
-        cannot change; re-reading them cost two host syncs per compiled call)."""
+        """``MCTSDPW.plan`` calls this at the start of a plan call (through ``MCTSDPW._compiled_rollout``) and
+        :meth:`end_plan` at its end: in between, the roll-out gains (:meth:`_gains`) and the noise constants
+        (:meth:`_consts`) are read once (nothing outside the search runs during a plan, so they cannot change;
+        re-reading the gains cost two host syncs per compiled call). Outside a plan call they are read every time."""
         self._plan_gains, self._plan_consts, self._in_plan = None, None, True
 
     def end_plan(self) -> None:
