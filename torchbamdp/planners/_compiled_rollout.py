@@ -500,28 +500,11 @@ class CompiledRollout:
             x = self._t[key] = torch.tensor(v, dtype=dtype, device=self.planner.model.device)
         return x
 
-    def begin_plan(self) -> None:
-        """``MCTSDPW.plan`` calls this at the start of a plan call (through ``MCTSDPW._compiled_rollout``) and
-        :meth:`end_plan` at its end: in between, the roll-out gains (:meth:`_gains`) and the noise constants
-        (:meth:`_consts`) are read once (nothing outside the search runs during a plan, so they cannot change;
-        re-reading the gains cost two host syncs per compiled call). Outside a plan call they are read every time."""
-        self._plan_gains, self._plan_consts, self._in_plan = None, None, True
-
-    def end_plan(self) -> None:
-        self._plan_gains, self._plan_consts, self._in_plan = None, None, False
-
-    _plan_gains, _plan_consts, _in_plan = None, None, False
-
     def _gains(self, dt) -> tuple[Tensor, Tensor]:
-        """(kp, kd) (U,): the position controller's gains (read once per plan call, :meth:`begin_plan`), or zeros
-        (unused) for another roll-out policy."""
+        """(kp, kd) (U,): the position controller's gains (read once per plan call: ``MCTSDPW._per_call``; re-reading
+        them cost two host syncs per compiled call), or zeros (unused) for another roll-out policy."""
         if self._pc:
-            g = self._plan_gains
-            if g is None:
-                g = self.planner.rollout_policy._gains()
-                if self._in_plan:
-                    self._plan_gains = g
-            return g
+            return self.planner._per_call("gains", self.planner.rollout_policy._gains)
         U = self.planner.model.u_dim
         z = self._t.get(("zeros", U, dt))
         if z is None:
@@ -546,17 +529,15 @@ class CompiledRollout:
         return u.contiguous(), self._scalar(False, torch.bool), *self._gains(dt)
 
     def _consts(self):
-        """(lq, lr, Q, R, lb, ub, gold): the noise factors, noise covariances, bounds and the hash table (read once
-        per plan call, :meth:`begin_plan`)."""
-        if self._plan_consts is not None:
-            return self._plan_consts
+        """(lq, lr, Q, R, lb, ub, gold): the noise factors, noise covariances, bounds (read once per plan call:
+        ``MCTSDPW._per_call``) and the hash table."""
         p = self.planner
-        lq, lr = p.mdp._noise_factors()
-        Q, R, _, lb, ub = p.mdp.filter._noise()
-        out = (lq, lr, Q, R, lb, ub, self._gold)
-        if self._in_plan:
-            self._plan_consts = out
-        return out
+
+        def read():
+            lq, lr = p.mdp._noise_factors()
+            Q, R, _, lb, ub = p.mdp.filter._noise()
+            return lq, lr, Q, R, lb, ub
+        return (*p._per_call("noise", read), self._gold)
 
     def _call(self, name: str, fn, rows: tuple[int, ...], args: tuple):
         """fn(*args); at the first call of each graph, the row dimension (the last of the arguments at

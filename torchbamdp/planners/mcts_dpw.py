@@ -139,10 +139,18 @@ class SearchTree:
                       "child_tab", "terminal", "reward", "tval", "parent", "pslot", "depth", "n_nodes", "n_edges")
 
     def numpy_views(self) -> tuple:
-        """The kernel's tree arrays (``_KERNEL_FIELDS``) as numpy views of this tree's CPU tensors."""
+        """The descent kernel's tree arrays (``_KERNEL_FIELDS``) as numpy views of this tree's CPU tensors."""
         v = self.__dict__.get("_np_views")
         if v is None:
-            v = self.__dict__["_np_views"] = tuple(getattr(self, k).numpy() for k in self._KERNEL_FIELDS)
+            v = self.__dict__["_np_views"] = tuple(self.numpy_view(k) for k in self._KERNEL_FIELDS)
+        return v
+
+    def numpy_view(self, name: str):
+        """The numpy view of the field ``name`` (a CPU tensor of this tree), made once."""
+        c = self.__dict__.setdefault("_np_view", {})
+        v = c.get(name)
+        if v is None:
+            v = c[name] = getattr(self, name).numpy()
         return v
 
     def u_max_np(self, u_max: Tensor):
@@ -289,16 +297,19 @@ class MCTSDPW:
     def _compiled_rollout(self):
         """The compiled steps (:mod:`._compiled_rollout`) when ``TORCHBAMDP_COMPILE=1`` asks for them and they
         compute what the eager steps do, else None (eager, the reference); looked up once per plan call (the
-        environment, the model and the filter do not change during one), and told when the call starts
-        (:meth:`CompiledRollout.begin_plan`)."""
+        environment, the model and the filter do not change during one: :meth:`_per_call`)."""
+        return self._per_call("comp", self._find_compiled_rollout)
+
+    def _per_call(self, key: str, make):
+        """``make()``, computed once per :meth:`plan` call and kept under ``key`` until the call ends (what cannot
+        change during a search: the compiled steps, the proposal rule, the roll-out gains and noise constants the
+        compiled steps read); outside a plan call computed every time."""
         memo = self.__dict__.get("_plan_memo")
         if memo is None:
-            return self._find_compiled_rollout()
-        if "comp" not in memo:
-            comp = memo["comp"] = self._find_compiled_rollout()
-            if comp is not None:
-                comp.begin_plan()
-        return memo["comp"]
+            return make()
+        if key not in memo:
+            memo[key] = make()
+        return memo[key]
 
     def _find_compiled_rollout(self):
         from ._compiled_rollout import CompiledRollout, compile_requested
@@ -451,21 +462,16 @@ class MCTSDPW:
         kernel.descend_wave(*t.numpy_views(), rng.keys.numpy(), _CHILD_H0, it, w, D, *tab, t.n1, Ka, Ks,
                             float(cfg.exploration), float(cfg.discount), in_flight, *out[1], root_unreturned.numpy(),
                             self._kernel_proposes(t), kw.numpy(), kw.shape[0] // B,
-                            _tag_key((_TAG_ACTIONS, wave_no)), t.actions.numpy(), t.u_max_np(self.model.u_max))
+                            _tag_key((_TAG_ACTIONS, wave_no)), t.numpy_view("actions"), t.u_max_np(self.model.u_max))
         # (uniform proposals of a float64 tree: ``_kernel_proposes``; otherwise the kernel only allocates)
         return out[0]
 
     def _kernel_proposes(self, tree: SearchTree) -> bool:
         """True when the numba descent kernel draws the new children's candidate actions (uniform proposals:
         they do not depend on the child's belief; float64 trees and bounds, the kernel's arithmetic)."""
-        memo = self.__dict__.get("_plan_memo")
-        if memo is not None and "proposes" in memo:
-            return memo["proposes"]
-        out = (self.config.action_proposal == "uniform" and tree.mean.dtype == torch.float64
-               and self.model.u_max.dtype == torch.float64 and self._kernel(tree.mean.device) is not None)
-        if memo is not None:
-            memo["proposes"] = out
-        return out
+        return self._per_call("proposes", lambda: (
+            self.config.action_proposal == "uniform" and tree.mean.dtype == torch.float64
+            and self.model.u_max.dtype == torch.float64 and self._kernel(tree.mean.device) is not None))
 
     def _descend_torch(self, tree: SearchTree, pick: Tensor, tables, root_unreturned: Tensor,
                        in_flight: bool) -> Wave:
@@ -608,12 +614,10 @@ class MCTSDPW:
             v = self._rollout(m1, c1, torch.where(ok, steps, torch.zeros_like(steps)), rng, wave_no)
         if kernel is not None:
             leaf = t.__dict__["_expand_bufs"][w][-1]
-            f = SearchTree._KERNEL_FIELDS
-            views = t.numpy_views()
             kernel.expand_scatter(idx.shape[0], idx.numpy(), ef.numpy(), es.numpy(), nf.numpy(), m1.numpy(),
                                   c1.numpy(), r1.numpy(), ok.numpy(), v.numpy(), pess.numpy(), float(gamma),
-                                  t.mean.numpy(), t.cov.numpy(), views[f.index("reward")], views[f.index("vsum")],
-                                  views[f.index("vcnt")], views[f.index("nchild_done")], leaf.numpy())
+                                  *(t.numpy_view(k) for k in ("mean", "cov", "reward", "vsum", "vcnt", "nchild_done")),
+                                  leaf.numpy())
             return leaf.view(B, w)
         t.mean[nf], t.cov[nf], t.reward[nf] = m1, c1, r1
         v = torch.where(ok, v, pess)
@@ -658,7 +662,7 @@ class MCTSDPW:
         kw = rng_w.keys
         rd = self.config.rollout_depth
         R = kernel.expand_gather(wave.exp_level.numpy(), wave.exp_f.numpy(), wave.exp_slot.numpy(), wave.new_f.numpy(),
-                                 kw.numpy(), kw.shape[0] // B, t.actions.numpy(), t.mean.numpy(), t.cov.numpy(),
+                                 kw.numpy(), kw.shape[0] // B, *(t.numpy_view(k) for k in ("actions", "mean", "cov")),
                                  self.config.depth, -1 if rd is None else int(rd), *(x.numpy() for x in b[:9]))
         if R == 0:
             return None
@@ -735,10 +739,8 @@ class MCTSDPW:
         if used <= 0:
             return
         q = pr[:B * w, :used].contiguous() @ self._backup_discounts(used, t.mean.dtype)  # (R, used)
-        v = t.numpy_views()
-        F = SearchTree._KERNEL_FIELDS
-        kernel.backup_scatter(q.numpy(), pf, wave.path_s.numpy(), used, t.qsum.numpy(), v[F.index("ndone")],
-                              v[F.index("qmean")], v[F.index("vsum")], v[F.index("vcnt")], in_flight)
+        kernel.backup_scatter(q.numpy(), pf, wave.path_s.numpy(), used,
+                              *(t.numpy_view(k) for k in ("qsum", "ndone", "qmean", "vsum", "vcnt")), in_flight)
 
     def _backup_discounts(self, used: int, dt, device=None) -> Tensor:
         """(used, used) [k, l] = gamma^(k-l) for k >= l, else 0 (cached per size, dtype and device)."""
@@ -798,14 +800,11 @@ class MCTSDPW:
         """
         # The search is not differentiated: no graph through the tree even when the roll-out gains or the model
         # require grad (the EKF's Jacobians enable grad locally).
-        memo = self.__dict__["_plan_memo"] = {}  # what cannot change during a call, looked up once (_memo)
+        self.__dict__["_plan_memo"] = {}  # what cannot change during the call, looked up once (_per_call)
         try:
             with torch.no_grad():
                 return self._plan(belief, generator, row_ids, return_tree)
         finally:
-            comp = memo.get("comp")
-            if comp:
-                comp.end_plan()
             self.__dict__.pop("_plan_memo", None)
 
     def _plan(self, belief: Belief, generator, row_ids, return_tree: bool) -> PlanResult:
