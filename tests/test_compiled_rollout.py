@@ -56,6 +56,45 @@ def test_row_normals_are_rowrng_normals_transposed():
             assert z.shape == (n, R)
             assert torch.equal(z.T, rng.normal(tag, n))
         assert torch.equal(cr.row_normal(rng.keys, tk[2], 2, f64, gold).T, rng.normal(tags[2], 2))
+        es = cr.row_normal_entries(rng.keys, tk, (3, 3, 2), f64, gold)  # the entry-wise step's draws
+        for e, tag, n in zip(es, tags, (3, 3, 2)):
+            assert len(e) == n and torch.equal(torch.stack(e, 1), rng.normal(tag, n))
+
+
+def test_the_entrywise_step_computes_the_batch_last_step():
+    # S, Z <= UNROLL (1D) runs the belief step on entries (one fused loop over rows when compiled); planar keeps
+    # the batch-last tensor form. On the same inputs both forms give the same new belief, reward, return, alive
+    # and fallback flags, to rounding (a different association of no sum; products of 0-d and (R,) entries),
+    # for valid rows, rows whose update breaks (a huge action) and a row that needs the eigenvalue fallback.
+    sc, model, pl = _setup("double-integrator", pytest.MonkeyPatch(), compile=False)
+    comp = pl._compiled_rollout()
+    assert comp.entrywise and not cr.CompiledRollout(_setup("planar-manipulation", pytest.MonkeyPatch(),
+                                                              compile=False)[2], compile=False).entrywise
+    entry_step, _, _ = comp._make_entry_graphs()
+    dense_step = comp._make_belief_step()
+    R = 9
+    b = sc.initial_belief(R)
+    g = torch.Generator().manual_seed(3)
+    mean = b.mean + 0.3 * torch.randn(R, 3, generator=g, dtype=f64)
+    A = torch.randn(R, 3, 3, generator=g, dtype=f64)
+    cov = b.cov + 0.05 * A @ A.transpose(1, 2)
+    cov[4] = torch.diag(torch.tensor([1.0, 1.0, -1e-6], dtype=f64))  # not PD: the fallback flag
+    u_in = torch.linspace(-279.0, 279.0, R, dtype=f64).unsqueeze(1)
+    u_in[7] = float("nan")  # an update that breaks (unless the policy acts)
+    keys = RowRNG.from_generator(torch.Generator().manual_seed(4), R).keys
+    tk = comp._step_table((15, 2), 3, (1, 2, 3))
+    for use_pol in (False, True):
+        kp, kd = comp._gains(f64)
+        args = (u_in, torch.tensor(use_pol), kp, kd, keys, tk, torch.tensor(1), torch.tensor(0.9),
+                torch.full((R,), 4), torch.zeros(R, dtype=f64), torch.ones(R, dtype=torch.bool),
+                torch.zeros(R, dtype=torch.bool), *comp._consts())
+        mT, cT = comp._soa(mean, cov)
+        e, d = entry_step(mT, cT, *args), dense_step(mT, cT, *args)
+        for x, y in zip(e, d):
+            assert x.shape == y.shape and x.dtype == y.dtype
+            torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12, equal_nan=True)
+        assert bool(e[5][4]) and bool(e[3][7]) is use_pol  # the fallback row flagged, the broken row not alive
+        assert int(e[3].sum()) >= R - 2
 
 
 def test_the_cpp_wrapper_is_used_where_the_step_has_no_library_call(monkeypatch):

@@ -55,9 +55,10 @@ from ..filters.ekf import EKF
 from ..filters import smallmat
 from ..filters.smallmat import UNROLL
 from ..random import _GOLD, _mix, _srl, _tag_key
+from . import _entries as E
 from .rollout import PositionController
 
-__all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "gold_table", "BELIEF_ROLLOUT_MAX_STATE",
+__all__ = ["CompiledRollout", "ENTRYWISE_OPTIONS", "compile_requested", "row_normal", "row_normals", "row_normal_entries", "gold_table", "BELIEF_ROLLOUT_MAX_STATE",
            "CPP_WRAPPER_MAX_STATE"]
 
 
@@ -81,6 +82,16 @@ INDUCTOR_OPTIONS: dict = {
     "force_pointwise_cat": True,
     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.while_loop": torch.__version__},
 }
+
+
+#: Inductor settings added for the entry-wise belief graphs (S, Z <= ``UNROLL``, :mod:`._entries`), so that the
+#: step's loop over the rows is vectorised: the few stacks of entries are real concatenations into batch-last
+#: buffers (a pointwise stack is inlined into each of its readers as masked loads whose index arithmetic turns
+#: off inductor's vectorisation of the loop), and values with several readers are stored only above 100
+#: operations (inductor's CPU default is 50: the reverse-mode Jacobians' batch-first (R, S) gradients then get
+#: stored with stride S, read non-contiguously, which also turns the vectorisation off). Measured on the 1D
+#: step: docs/benchmarks.md, "Session 8".
+ENTRYWISE_OPTIONS: dict = {"force_pointwise_cat": False, "realize_cpu_opcount_threshold": 100}
 
 
 #: The largest augmented state (and observation) whose compiled steps use inductor's C++ wrapper
@@ -126,6 +137,19 @@ def row_normals(keys: Tensor, tag_keys: Tensor, ns: tuple[int, ...], dtype: torc
         u1s.append((_srl(bits[:n], 11).to(dtype) + 1.0) * (2.0 ** -53))
         u2s.append(_srl(bits[n:], 11).to(dtype) * (2.0 ** -53))
     return list(box_muller(torch.cat(u1s), torch.cat(u2s)).split(list(ns)))
+
+
+def row_normal_entries(keys: Tensor, tag_keys: Tensor, ns: tuple[int, ...], dtype: torch.dtype, gold: Tensor
+                       ) -> list[list[Tensor]]:
+    """:func:`row_normals` as entries: for each i, the ns[i] draws as (R,) tensors (the same integer hash and
+    Box-Muller expression, entry by entry: the same numbers)."""
+    out = []
+    for i, n in enumerate(ns):
+        base = _mix(keys + tag_keys[i])  # (R,)
+        bits = [_mix(base + gold[j]) for j in range(2 * n)]
+        out.append([box_muller((_srl(bits[j], 11).to(dtype) + 1.0) * (2.0 ** -53),
+                               _srl(bits[n + j], 11).to(dtype) * (2.0 ** -53)) for j in range(n)])
+    return out
 
 
 def box_muller(u1: Tensor, u2: Tensor) -> Tensor:
@@ -266,6 +290,8 @@ class CompiledRollout:
         # Static shapes except the row dimension (and the step table's length), marked dynamic at the first call
         # (``dynamic=True`` would also make the state size and the closure's indices symbolic: slower code)
         opts = dict(INDUCTOR_OPTIONS)
+        if max(m.s_dim, m.z_dim) <= UNROLL:  # the entry-wise graphs (:meth:`_make_entry_graphs`)
+            opts.update(ENTRYWISE_OPTIONS)
         if cpp_wrapper if cpp_wrapper is not None else max(m.s_dim, m.z_dim) <= CPP_WRAPPER_MAX_STATE:
             opts["cpp_wrapper"] = True
         if os.environ.get("TORCHBAMDP_INDUCTOR_OPTIONS"):  # benchmarks: other inductor settings, as JSON
@@ -278,16 +304,23 @@ class CompiledRollout:
             opts = {k: v for k, v in opts.items() if hasattr(icfg, k)}
         self.options = dict(opts)  # the inductor settings of this planner's graphs
         wrap = (lambda fn: torch.compile(fn, dynamic=None, options=opts or None)) if compile else (lambda fn: fn)
-        belief_step, state_step = self._make_belief_step(), self._make_state_step()
+        # S, Z <= UNROLL: the belief step on entries (one fused loop over the rows); larger: batch-last tensors
+        self.entrywise = max(m.s_dim, m.z_dim) <= UNROLL
+        state_step = self._make_state_step()
+        if self.entrywise:
+            belief_step, belief_loop, expand_loop = self._make_entry_graphs()
+        else:
+            belief_step = self._make_belief_step()
+            # The whole roll-out of the position controller as one call: the same step in a ``while_loop`` (one
+            # graph for the step, looped inside the compiled code, not unrolled: the compile costs one step's)
+            belief_loop = self._make_loop(belief_step, state=False)
+            expand_loop = self._make_expand_loop(belief_step, belief_loop) if belief_loop is not None else None
         self._belief_fn = wrap(belief_step)
         self._state_fn = wrap(state_step)
-        # The whole roll-out of the position controller as one call: the same step in a ``while_loop`` (one
-        # graph for the step, looped inside the compiled code, not unrolled: the compile costs one step's)
-        belief_loop = self._make_loop(belief_step, state=False)
         self._looped = belief_loop is not None
         if self._looped:
             self._belief_loop_fn = wrap(belief_loop)
-            self._expand_loop_fn = wrap(self._make_expand_loop(belief_step, belief_loop))
+            self._expand_loop_fn = wrap(expand_loop)
             self._state_loop_fn = wrap(self._make_loop(state_step, state=True))
         self._marked = set()
 
@@ -422,6 +455,173 @@ class CompiledRollout:
 
         return state_step
 
+    def _while_loop(self):
+        """torch's ``while_loop`` (compiled), a Python loop with its semantics (uncompiled: the tests' equality
+        checks; the eager operator checks every iteration, 3-10x slower), or None (an older torch: the roll-out
+        then calls the step graph once per step)."""
+        try:
+            from torch._higher_order_ops.while_loop import while_loop
+        except ImportError:
+            return None
+        if self.compiled:
+            return while_loop
+
+        def py_while_loop(cond, body, carried):
+            while bool(cond(*carried)):
+                carried = body(*carried)
+            return carried
+        return py_while_loop
+
+    def _make_entry_graphs(self):
+        """(belief_step, belief_loop or None, expand_loop or None) for S, Z <= ``UNROLL``: the functions of
+        :meth:`_make_belief_step`, :meth:`_make_loop` and :meth:`_make_expand_loop` (same arguments, same
+        results), computed on entries (:mod:`._entries`): every value inside is a (R,) row tensor, so inductor
+        fuses the step into one loop over the rows. The roll-out's ``while_loop`` carries the mean's S entries and
+        the covariance's upper triangle (S (S + 1) / 2 entries: every covariance the step writes is exactly
+        symmetric, and roll-outs start from G's), not the stacked (S, R), (S, S, R) tensors, so no stack is
+        built inside the loop."""
+        m = self.planner.model
+        bounded, bound_mode, gamma = self.bounded, self.bound_mode, self.gamma
+        S, Z, U = m.s_dim, m.z_dim, m.u_dim
+        pos, vel = list(self.pos), list(self.vel)
+        if len(pos) not in (1, U) or len(vel) not in (1, U):
+            raise ValueError(f"the roll-out policy's position/velocity indices: expected 1 or {U} (u_dim) each, "
+                             f"got {len(pos)} and {len(vel)}")
+        pos, vel = (pos * U if len(pos) == 1 else pos), (vel * U if len(vel) == 1 else vel)
+
+        def gain(k: Tensor, j: int) -> Tensor:
+            return k[j] if k.shape[0] > 1 else k[0]
+
+        def act(x, u_in, use_pol, kp, kd) -> Tensor:
+            cols = []
+            for j in range(U):
+                a = -gain(kp, j) * x[pos[j]] - gain(kd, j) * x[vel[j]]
+                a = torch.maximum(torch.minimum(a, m.u_max[j]), -m.u_max[j])
+                cols.append(torch.where(use_pol, a, u_in[:, j]))
+            return torch.stack(cols).T  # (R, U), batch-last storage (E.batch_first)
+
+        def pess(x, k: Tensor) -> Tensor:
+            # the worst reward over the 2^U corners of the action box (as ``MCTSDPW._pessimistic``)
+            xb, zero = E.batch_first(x), torch.zeros_like(x[0]).unsqueeze(1)
+            rs = [m.reward(xb, zero + torch.stack([m.u_max[d] if (c >> d) & 1 else -m.u_max[d] for d in range(U)]))
+                  for c in range(2 ** U)]
+            kf = k.to(x[0].dtype)
+            geo = kf if gamma == 1.0 else (1.0 - gamma ** kf) / (1.0 - gamma)
+            return E.any_all(rs, torch.minimum) * geo
+
+        def core(x, c, u_in, use_pol, kp, kd, keys, tk, t, disc, steps, ret, alive, fb, lq, lr, Q, Rn, lb, ub,
+                 gold):
+            # x: S entries (R,), c: S x S entries; the rest as in belief_step
+            dt = x[0].dtype
+            u = act(x, u_in, use_pol, kp, kd)
+            r = m.reward(E.batch_first(x), u)
+            tkt = tk.index_select(0, t.reshape(1))[0]  # (3,) this step's tag keys
+            zs = row_normal_entries(keys, tkt, (S, S, Z) if lr is not None else (S, S), dt, gold)
+            # (1)-(3) the transition sample
+            jit = 1e-12 * E.any_all([c[i][i] for i in range(S)], torch.maximum).clamp_min(1.0)
+            Lc, pd = E.chol([[c[i][j] + jit if i == j else c[i][j] for j in range(S)] for i in range(S)])
+            s = E.cols(m.clamp_params(E.batch_first([x[i] + E.mv([Lc[i][:i + 1]], zs[0][:i + 1])[0]
+                                                      for i in range(S)])))
+            f = E.cols(m.dynamics(E.batch_first(s), u))
+            s_next = E.cols(m.clamp_params(E.batch_first([a + b for a, b in zip(f, E.mv(E.mat(lq), zs[1]))])))
+            o = E.cols(m.observe(E.batch_first(s_next), u))
+            if lr is not None:
+                o = [a + b for a, b in zip(o, E.mv(E.mat(lr), zs[2]))]
+            # EKF predict
+            fm, F = E.value_and_jac(m.dynamics, x, u)
+            pc = E.sym(E.madd(E.mm(E.mm(F, c), E.tr(F)), E.mat(Q)))
+            # EKF update (Joseph form), the gain by Cholesky of S
+            hm, H = E.value_and_jac(m.observe, fm, u)
+            y = [a - b for a, b in zip(o, hm)]
+            Rm = E.mat(Rn)
+            PHt = E.mm(pc, E.tr(H))  # (S, Z)
+            L, ok_s = E.chol(E.sym(E.madd(E.mm(H, PHt), Rm)))
+            Kt = E.solve_upper_t(L, E.solve_lower(L, E.tr(PHt)))  # (Z, S)
+            K = E.tr(Kt)
+            KH = E.mm(K, H)
+            IKH = [[1.0 - KH[i][j] if i == j else -KH[i][j] for j in range(S)] for i in range(S)]
+            nc = E.sym(E.madd(E.mm(E.mm(IKH, pc), E.tr(IKH)), E.mm(E.mm(K, Rm), Kt)))
+            nm = [a + b for a, b in zip(fm, E.mv(K, y))]
+            if bound_mode != "none" and bounded:
+                if bound_mode == "project":
+                    for i in bounded:
+                        d = nm[i] - nm[i].clamp(lb[i], ub[i])
+                        pii = nc[i][i]
+                        coef = torch.where((d != 0) & (pii > 0),
+                                           d / torch.where(pii > 0, pii, torch.ones_like(pii)), torch.zeros_like(d))
+                        nm = [nm[k] - nc[k][i] * coef for k in range(S)]
+                nm = [torch.minimum(torch.maximum(nm[k], lb[k]), ub[k]) for k in range(S)]
+            ok = E.valid(nm, nc, VALID_ATOL)
+            # the roll-out's bookkeeping (MCTSDPW._rollout)
+            live = (steps > t) & alive
+            zero = torch.zeros_like(r)
+            ret = ret + torch.where(live, disc * r, zero)
+            broke = live & ~ok & (steps > t + 1)
+            ret = ret + torch.where(broke, disc * gamma * pess(x, steps - t - 1), zero)
+            fb = fb | (live & ~(pd & ok_s))
+            alive = alive & ok
+            x = [torch.where(alive, a, b) for a, b in zip(nm, x)]
+            c = [[torch.where(alive, a, b) for a, b in zip(ra, rb)] for ra, rb in zip(nc, c)]
+            return x, c, ret, alive, r, fb
+
+        def belief_step(mean, cov, *rest):
+            x, c, ret, alive, r, fb = core(E.vec(mean), E.mat(cov), *rest)
+            return E.stack_vec(x), E.stack_mat(c), ret, alive, r, fb
+
+        while_loop = self._while_loop()
+        if while_loop is None:
+            return belief_step, None, None
+        tri = [(i, j) for i in range(S) for j in range(i, S)]
+        nx = S + len(tri)
+
+        def pack(x, c) -> list:
+            return [*x, *(c[i][j] for i, j in tri)]
+
+        def unpack(xs):
+            c = [[None] * S for _ in range(S)]
+            for (i, j), v in zip(tri, xs[S:nx]):
+                c[i][j] = c[j][i] = v
+            return list(xs[:S]), c
+
+        def loop(x, c, u_in, use_pol, kp, kd, keys, tk, horizon, discs, steps, ret, alive, fb, lq, lr, Q, Rn, lb,
+                 ub, gold):
+            def cond(t, *xs):
+                return t < horizon
+
+            def body(t, *xs):
+                x, c = unpack(xs)
+                x, c, ret, alive, _, fb = core(x, c, u_in, use_pol, kp, kd, keys, tk, t,
+                                               discs.index_select(0, t.reshape(1))[0], steps, *xs[nx:], lq, lr, Q,
+                                               Rn, lb, ub, gold)
+                return (t + 1, *pack(x, c), ret, alive, fb)
+
+            t0 = torch.zeros((), dtype=torch.int64, device=x[0].device)
+            out = while_loop(cond, body, (t0, *(v.clone() for v in pack(x, c)), ret, alive, fb))
+            x, c = unpack(out[1:])
+            return (x, c, *out[1 + nx:])
+
+        def belief_loop(mean, cov, *rest):
+            x, c, ret, alive, fb = loop(E.vec(mean), E.mat(cov), *rest)
+            return E.stack_vec(x), E.stack_mat(c), ret, alive, fb
+
+        def expand_loop(mean, cov, u, u0, kp, kd, keys, tk_g, tk_r, horizon, discs, steps, lq, lr, Q, Rn, lb, ub,
+                        gold):
+            dt, dev = mean.dtype, mean.device
+            t0 = torch.zeros((), dtype=torch.int64, device=dev)
+            x, c, _, ok, r, fb = core(
+                E.vec(mean), E.mat(cov), u, torch.zeros((), dtype=torch.bool, device=dev), kp, kd, keys, tk_g, t0,
+                torch.ones((), dtype=dt, device=dev), torch.ones_like(steps),
+                torch.zeros(steps.shape, dtype=dt, device=dev), torch.ones_like(steps, dtype=torch.bool),
+                torch.zeros_like(steps, dtype=torch.bool), lq, lr, Q, Rn, lb, ub, gold)
+            s_r = torch.where(ok, steps, torch.zeros_like(steps))
+            _, _, ret, _, fb_r = loop(
+                x, c, u0, torch.ones((), dtype=torch.bool, device=dev), kp, kd, keys, tk_r, horizon, discs, s_r,
+                torch.zeros(steps.shape, dtype=dt, device=dev), torch.ones_like(ok), torch.zeros_like(ok), lq, lr,
+                Q, Rn, lb, ub, gold)
+            return E.stack_vec(x), E.stack_mat(c), r, ok, ret, fb | fb_r
+
+        return belief_step, belief_loop, expand_loop
+
     def _make_loop(self, step, *, state: bool):
         """fn(..., horizon () int64, discs (T,), ...) -> the carried values after ``horizon`` calls of ``step``
         (the belief or state step) with t = 0, 1, ..., the discount gamma^t read from ``discs`` at t: a
@@ -429,16 +629,9 @@ class CompiledRollout:
         fixed overhead, ~0.1-0.3 ms on this CPU, was most of a small wave's roll-out). The step and its
         arithmetic are those of the per-step calls (used for any other roll-out policy, which acts outside the
         graph between steps)."""
-        try:
-            from torch._higher_order_ops.while_loop import while_loop
-        except ImportError:  # an older torch: the roll-out calls the step graph once per step
+        while_loop = self._while_loop()
+        if while_loop is None:
             return None
-        if not self.compiled:  # uncompiled (the tests' equality checks): the same loop in Python (the eager
-            def while_loop(cond, body, carried):  # while_loop operator checks every iteration: 3-10x slower)
-                while bool(cond(*carried)):
-                    carried = body(*carried)
-                return carried
-
         if state:
             def state_loop(s, u_in, use_pol, kp, kd, keys, tk, horizon, discs, steps, ret, alive, lq, gold):
                 def cond(t, s, ret, alive):
