@@ -61,15 +61,16 @@ def test_row_normals_are_rowrng_normals_transposed():
             assert len(e) == n and torch.equal(torch.stack(e, 1), rng.normal(tag, n))
 
 
-def test_the_entrywise_step_computes_the_batch_last_step():
+def test_the_entrywise_step_computes_the_batch_last_step(monkeypatch):
     # S, Z <= UNROLL (1D) runs the belief step on entries (one fused loop over rows when compiled); planar keeps
     # the batch-last tensor form. On the same inputs both forms give the same new belief, reward, return, alive
     # and fallback flags, to rounding (a different association of no sum; products of 0-d and (R,) entries),
     # for valid rows, rows whose update breaks (a huge action) and a row that needs the eigenvalue fallback.
-    sc, model, pl = _setup("double-integrator", pytest.MonkeyPatch(), compile=False)
+    sc, model, pl = _setup("double-integrator", monkeypatch, compile=False)
     comp = pl._compiled_rollout()
-    assert comp.entrywise and not cr.CompiledRollout(_setup("planar-manipulation", pytest.MonkeyPatch(),
-                                                              compile=False)[2], compile=False).entrywise
+    assert comp.entrywise and not cr.CompiledRollout(_setup("planar-manipulation", monkeypatch, compile=False)[2],
+                                                     compile=False).entrywise
+    assert comp.belief_options["force_pointwise_cat"] is False and comp.options["force_pointwise_cat"] is True
     entry_step, _, _ = comp._make_entry_graphs()
     dense_step = comp._make_belief_step()
     R = 9

@@ -22,7 +22,11 @@ per wave). Inductor's settings are :data:`INDUCTOR_OPTIONS`.
 * the **state step** (``rollout_mode="state"``): policy, reward, dynamics with process noise drawn in the
   graph, bookkeeping.
 
-Inside, matrices are batch-last ((S, R), (S, S, R)) so that inductor vectorises every loop over the rows.
+Inside, matrices are batch-last ((S, R), (S, S, R)) so that inductor vectorises every loop over the rows; for
+states and observations of at most :data:`~torchbamdp.filters.smallmat.UNROLL` entries (the 1D model) the belief
+step is written on entries instead (:mod:`._entries`, :meth:`CompiledRollout._make_entry_graphs`): every value a
+(R,) row tensor, so the step lowers to one vectorised loop over the rows (1.85x the batch-last form per B = 30
+tree-step, docs/benchmarks.md "Session 8").
 No Python cache is read inside (Q, R, the noise factors and the bounds come in as tensors) and nothing
 branches on data: the two rare fallbacks of the eager code (the eigenvalue factor of a covariance that is
 not PD to working precision, the LU gain of an innovation covariance that is not PD) are OR-ed into one
@@ -58,8 +62,8 @@ from ..random import _GOLD, _mix, _srl, _tag_key
 from . import _entries as E
 from .rollout import PositionController
 
-__all__ = ["CompiledRollout", "ENTRYWISE_OPTIONS", "compile_requested", "row_normal", "row_normals", "row_normal_entries", "gold_table", "BELIEF_ROLLOUT_MAX_STATE",
-           "CPP_WRAPPER_MAX_STATE"]
+__all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "row_normal_entries", "gold_table",
+           "BELIEF_ROLLOUT_MAX_STATE", "CPP_WRAPPER_MAX_STATE", "ENTRYWISE_OPTIONS"]
 
 
 #: The largest augmented state whose belief roll-out is compiled by default (``CompiledRollout.belief_rollout``):
@@ -289,23 +293,29 @@ class CompiledRollout:
         self._gold = gold_table(2 * max(m.s_dim, m.z_dim), m.device)
         # Static shapes except the row dimension (and the step table's length), marked dynamic at the first call
         # (``dynamic=True`` would also make the state size and the closure's indices symbolic: slower code)
+        # S, Z <= UNROLL: the belief step on entries (one fused loop over the rows); larger: batch-last tensors
+        self.entrywise = max(m.s_dim, m.z_dim) <= UNROLL
         opts = dict(INDUCTOR_OPTIONS)
-        if max(m.s_dim, m.z_dim) <= UNROLL:  # the entry-wise graphs (:meth:`_make_entry_graphs`)
-            opts.update(ENTRYWISE_OPTIONS)
         if cpp_wrapper if cpp_wrapper is not None else max(m.s_dim, m.z_dim) <= CPP_WRAPPER_MAX_STATE:
             opts["cpp_wrapper"] = True
+        env_opts = {}
         if os.environ.get("TORCHBAMDP_INDUCTOR_OPTIONS"):  # benchmarks: other inductor settings, as JSON
             import json
-            opts.update(json.loads(os.environ["TORCHBAMDP_INDUCTOR_OPTIONS"]))
+            env_opts = json.loads(os.environ["TORCHBAMDP_INDUCTOR_OPTIONS"])
+            opts.update(env_opts)
         if cpp_wrapper is False:  # asked for explicitly (the planner's retry after a C++-wrapper failure)
             opts.pop("cpp_wrapper", None)
+        # the entry-wise belief graphs add theirs (the environment's settings still win)
+        bopts = {**opts, **{k: v for k, v in ENTRYWISE_OPTIONS.items() if k not in env_opts}} if self.entrywise else opts
         if compile:  # an older torch without one of these settings: leave it out (torch.compile rejects it)
             import torch._inductor.config as icfg
             opts = {k: v for k, v in opts.items() if hasattr(icfg, k)}
-        self.options = dict(opts)  # the inductor settings of this planner's graphs
-        wrap = (lambda fn: torch.compile(fn, dynamic=None, options=opts or None)) if compile else (lambda fn: fn)
-        # S, Z <= UNROLL: the belief step on entries (one fused loop over the rows); larger: batch-last tensors
-        self.entrywise = max(m.s_dim, m.z_dim) <= UNROLL
+            bopts = {k: v for k, v in bopts.items() if hasattr(icfg, k)}
+        self.options = dict(opts)  # the inductor settings of this planner's state graphs (and planar's belief ones)
+        self.belief_options = dict(bopts)  # those of its belief graphs (G, roll-out, the fused call)
+
+        def wrap(fn, o=opts):
+            return torch.compile(fn, dynamic=None, options=o or None) if compile else fn
         state_step = self._make_state_step()
         if self.entrywise:
             belief_step, belief_loop, expand_loop = self._make_entry_graphs()
@@ -315,12 +325,12 @@ class CompiledRollout:
             # graph for the step, looped inside the compiled code, not unrolled: the compile costs one step's)
             belief_loop = self._make_loop(belief_step, state=False)
             expand_loop = self._make_expand_loop(belief_step, belief_loop) if belief_loop is not None else None
-        self._belief_fn = wrap(belief_step)
+        self._belief_fn = wrap(belief_step, bopts)
         self._state_fn = wrap(state_step)
         self._looped = belief_loop is not None
         if self._looped:
-            self._belief_loop_fn = wrap(belief_loop)
-            self._expand_loop_fn = wrap(expand_loop)
+            self._belief_loop_fn = wrap(belief_loop, bopts)
+            self._expand_loop_fn = wrap(expand_loop, bopts)
             self._state_loop_fn = wrap(self._make_loop(state_step, state=True))
         self._marked = set()
 
