@@ -257,6 +257,25 @@ def _value_and_jac(fn, s: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
     return out.T, torch.stack(rows)
 
 
+def _projection_coef(d: Tensor, pii: Tensor) -> Tensor:
+    """d / p_ii where the bounded entry moved (d != 0) and its variance is positive, else 0: the estimate
+    projection's step along the covariance column (``GaussianFilter``'s ``project`` bound mode)."""
+    return torch.where((d != 0) & (pii > 0), d / torch.where(pii > 0, pii, torch.ones_like(pii)), torch.zeros_like(d))
+
+
+def _bookkeeping(r: Tensor, ok: Tensor, stepped_ok: Tensor, steps: Tensor, t: Tensor, disc: Tensor, gamma: float,
+                 ret: Tensor, alive: Tensor, fb: Tensor, pess) -> tuple[Tensor, Tensor, Tensor]:
+    """The roll-out's bookkeeping of one step (``MCTSDPW._rollout``): (ret, alive, fb) after adding gamma^t r for
+    the live rows, the pessimistic value ``pess()`` (R,) of the remaining steps where the new belief is not valid,
+    the fallback flag where a factorisation needed one (``stepped_ok`` False), and the alive rows (all (R,))."""
+    live = (steps > t) & alive
+    zero = torch.zeros_like(r)
+    ret = ret + torch.where(live, disc * r, zero)
+    broke = live & ~ok & (steps > t + 1)
+    ret = ret + torch.where(broke, disc * gamma * pess(), zero)
+    return ret, alive & ok, fb | (live & ~stepped_ok)
+
+
 class CompiledRollout:
     """The compiled belief and state steps for one planner's model, filter and roll-out policy.
 
@@ -417,21 +436,11 @@ class CompiledRollout:
             if bound_mode != "none" and bounded:
                 if bound_mode == "project":
                     for i in bounded:
-                        d = nm[i] - nm[i].clamp(lb[i], ub[i])
-                        pii = nc[i, i]
-                        coef = torch.where((d != 0) & (pii > 0),
-                                           d / torch.where(pii > 0, pii, torch.ones_like(pii)), torch.zeros_like(d))
-                        nm = nm - nc[:, i] * coef
+                        nm = nm - nc[:, i] * _projection_coef(nm[i] - nm[i].clamp(lb[i], ub[i]), nc[i, i])
                 nm = torch.minimum(torch.maximum(nm, lb.unsqueeze(-1)), ub.unsqueeze(-1))
             ok = _valid(nm, nc)
-            # the roll-out's bookkeeping (MCTSDPW._rollout)
-            live = (steps > t) & alive
-            zero = torch.zeros_like(r)
-            ret = ret + torch.where(live, disc * r, zero)
-            broke = live & ~ok & (steps > t + 1)
-            ret = ret + torch.where(broke, disc * gamma * pess(mean, steps - t - 1), zero)
-            fb = fb | (live & ~(pd & ok_s))
-            alive = alive & ok
+            ret, alive, fb = _bookkeeping(r, ok, pd & ok_s, steps, t, disc, gamma, ret, alive, fb,
+                                          lambda: pess(mean, steps - t - 1))
             # contiguous batch-last outputs: the next step's inputs then match this graph's guards (a graph keeps
             # the eager strides of its outputs, and the model's batch-first results make them batch-first)
             mean = torch.where(alive, nm, mean).contiguous()
@@ -555,21 +564,12 @@ class CompiledRollout:
             if bound_mode != "none" and bounded:
                 if bound_mode == "project":
                     for i in bounded:
-                        d = nm[i] - nm[i].clamp(lb[i], ub[i])
-                        pii = nc[i][i]
-                        coef = torch.where((d != 0) & (pii > 0),
-                                           d / torch.where(pii > 0, pii, torch.ones_like(pii)), torch.zeros_like(d))
+                        coef = _projection_coef(nm[i] - nm[i].clamp(lb[i], ub[i]), nc[i][i])
                         nm = [nm[k] - nc[k][i] * coef for k in range(S)]
                 nm = [torch.minimum(torch.maximum(nm[k], lb[k]), ub[k]) for k in range(S)]
             ok = E.valid(nm, nc, VALID_ATOL)
-            # the roll-out's bookkeeping (MCTSDPW._rollout)
-            live = (steps > t) & alive
-            zero = torch.zeros_like(r)
-            ret = ret + torch.where(live, disc * r, zero)
-            broke = live & ~ok & (steps > t + 1)
-            ret = ret + torch.where(broke, disc * gamma * pess(x, steps - t - 1), zero)
-            fb = fb | (live & ~(pd & ok_s))
-            alive = alive & ok
+            ret, alive, fb = _bookkeeping(r, ok, pd & ok_s, steps, t, disc, gamma, ret, alive, fb,
+                                          lambda: pess(x, steps - t - 1))
             x = [torch.where(alive, a, b) for a, b in zip(nm, x)]
             c = [[torch.where(alive, a, b) for a, b in zip(ra, rb)] for ra, rb in zip(nc, c)]
             return x, c, ret, alive, r, fb
