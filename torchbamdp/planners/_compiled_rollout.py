@@ -504,8 +504,10 @@ class CompiledRollout:
         S, Z, U = m.s_dim, m.z_dim, m.u_dim
         pos, vel = list(self.pos), list(self.vel)
         if len(pos) not in (1, U) or len(vel) not in (1, U):
-            raise ValueError(f"the roll-out policy's position/velocity indices: expected 1 or {U} (u_dim) each, "
-                             f"got {len(pos)} and {len(vel)}")
+            if self._pc:
+                raise ValueError(f"the position controller's position/velocity indices: expected 1 or {U} (u_dim) "
+                                 f"each, got {len(pos)} and {len(vel)}")
+            pos, vel = pos[:1], vel[:1]  # another roll-out policy acts outside the graph: the controller is unused
         pos, vel = (pos * U if len(pos) == 1 else pos), (vel * U if len(vel) == 1 else vel)
 
         def gain(k: Tensor, j: int) -> Tensor:
