@@ -148,6 +148,29 @@ def test_uncompiled_steps_plan_like_eager(scenario, mode, monkeypatch):
         _assert_same_plan(eager, fused, atol=1e-9, rtol=1e-7 if model.u_dim > 1 else 0.0)
 
 
+def test_the_entrywise_steps_plan_like_eager_for_a_user_model(monkeypatch):
+    # A model written against the public contract only (the pendulum example: S = 3, Z = 1, its own dynamics and
+    # observation) gets the entry-wise graphs too; run uncompiled they build the eager planner's trees.
+    from torchbamdp.belief import Belief
+    from torchbamdp.examples.pendulum import Pendulum
+    model = Pendulum()
+    pl = MCTSDPW(model, DPWConfig.paper_1d(n_iterations=48, simulations_in_flight=4))
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    comp = pl.__dict__["_compiled"] = cr.CompiledRollout(pl, compile=False)
+    assert comp.entrywise and comp.fused_expansion
+    calls = []
+    inner = comp.expand_rollout
+    monkeypatch.setattr(comp, "expand_rollout", lambda *a, **k: calls.append(1) or inner(*a, **k))
+    mean = torch.tensor([[0.3, 0.0, 1.0], [-0.2, 0.5, 1.2], [0.0, -0.4, 0.8]], dtype=f64)
+    b = Belief(mean, torch.diag(torch.tensor([0.01, 0.01, 0.04], dtype=f64)).expand(3, 3, 3).clone())
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "0")
+    eager = pl.plan(b, generator=torch.Generator().manual_seed(0))
+    monkeypatch.setenv("TORCHBAMDP_COMPILE", "1")
+    fused = pl.plan(b, generator=torch.Generator().manual_seed(0))
+    assert len(calls) > 0  # the entry-wise graphs ran
+    _assert_same_plan(eager, fused, atol=1e-9)
+
+
 def test_the_rollout_gains_are_read_once_per_plan_call_and_a_change_between_calls_counts(monkeypatch):
     # The compiled steps read the position controller's gains (two host syncs) once per plan call; gains changed
     # between calls (a tuning step, or a bare ``.data`` edit that bumps no version counter) reach the next call.
