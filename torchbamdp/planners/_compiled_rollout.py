@@ -60,6 +60,8 @@ from ..filters import smallmat
 from ..filters.smallmat import UNROLL
 from ..random import _GOLD, _mix, _srl, _tag_key
 from . import _entries as E
+from ._inductor_fixes import subgraph_buffers_fix
+from ._select_pushdown import SelectPushdown
 from .rollout import PositionController
 
 __all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "row_normal_entries", "gold_table",
@@ -95,7 +97,8 @@ INDUCTOR_OPTIONS: dict = {
 #: operations (inductor's CPU default is 50: the reverse-mode Jacobians' batch-first (R, S) gradients then get
 #: stored with stride S, read non-contiguously, which also turns the vectorisation off). Measured on the 1D
 #: step: docs/benchmarks.md, "Session 8".
-ENTRYWISE_OPTIONS: dict = {"force_pointwise_cat": False, "realize_cpu_opcount_threshold": 100}
+ENTRYWISE_OPTIONS: dict = {"force_pointwise_cat": False, "realize_cpu_opcount_threshold": 100,
+                            "post_grad_custom_pre_pass": SelectPushdown()}
 
 
 #: The largest augmented state (and observation) whose compiled steps use inductor's C++ wrapper
@@ -750,13 +753,14 @@ class CompiledRollout:
         if torch.is_grad_enabled():  # the search is not differentiated (a graph would compile a backward too)
             with torch.no_grad():
                 return self._call(name, fn, rows, args)
-        if name not in self._marked:
-            for i in rows:
-                torch._dynamo.mark_dynamic(args[i], args[i].ndim - 1 if i in self._last[name] else 0)
-            out = fn(*args)
-            self._marked.add(name)
-            return out
-        return fn(*args)
+        with subgraph_buffers_fix():  # a compile inside (the first call, a recompile) writes no dead allocations
+            if name not in self._marked:
+                for i in rows:
+                    torch._dynamo.mark_dynamic(args[i], args[i].ndim - 1 if i in self._last[name] else 0)
+                out = fn(*args)
+                self._marked.add(name)
+                return out
+            return fn(*args)
 
     _last = {"belief": (0, 1), "state": (0,), "belief_loop": (0, 1), "state_loop": (0,), "expand_loop": (0, 1)}
     # (arguments whose row dimension is the last)
