@@ -161,7 +161,7 @@ def test_the_pass_is_keyed_by_its_source_for_inductors_cache():
     # pass (its file) and be stable otherwise
     a, b = SelectPushdown(), SelectPushdown()
     assert a.uuid() == b.uuid() and isinstance(a.uuid(), str) and len(a.uuid()) == 64
-    assert isinstance(cr.ENTRYWISE_OPTIONS["post_grad_custom_pre_pass"], SelectPushdown)
+    assert isinstance(cr.ENTRYWISE_OPTIONS["post_grad_custom_pre_pass"], SelectPushdown)  # registered
 
 
 def _loop_body_code(code: str) -> str:

@@ -61,7 +61,7 @@ from ..filters.smallmat import UNROLL
 from ..random import _GOLD, _mix, _srl, _tag_key
 from . import _entries as E
 from ._inductor_fixes import subgraph_buffers_fix
-from ._select_pushdown import SelectPushdown
+from ._select_pushdown import pass_options
 from .rollout import PositionController
 
 __all__ = ["CompiledRollout", "compile_requested", "row_normal", "row_normals", "row_normal_entries", "gold_table",
@@ -96,9 +96,10 @@ INDUCTOR_OPTIONS: dict = {
 #: off inductor's vectorisation of the loop), and values with several readers are stored only above 100
 #: operations (inductor's CPU default is 50: the reverse-mode Jacobians' batch-first (R, S) gradients then get
 #: stored with stride S, read non-contiguously, which also turns the vectorisation off). Measured on the 1D
-#: step: docs/benchmarks.md, "Session 8".
-ENTRYWISE_OPTIONS: dict = {"force_pointwise_cat": False, "realize_cpu_opcount_threshold": 100,
-                            "post_grad_custom_pre_pass": SelectPushdown()}
+#: step: docs/benchmarks.md, "Session 8". Since session 9 also the graph pass :class:`._select_pushdown.SelectPushdown`
+#: (the step's entries read from where they are computed, not from the stacks the model's batch-first functions
+#: need: 3 loop nests per 1D step instead of 22; docs/benchmarks.md, "Session 9").
+ENTRYWISE_OPTIONS: dict = {"force_pointwise_cat": False, "realize_cpu_opcount_threshold": 100, **pass_options()}
 
 
 #: The largest augmented state (and observation) whose compiled steps use inductor's C++ wrapper

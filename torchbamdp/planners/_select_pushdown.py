@@ -31,11 +31,14 @@ from pathlib import Path
 
 import torch
 import torch.fx as fx
-from torch._inductor.custom_graph_pass import CustomGraphPass
+try:
+    from torch._inductor.custom_graph_pass import CustomGraphPass
+except ImportError:  # pragma: no cover - a torch without custom passes: the graphs compile without this one
+    CustomGraphPass = None
 
 from ._inductor_fixes import FIX_VERSION
 
-__all__ = ["SelectPushdown", "push_selects", "MAX_ENTRIES"]
+__all__ = ["SelectPushdown", "push_selects", "MAX_ENTRIES", "pass_options"]
 
 aten = torch.ops.aten
 
@@ -287,7 +290,7 @@ def push_selects(graph: fx.Graph) -> int:
             return done
 
 
-class SelectPushdown(CustomGraphPass):
+class SelectPushdown(CustomGraphPass if CustomGraphPass is not None else object):
     """Inductor's ``post_grad_custom_pre_pass`` for the entry-wise belief graphs (see the module docstring)."""
 
     def __call__(self, graph: fx.Graph) -> None:
@@ -304,3 +307,7 @@ class SelectPushdown(CustomGraphPass):
         return hashlib.sha256(Path(__file__).read_bytes() + FIX_VERSION.encode()
                               + torch.__version__.encode()).hexdigest()
 
+
+def pass_options() -> dict:
+    """The inductor setting that installs :class:`SelectPushdown` (empty on a torch without custom passes)."""
+    return {"post_grad_custom_pre_pass": SelectPushdown()} if CustomGraphPass is not None else {}
