@@ -181,7 +181,8 @@ class _Rewriter:
             base, src = a[0], a[1]
             sd = (a[2] if len(a) > 2 else 0) % vx.ndim
             start, end, step = (list(a[3:6]) + [None, None, 1][len(a[3:6]):])
-            if start in (None, 0) and step == 1 and _same_shape(list(_val(src).shape), list(vx.shape)):
+            if (start is None or (isinstance(start, int) and start == 0)) and isinstance(step, int) and step == 1 \
+                    and _same_shape(list(_val(src).shape), list(vx.shape)):
                 return self.select(src, d, i)  # the scatter covers the whole tensor: the value is src
             if sd != d:
                 return self.make(aten.slice_scatter.default,
@@ -244,7 +245,7 @@ class _Rewriter:
         y = x.args[0]
         vx, vy = _val(x), _val(y)
         shape = list(vx.shape)
-        if shape[d] == 1 and _same_shape(list(vy.shape), shape[:d] + shape[d + 1:]):
+        if _static(shape[d]) == 1 and _same_shape(list(vy.shape), shape[:d] + shape[d + 1:]):  # (no guard on R)
             return y
         if d == 0 and vx.ndim == 2 and vy.ndim == 1 and y.target is aten.cat.default:
             cd = (y.args[1] if len(y.args) > 1 else 0)
@@ -302,10 +303,12 @@ class SelectPushdown(CustomGraphPass if CustomGraphPass is not None else object)
                           "graph compiles as it is", RuntimeWarning, stacklevel=2)
 
     def uuid(self):
-        # this file, the C++ wrapper fix the graphs compile under (it changes the generated code, not the graph)
-        # and torch's version
-        return hashlib.sha256(Path(__file__).read_bytes() + FIX_VERSION.encode()
-                              + torch.__version__.encode()).hexdigest()
+        return _UUID
+
+
+# inductor's cache key of the pass: this file as imported, the C++ wrapper fix the graphs compile under (it
+# changes the generated code, not the graph) and torch's version
+_UUID = hashlib.sha256(Path(__file__).read_bytes() + FIX_VERSION.encode() + torch.__version__.encode()).hexdigest()
 
 
 def pass_options() -> dict:
