@@ -141,8 +141,7 @@ def test_the_entrywise_step_reads_no_entry_back_from_a_stack(model_name):
         keys = torch.randint(0, 2 ** 62, (R,), generator=g)
         seen.clear()
         comp.expand(mean, cov, u, keys, (3, R))
-        fn, args = seen["belief"]
-        return args
+        return seen["belief"][1]
     args = make_args(6)
     fn = seen["belief"][0]
     before = _ops(_trace(fn, args))

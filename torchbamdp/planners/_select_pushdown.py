@@ -7,8 +7,8 @@ k)`` for a model output, ``select(add(select_scatter(zeros, g0, 1, 0), select_sc
 k)`` for the reverse-mode Jacobians' gradients, ``sum(x, -1)`` over 2 or 3 entries in the reward. Inductor
 lowers each stack to a real concatenation (a buffer written by its own loop nest, with stride S when it is
 batch-first), and every value computed before such a barrier and read after it is stored in a buffer of its
-own: 22 loop nests and 73 buffers per roll-out step in torch 2.13 (docs/benchmarks.md, "Session 9"), which at
-B = 1 (20 rows) makes glibc's malloc and free a third of a plan call.
+own: 22 loop nests per roll-out step in torch 2.13 (docs/benchmarks.md, "Session 9"; most of the 73 buffers
+allocated per step were a separate wrapper bug, :mod:`._inductor_fixes`).
 
 :class:`SelectPushdown` rewrites the post-grad graph until no rule applies: a ``select`` of a stack, a
 transposition, a copy, a slice, a scatter, a broadcast, a constant or a pointwise operation becomes the
@@ -33,6 +33,7 @@ import torch
 import torch.fx as fx
 try:
     from torch._inductor.custom_graph_pass import CustomGraphPass
+    from torch.fx.experimental.symbolic_shapes import statically_known_true
 except ImportError:  # pragma: no cover - a torch without custom passes: the graphs compile without this one
     CustomGraphPass = None
 
@@ -65,7 +66,6 @@ def _static(n) -> int | None:
 
 
 def _same_shape(a, b) -> bool:
-    from torch.fx.experimental.symbolic_shapes import statically_known_true
     return len(a) == len(b) and all(statically_known_true(x == y) for x, y in zip(a, b))
 
 
