@@ -499,10 +499,12 @@ class CompiledRollout:
         """(belief_step, belief_loop or None, expand_loop or None) for S, Z <= ``UNROLL``: the functions of
         :meth:`_make_belief_step`, :meth:`_make_loop` and :meth:`_make_expand_loop` (same arguments, same
         results), computed on entries (:mod:`._entries`): every value inside is a (R,) row tensor, so inductor
-        fuses the step into one loop over the rows. The roll-out's ``while_loop`` carries the mean's S entries and
-        the covariance's upper triangle (S (S + 1) / 2 entries: every covariance the step writes is exactly
-        symmetric, and roll-outs start from G's), not the stacked (S, R), (S, S, R) tensors, so no stack is
-        built inside the loop."""
+        fuses the step into one loop over the rows. The roll-out's ``while_loop`` carries one (S + S (S + 1) / 2 + 3,
+        R) tensor: the mean's S entries, the covariance's upper triangle (every covariance the step writes is
+        exactly symmetric, and roll-outs start from G's), the return, and the alive and fallback flags as 0.0 / 1.0.
+        The step reads its rows (selects of the loop's input) and writes them with one stack: one carried buffer
+        per iteration instead of 13 for the 1D model (inductor's C++ wrapper allocates every carried output and
+        copies a handle per operand each iteration; measured side by side: docs/benchmarks.md, "Session 10")."""
         m = self.planner.model
         bounded, bound_mode, gamma = self.bounded, self.bound_mode, self.gamma
         S, Z, U = m.s_dim, m.z_dim, m.u_dim
@@ -599,22 +601,32 @@ class CompiledRollout:
                 c[i][j] = c[j][i] = v
             return list(xs[:S]), c
 
+        def stack_state(x, c, ret, alive, fb) -> Tensor:
+            # (nx + 3, R): the mean's entries, the covariance's upper triangle, the return, alive and the fallback
+            # flag (as 0.0 / 1.0: exact), one carried tensor (one allocation per iteration instead of nx + 3)
+            return torch.stack([*pack(x, c), ret, alive.to(ret.dtype), fb.to(ret.dtype)])
+
+        def unstack_state(state):
+            xs = [state[i] for i in range(nx + 3)]
+            x, c = unpack(xs)
+            return x, c, xs[nx], xs[nx + 1] != 0, xs[nx + 2] != 0
+
         def loop(x, c, u_in, use_pol, kp, kd, keys, tk, horizon, discs, steps, ret, alive, fb, lq, lr, Q, Rn, lb,
                  ub, gold):
-            def cond(t, *xs):
+            def cond(t, state):
                 return t < horizon
 
-            def body(t, *xs):
-                x, c = unpack(xs)
+            def body(t, state):
+                x, c, ret, alive, fb = unstack_state(state)
                 x, c, ret, alive, _, fb = core(x, c, u_in, use_pol, kp, kd, keys, tk, t,
-                                               discs.index_select(0, t.reshape(1))[0], steps, *xs[nx:], lq, lr, Q,
-                                               Rn, lb, ub, gold)
-                return (t + 1, *pack(x, c), ret, alive, fb)
+                                               discs.index_select(0, t.reshape(1))[0], steps, ret, alive, fb, lq,
+                                               lr, Q, Rn, lb, ub, gold)
+                return t + 1, stack_state(x, c, ret, alive, fb)
 
             t0 = torch.zeros((), dtype=torch.int64, device=x[0].device)
-            out = while_loop(cond, body, (t0, *(v.clone() for v in pack(x, c)), ret, alive, fb))
-            x, c = unpack(out[1:])
-            return (x, c, *out[1 + nx:])
+            out = while_loop(cond, body, (t0, stack_state(x, c, ret, alive, fb)))
+            x, c, ret, alive, fb = unstack_state(out[1])
+            return x, c, ret, alive, fb
 
         def belief_loop(mean, cov, *rest):
             x, c, ret, alive, fb = loop(E.vec(mean), E.mat(cov), *rest)
