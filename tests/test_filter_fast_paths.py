@@ -264,3 +264,39 @@ def test_ukf_few_row_clamp_test_agrees_with_the_batched_one(param_form, gen):
     for nm, nc in (ukf._predict(bad, cov[:2], u[:2]), [t[:2] for t in ukf._predict(
             torch.cat([bad, mean[2:]]), cov, u)]):
         assert torch.isnan(nm[0]).any() and torch.isfinite(nm[1]).all()
+
+
+class _GainedIntegrator(DoubleIntegrator1D):
+    """The 1D model with its force scaled by a parameter tensor (a model tensor that can require grad)."""
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.gain = torch.nn.Parameter(torch.tensor(1.3, dtype=f64))
+
+    def dynamics(self, s, u):
+        return super().dynamics(s, self.gain * u)
+
+
+@pytest.mark.parametrize("param_form", ["mass", "inverse"])
+def test_ukf_single_row_predict_equals_the_batched_one_with_and_without_a_graph(param_form, gen):
+    # one row at a time (the action broadcast to the sigma points, the clamp done in numpy on the points) against
+    # the batch (torch); wide parameter variances clamp some rows' points; a model tensor requiring grad keeps
+    # its graph in the one-row path, with the batched path's gradient
+    model = _GainedIntegrator(param_form=param_form)
+    ukf = UKF(model)
+    b, u, _ = _inputs(model, 10, gen, spread=0.4)
+    mean, cov = b.mean, b.cov.clone()
+    cov[:5, 2, 2] = cov[:5, 2, 2] * 400.0
+    with torch.no_grad():
+        one = [ukf._predict(mean[i:i + 1], cov[i:i + 1], u[i:i + 1]) for i in range(10)]
+        many = ukf._predict(mean, cov, u)
+    _close(torch.cat([f[0] for f in one]), many[0], 1e-13)
+    _close(torch.cat([f[1] for f in one]), many[1], 1e-13)
+    grads = []
+    for rows in ([slice(i, i + 1) for i in range(10)], [slice(0, 10)]):
+        model.gain.grad = None
+        total = sum(sum(t.sum() for t in ukf._predict(mean[r], cov[r], u[r])) for r in rows)
+        total.backward()
+        grads.append(model.gain.grad.clone())
+    _close(grads[0], grads[1], 1e-10)
+    assert float(grads[0]) != 0.0

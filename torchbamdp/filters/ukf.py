@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -165,6 +166,19 @@ class UKF(GaussianFilter):
                                         wc.repeat_interleave(n))
         return hit
 
+    def _deviation_mat(self, n: int, like: Tensor) -> Tensor:
+        """(K n, K n) D with rows @ D = sqrt(Wc_k) (y_k - sum_j Wm_j y_j) at every point: (I - (Wm kron I_n)
+        tiling) scaled by sqrt(Wc), one GEMM instead of the mean's tiling, a subtraction and a scaling (three
+        fewer tensor calls per moment: what a B = 1 step pays for); cached like :meth:`_mats`. For
+        non-negative weights only (:meth:`_mean_cov`)."""
+        key = ("dev", n, like.dtype, like.device)
+        hit = self._w_cache.get(key)
+        if hit is None:
+            wmat, tile, _ = self._mats(n, like)
+            D = torch.eye(wmat.shape[0], dtype=like.dtype, device=like.device) - wmat @ tile
+            hit = self._w_cache[key] = D * self._sqrt_wc(n, like)
+        return hit
+
     def _moments(self, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(mean sum_k Wm_k y_k (B, n), deviations y_k - mean (B, K, n), Wc-weighted deviations (B, K, n)) of
         y (B, K, n)."""
@@ -176,17 +190,18 @@ class UKF(GaussianFilter):
         return mean, d.view(b, k, n), (d * wcr).view(b, k, n)
 
     def _mean_cov(self, y: Tensor) -> tuple[Tensor, Tensor]:
-        """(sum_k Wm_k y_k (B, n), sum_k Wc_k d_k d_k^T (B, n, n)) of y (B, K, n): with every Wc_k >= 0 (the
-        default points) as (sqrt(Wc) d)^T (sqrt(Wc) d), scaled in place (one buffer less)."""
-        if min(self._wc_list) < 0:
+        """(sum_k Wm_k y_k (B, n), sum_k Wc_k d_k d_k^T (B, n, n)) of y (B, K, n): with every Wm_k, Wc_k >= 0 (the
+        default points, alpha >= 1) as (sqrt(Wc) d)^T (sqrt(Wc) d), the scaled deviations one GEMM
+        (:meth:`_deviation_mat`); otherwise by :meth:`_moments` (large negative weights, small alpha: the
+        deviations from one computed mean share its rounding, which the weighted sum cancels; a GEMM's
+        per-point rounding would be amplified by the weights)."""
+        if min(self._wc_list) < 0 or min(self._wm_list) < 0:
             m, d, dw = self._moments(y)
             return m, dw.transpose(1, 2) @ d
         b, k, n = y.shape
-        wmat, tile, _ = self._mats(n, y)
         flat = y.reshape(b, k * n)
-        mean = flat @ wmat
-        d = (mean @ tile).neg_().add_(flat).mul_(self._sqrt_wc(n, y)).view(b, k, n)
-        return mean, d.transpose(1, 2) @ d
+        d = (flat @ self._deviation_mat(n, y)).view(b, k, n)  # sqrt(Wc_k) (y_k - mean)
+        return flat @ self._mats(n, y)[0], d.transpose(1, 2) @ d
 
     def _sqrt_wc(self, n: int, like: Tensor) -> Tensor:
         key = ("sqrt", n, like.dtype, like.device)
@@ -202,7 +217,23 @@ class UKF(GaussianFilter):
         flat = pts.reshape(b * k, s)
         m = self.model
         x = m.x_dim
+        u_k = u.expand(k, u.shape[1]) if b == 1 else u.repeat_interleave(k, 0)  # each point with its row's action
         clamp = bool(self._bounded) and self.config.bound_mode != "none"
+        if clamp and keep_params and _few_cpu_rows(pts) and not flat.requires_grad:
+            # the predict's own points, a few CPU rows, no graph: test, clamp and restore the parameter columns
+            # in numpy on the points' memory (~1 us per numpy call against 2-4 us per tensor call)
+            p = flat.numpy()[:, x:]
+            lo, hi = self._bounds_numpy()
+            if ((p >= lo) & (p <= hi)).all():
+                return fn(flat, u_k).reshape(b, k, -1)
+            saved = p.copy()
+            np.minimum(np.maximum(p, lo, out=p), hi, out=p)  # NaN stays NaN, as torch.maximum / minimum
+            out = fn(flat, u_k)
+            if out.requires_grad:  # a model tensor requires grad: keep the graph
+                out = torch.cat([out[:, :x], torch.from_numpy(saved)], dim=-1)
+            else:
+                out.numpy()[:, x:] = saved  # the parameters themselves are carried unclamped
+            return out.reshape(b, k, -1)
         if clamp:  # clamp only when some point is outside (one test on the parameter columns; NaN: clamped)
             sub = flat[:, x:]
             if _few_cpu_rows(pts) and not sub.requires_grad:  # the same test in numpy for few rows
@@ -219,7 +250,7 @@ class UKF(GaussianFilter):
             arg[:, x:] = held
         else:
             arg = torch.cat([flat[:, :x], held], -1) if clamp else flat
-        out = fn(arg, u.repeat_interleave(k, 0))
+        out = fn(arg, u_k)
         if keep_params and clamp:  # the parameters themselves are carried unclamped
             if out.requires_grad:
                 out = torch.cat([out[:, :x], sub], dim=-1)
