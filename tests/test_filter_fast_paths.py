@@ -246,19 +246,27 @@ def test_gradients_through_the_closed_form_equal_autograd(param_form, gen):
     _close(grads[0][1], grads[1][1], 1e-10)
 
 
+def _wide_rows(model, batch, gen):
+    """Beliefs, actions: the first half of the rows far wider in the parameter, so that some rows' sigma points
+    cross a bound (clamped) and others' do not."""
+    b, u, _ = _inputs(model, batch, gen, spread=0.4)
+    cov = b.cov.clone()
+    cov[:batch // 2, 2, 2] = cov[:batch // 2, 2, 2] * 400.0
+    return b.mean, cov, u
+
+
 @pytest.mark.parametrize("param_form", ["mass", "inverse"])
 def test_ukf_few_row_clamp_test_agrees_with_the_batched_one(param_form, gen):
-    # few rows (<= 8) test the sigma points against the bounds in numpy, more rows in torch; wide parameter
-    # variances make some points cross a bound (clamped) and others not; a NaN row is clamped in both
+    # few rows (<= 8) test, clamp and restore the sigma points' parameters in numpy (one row: its action broadcast
+    # to the points), more rows in torch; a NaN row is clamped in both
     model = DoubleIntegrator1D(param_form=param_form)
     ukf = UKF(model)
-    b, u, _ = _inputs(model, 24, gen, spread=0.4)
-    mean, cov = b.mean, b.cov.clone()
-    cov[:12, 2, 2] = cov[:12, 2, 2] * 400.0  # half the rows far wider in the parameter
-    few = [ukf._predict(mean[i:i + 3], cov[i:i + 3], u[i:i + 3]) for i in range(0, 24, 3)]
+    mean, cov, u = _wide_rows(model, 24, gen)
     many = ukf._predict(mean, cov, u)
-    _close(torch.cat([f[0] for f in few]), many[0], 1e-13)
-    _close(torch.cat([f[1] for f in few]), many[1], 1e-13)
+    for k in (1, 3):
+        few = [ukf._predict(mean[i:i + k], cov[i:i + k], u[i:i + k]) for i in range(0, 24, k)]
+        _close(torch.cat([f[0] for f in few]), many[0], 1e-13)
+        _close(torch.cat([f[1] for f in few]), many[1], 1e-13)
     bad = mean[:2].clone()
     bad[0, 2] = math.nan
     for nm, nc in (ukf._predict(bad, cov[:2], u[:2]), [t[:2] for t in ukf._predict(
@@ -278,20 +286,12 @@ class _GainedIntegrator(DoubleIntegrator1D):
 
 
 @pytest.mark.parametrize("param_form", ["mass", "inverse"])
-def test_ukf_single_row_predict_equals_the_batched_one_with_and_without_a_graph(param_form, gen):
-    # one row at a time (the action broadcast to the sigma points, the clamp done in numpy on the points) against
-    # the batch (torch); wide parameter variances clamp some rows' points; a model tensor requiring grad keeps
-    # its graph in the one-row path, with the batched path's gradient
+def test_ukf_few_row_predict_keeps_a_model_tensors_graph(param_form, gen):
+    # a model tensor requiring grad (not the belief): the few-row path clamps in numpy and keeps the graph
+    # through the dynamics, with the batched path's gradient
     model = _GainedIntegrator(param_form=param_form)
     ukf = UKF(model)
-    b, u, _ = _inputs(model, 10, gen, spread=0.4)
-    mean, cov = b.mean, b.cov.clone()
-    cov[:5, 2, 2] = cov[:5, 2, 2] * 400.0
-    with torch.no_grad():
-        one = [ukf._predict(mean[i:i + 1], cov[i:i + 1], u[i:i + 1]) for i in range(10)]
-        many = ukf._predict(mean, cov, u)
-    _close(torch.cat([f[0] for f in one]), many[0], 1e-13)
-    _close(torch.cat([f[1] for f in one]), many[1], 1e-13)
+    mean, cov, u = _wide_rows(model, 10, gen)
     grads = []
     for rows in ([slice(i, i + 1) for i in range(10)], [slice(0, 10)]):
         model.gain.grad = None
