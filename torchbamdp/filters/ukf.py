@@ -219,30 +219,26 @@ class UKF(GaussianFilter):
         x = m.x_dim
         u_k = u.expand(k, u.shape[1]) if b == 1 else u.repeat_interleave(k, 0)  # each point with its row's action
         clamp = bool(self._bounded) and self.config.bound_mode != "none"
-        if clamp and keep_params and _few_cpu_rows(pts) and not flat.requires_grad:
-            # the predict's own points, a few CPU rows, no graph: test, clamp and restore the parameter columns
-            # in numpy on the points' memory (~1 us per numpy call against 2-4 us per tensor call)
+        few = clamp and _few_cpu_rows(pts) and not flat.requires_grad
+        if few:  # clamp only when some point is outside: for a few CPU rows the test in numpy (NaN: clamped)
             p = flat.numpy()[:, x:]
             lo, hi = self._bounds_numpy()
-            if ((p >= lo) & (p <= hi)).all():
-                return fn(flat, u_k).reshape(b, k, -1)
-            saved = p.copy()
-            np.minimum(np.maximum(p, lo, out=p), hi, out=p)  # NaN stays NaN, as torch.maximum / minimum
-            out = fn(flat, u_k)
-            if out.requires_grad:  # a model tensor requires grad: keep the graph
-                out = torch.cat([out[:, :x], torch.from_numpy(saved)], dim=-1)
-            else:
-                out.numpy()[:, x:] = saved  # the parameters themselves are carried unclamped
-            return out.reshape(b, k, -1)
-        if clamp:  # clamp only when some point is outside (one test on the parameter columns; NaN: clamped)
+            clamp = not ((p >= lo) & (p <= hi)).all()
+            if clamp and keep_params:
+                # the predict's own points, no graph: clamp and restore the parameter columns in numpy on the
+                # points' memory (~1 us per numpy call against 2-4 us per tensor call)
+                saved = p.copy()
+                np.minimum(np.maximum(p, lo, out=p), hi, out=p)  # NaN stays NaN, as torch.maximum / minimum
+                out = fn(flat, u_k)
+                if out.requires_grad:  # a model tensor requires grad: keep the graph
+                    out = torch.cat([out[:, :x], torch.from_numpy(saved)], dim=-1)
+                else:
+                    out.numpy()[:, x:] = saved  # the parameters themselves are carried unclamped
+                return out.reshape(b, k, -1)
+        if clamp:
             sub = flat[:, x:]
-            if _few_cpu_rows(pts) and not sub.requires_grad:  # the same test in numpy for few rows
-                p = sub.numpy()
-                lo, hi = self._bounds_numpy()
-                clamp = not ((p >= lo) & (p <= hi)).all()
-                held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper) if clamp else sub
-            else:
-                held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper)  # as clamp_state
+            held = torch.minimum(torch.maximum(sub, m.param_lower), m.param_upper)  # as clamp_state
+            if not few:  # the same test in torch
                 clamp = not torch.equal(held, sub)
         in_place = clamp and keep_params and not (torch.is_grad_enabled() and flat.requires_grad)
         if in_place:  # the predict's own points, no graph: clamp them where they are, keep the originals
