@@ -78,7 +78,8 @@ def test_each_rule_keeps_the_values(case):
         if case == "select_scatter_other_dim":
             z = torch.zeros(3, y.shape[0], 2, dtype=f64)
             z2 = z.select_scatter(torch.stack([y, -y, 2 * y]), 2, 1)  # (3, R) into [:, :, 1]
-            return [z2[1, :, 1], z2[2, :, 0], z2.sum(-1)[0]]
+            w = torch.zeros(3, y.shape[0], dtype=f64).select_scatter(2 * x[0], 1, -1)  # the last row (symbolic)
+            return [z2[1, :, 1], z2[2, :, 0], z2.sum(-1)[0], w[1]]
         if case == "slice_scatter_part":
             z = torch.zeros(y.shape[0], 4, dtype=f64)
             z2 = z.slice_scatter(x[:, :2], 1, 1, 3)

@@ -172,7 +172,9 @@ class _Rewriter:
         if t is aten.select_scatter.default:
             base, src, sd, k = a
             sd %= vx.ndim
-            k %= _static(vx.shape[sd]) or (1 << 62)
+            n_sd = _static(vx.shape[sd])
+            if n_sd is not None:  # (always when d == sd: push checked dimension d; a symbolic one keeps k as it is)
+                k %= n_sd
             if d == sd:
                 return src if i == k else self.select(base, d, i)
             d2, sd2 = (d, sd - 1) if d < sd else (d - 1, sd)
