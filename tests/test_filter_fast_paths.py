@@ -80,6 +80,8 @@ def test_filters_with_the_closed_form_equal_autograd(param_form, b_form, name, b
 @pytest.mark.parametrize("param_form", ["mass", "inverse"])
 @pytest.mark.parametrize("batch", [1, 300])
 def test_selection_update_equals_the_general_update(cls, param_form, batch, gen, monkeypatch):
+    # the torch paths (a few rows' compiled loops are compared with them in test_few_row_kernels_*)
+    monkeypatch.setattr(gaussian, "FEW_ROWS", 0)
     model = DoubleIntegrator1D(param_form=param_form, measurement_noise_std=0.05)
     fast = cls(model)
     b, u, o = _inputs(model, batch, gen)
@@ -170,7 +172,8 @@ def _old_check_raises(ekf, mean, cov, u):
 @pytest.mark.parametrize("path", ["numpy", "torch"])
 @pytest.mark.parametrize("param_form", ["mass", "inverse"])
 def test_fused_input_check_accepts_and_refuses_what_the_checks_one_by_one_do(param_form, path, monkeypatch):
-    # B = 1: the numpy check of few rows; "torch": the batched torch check that larger batches take
+    # B = 1: the check of few rows (float64: compiled, filters/_few_rows.py; other dtypes numpy); "torch": the
+    # batched torch check that larger batches take
     if path == "torch":
         monkeypatch.setattr(gaussian, "_NUMPY_CHECK_MAX_ROWS", 0)
     model = DoubleIntegrator1D(param_form=param_form)
@@ -223,6 +226,8 @@ def test_fused_input_check_accepts_and_refuses_what_the_checks_one_by_one_do(par
     monkeypatch.setattr(gaussian, "_NUMPY_CHECK_MAX_ROWS", 0 if path == "numpy" else 8)
     other = [ekf._values_ok(mean, cov, uu, None) for mean, cov, uu in cases]
     numpy_v, torch_v = (fast, other) if path == "numpy" else (other, fast)
+    # a few float64 rows check in a compiled loop (filters/_few_rows.py): the numpy check's verdicts
+    assert numpy_v == [ekf._values_ok_numpy(mean, cov, uu, None) for mean, cov, uu in cases]
     assert numpy_v[8] is True and torch_v[8] is False
     assert numpy_v[:8] + numpy_v[9:] == torch_v[:8] + torch_v[9:]
     assert [w for _, w in outcomes[:12]] == [False, False, True, False, False, True, True, True, False, False, True,
@@ -300,3 +305,155 @@ def test_ukf_few_row_predict_keeps_a_model_tensors_graph(param_form, gen):
         grads.append(model.gain.grad.clone())
     _close(grads[0], grads[1], 1e-10)
     assert float(grads[0]) != 0.0
+
+
+# ----- a few rows: the compiled loops of filters/_few_rows.py against the torch path ---------------------------
+def _few_model(name):
+    from helpers import make_spring
+    from torchbamdp.examples.pendulum import Pendulum
+    from torchbamdp.models import PlanarManipulation
+    return {"1d-mass": lambda: DoubleIntegrator1D(param_form="mass"),
+            "1d-inverse": lambda: DoubleIntegrator1D(param_form="inverse"),
+            "planar": lambda: PlanarManipulation(measurement_noise_std=0.05),
+            "pendulum": Pendulum, "spring": make_spring}[name]()
+
+
+def _few_rows_inputs(model, batch, gen):
+    """Beliefs near the parameters' lower bounds, wide in the first rows (sigma points cross the bounds), actions,
+    and observations far from the predicted ones (updates leave the bounds: the projection and clamp run)."""
+    s = model.s_dim
+    a = torch.randn(batch, s, s, generator=gen, dtype=f64) * 0.3
+    cov = a @ a.transpose(1, 2) + 0.02 * torch.eye(s, dtype=f64)
+    lo, hi = model.param_lower, model.param_upper
+    mid = torch.where(torch.isfinite(lo), lo, torch.zeros_like(lo))
+    mid = torch.where(torch.isfinite(hi), torch.minimum(mid + 0.1, 0.5 * (mid + hi)), mid + 0.1)
+    mean = torch.randn(batch, s, generator=gen, dtype=f64)
+    mean[:, model.x_dim:] = mid + 0.05 * torch.rand(batch, model.p_dim, generator=gen, dtype=f64)
+    cov[:max(1, batch // 2), model.x_dim:, model.x_dim:] *= 25.0
+    u = 3 * torch.randn(batch, model.u_dim, generator=gen, dtype=f64)
+    o = 5 * torch.randn(batch, model.z_dim, generator=gen, dtype=f64)
+    return mean, cov, u, o
+
+
+def _count_kernel_calls(monkeypatch):
+    from torchbamdp.filters import _few_rows
+    calls = []
+    for name in _few_rows.__all__:
+        fn = getattr(_few_rows, name)
+        monkeypatch.setattr(_few_rows, name, lambda *a, _fn=fn, _n=name: (calls.append(_n), _fn(*a))[1])
+    return calls
+
+
+def _run_all(f, mean, cov, u, o):
+    """Every result of the filter's predict, update and public step on (mean, cov, u, o), as one list."""
+    pm, pc = f._predict(mean, cov, u)
+    um, uc, inn = f._update(pm, pc, u, o, innovation=True)
+    sb, sinn = f.step_with_innovation(Belief(mean, cov), u, o)
+    return [pm, pc, um, uc, inn.residual, inn.cov, inn.log_likelihood, inn.nis, sb.mean, sb.cov, sinn.nis]
+
+
+@pytest.mark.parametrize("bound_mode", ["project", "clamp", "none"])
+@pytest.mark.parametrize("model_name", ["1d-mass", "1d-inverse", "planar", "pendulum", "spring"])
+@pytest.mark.parametrize("name", ["ekf", "iekf", "ukf"])
+def test_few_row_kernels_equal_the_torch_path(name, model_name, bound_mode, gen, monkeypatch):
+    # at most FEW_ROWS float64 CPU rows without a graph: the arithmetic in numba loops, the same formulas as the
+    # torch path (FEW_ROWS = 0) to rounding; 1 and 3 rows, bounds crossed by sigma points and by updates
+    model = _few_model(model_name)
+    f = make_filter(name, model, bound_mode=bound_mode)
+    mean, cov, u, o = _few_rows_inputs(model, 3, gen)
+    if bound_mode == "none" or name == "ukf":  # a belief outside the bounds is only accepted without them
+        mean = mean.clone()
+    calls = _count_kernel_calls(monkeypatch)
+    for rows in (slice(0, 1), slice(0, 3)):
+        args = (mean[rows], cov[rows], u[rows], o[rows])
+        monkeypatch.setattr(gaussian, "FEW_ROWS", 0)
+        n = len(calls)
+        want = _run_all(f, *args)
+        assert len(calls) == n
+        monkeypatch.setattr(gaussian, "FEW_ROWS", 8)
+        got = _run_all(f, *args)
+        for g_, w_ in zip(got, want):
+            scale = float(w_.abs().nan_to_num(0.0).amax()) if w_.numel() else 1.0
+            torch.testing.assert_close(g_, w_, rtol=1e-9, atol=1e-12 * max(scale, 1.0), equal_nan=True)
+    assert "values_ok" in calls  # the public step's input check
+    linear_h = model.constant_observation_jacobian
+    if name == "ukf":
+        assert "ukf_points" in calls and "ukf_moments" in calls and "kalman_ukf" in calls
+        assert ("gather_selected" if linear_h else "ukf_obs_moments") in calls
+    else:
+        assert "ekf_predict" in calls
+        assert ("kalman_joseph" in calls) == linear_h  # a Jacobian-free observation update stays in torch
+
+
+def test_few_row_kernels_move_bounded_estimates_as_the_torch_path_does(gen, monkeypatch):
+    # the inputs above do leave the bounds: the torch path projects some row, and the kernels agree with it
+    model = DoubleIntegrator1D(param_form="mass")
+    lo = float(model.param_lower[0])
+    for name in ("ekf", "ukf"):
+        f = make_filter(name, model)
+        mean, cov, u, o = _few_rows_inputs(model, 6, gen)
+        o[:, 0] = o[:, 0] + 200.0 * u[:, 0].sign()  # a large velocity: a small mass
+        outs = []
+        for rows in (0, 8):
+            monkeypatch.setattr(gaussian, "FEW_ROWS", rows)
+            outs.append(f.step(Belief(mean, cov), u, o))
+        assert bool((outs[0].mean[:, 2] == lo).any())
+        _close(outs[1].mean, outs[0].mean, 1e-10)
+        _close(outs[1].cov, outs[0].cov, 1e-10)
+
+
+def test_few_row_kernels_hand_back_what_the_torch_path_decides(gen, monkeypatch):
+    # a covariance without a Cholesky factor (a state known exactly): the UKF's points need the torch path's
+    # jitter; an S that does not factor (R = 0 and no uncertainty in what is observed): the EKF's LU gain. Both
+    # calls go back to the torch path whole, so the results are its bits; a NaN row stays NaN alone
+    model = DoubleIntegrator1D(param_form="inverse", measurement_noise_std=0.0)
+    mean, cov, u, o = _few_rows_inputs(model, 3, gen)
+    singular = cov.clone()
+    singular[1, :2, :] = 0.0
+    singular[1, :, :2] = 0.0
+    for name, fn in (("ukf", lambda f: f._predict(mean, singular, u)),
+                     ("ekf", lambda f: f._update(mean, singular, u, o, innovation=True)[:2])):
+        f = make_filter(name, model, min_measurement_var=0.0)
+        monkeypatch.setattr(gaussian, "FEW_ROWS", 0)
+        want = fn(f)
+        monkeypatch.setattr(gaussian, "FEW_ROWS", 8)
+        got = fn(f)
+        for g_, w_ in zip(got, want):
+            assert torch.equal(g_.nan_to_num(7.0), w_.nan_to_num(7.0))
+    f = UKF(model)
+    bad = mean.clone()
+    bad[0, 2] = math.nan
+    outs = []
+    for rows in (0, 8):
+        monkeypatch.setattr(gaussian, "FEW_ROWS", rows)
+        pm, pc = f._predict(bad, cov, u)
+        outs.append(f._update(pm, pc, u, o)[:2])
+    for g_, w_ in zip(*outs):
+        assert torch.isnan(g_[0]).any() and torch.isfinite(g_[1:]).all()
+        _close(g_[1:], w_[1:], 1e-10)
+
+
+def test_few_row_kernels_serve_a_model_tensor_that_requires_grad_under_no_grad(gen, monkeypatch):
+    # no graph to keep (grad disabled) although a model tensor requires grad: the kernels run on detached
+    # values; with grad enabled the torch path keeps the graph
+    class _Gained(_GainedIntegrator):  # the closed-form Jacobian would not see the gain
+        def dynamics_and_jacobian(self, s, u):
+            return None
+
+    model = _Gained(param_form="inverse")
+    mean, cov, u, o = _few_rows_inputs(model, 2, gen)
+    calls = _count_kernel_calls(monkeypatch)
+    for name in ("ekf", "ukf"):
+        f = make_filter(name, model)
+        with torch.no_grad():
+            monkeypatch.setattr(gaussian, "FEW_ROWS", 0)
+            want = f.step(Belief(mean, cov), u, o)
+            monkeypatch.setattr(gaussian, "FEW_ROWS", 8)
+            got = f.step(Belief(mean, cov), u, o)
+        _close(got.mean, want.mean, 1e-10)
+        _close(got.cov, want.cov, 1e-10)
+        n = len(calls)
+        assert n > 0
+        f.step(Belief(mean, cov), u, o).mean.sum().backward()
+        assert model.gain.grad is not None and {c for c in calls[n:]} <= {"values_ok"}
+        model.gain.grad = None

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from .gaussian import BOUND_MODES, FilterConfig, GaussianFilter, Innovation, innovation
+from .gaussian import BOUND_MODES, FilterConfig, GaussianFilter, Innovation, _c64, innovation
 from .jacobian import dynamics_and_jacobian, value_and_jacobian
 from .smallmat import _eye, cho_solve, cholesky_all, mm, sym
 
@@ -43,9 +44,14 @@ class EKF(GaussianFilter):
 
     # ----- unchecked internals (used by the planners) ------------------------------------------------
     def _predict(self, mean: Tensor, cov: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-        (Q, *_), graph, _ = self._prepare(mean, cov, u)
+        noise, graph, _ = self._prepare(mean, cov, u)
         fm, F = dynamics_and_jacobian(self.model, mean, u, create_graph=graph)
-        return fm, sym(mm(mm(F, cov), F.transpose(-1, -2)) + Q)
+        kern = self._few(mean, graph)
+        if kern is not None and not (fm.requires_grad or F.requires_grad):  # F P F^T + Q in a compiled loop
+            P_out = np.empty(tuple(cov.shape))
+            kern.ekf_predict(_c64(F), _c64(cov), self._few_consts(noise)[0], P_out)
+            return fm, torch.from_numpy(P_out)
+        return fm, sym(mm(mm(F, cov), F.transpose(-1, -2)) + noise[0])
 
     def _obs_jacobian(self, mean: Tensor, u: Tensor, graph: bool) -> tuple[Tensor, Tensor]:
         m = self.model
@@ -77,7 +83,7 @@ class EKF(GaussianFilter):
         noise, graph, cacheable = self._prepare(mean, cov, u, o)
         hit = self._selection(mean, u, cacheable)
         if hit is not None and hit[1] is not None:
-            return self._update_selected(mean, cov, u, o, hit[1], noise, innovation)
+            return self._update_selected(mean, cov, u, o, hit[1], noise, innovation, graph)
         m = self.model
         if hit is not None and not graph:
             hm, H = m.observe(mean, u), hit[0].expand(mean.shape[0], -1, -1)
@@ -92,11 +98,17 @@ class EKF(GaussianFilter):
         return new_mean, new_cov, (_innovation(y, S, L, ok) if innovation else None)
 
     def _update_selected(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, sel, noise: tuple,
-                         innovation: bool):
+                         innovation: bool, graph: bool = True):
         """The update for an observation Jacobian that picks states (H = I[sel]): the products with H become
         indexing (P H^T = P[:, sel], H P H^T = P[sel, sel], K H = K placed in the columns sel), exact, so the
-        result has the bits of the general update (the Joseph form's own products are kept)."""
+        result has the bits of the general update (the Joseph form's own products are kept). A few rows
+        without a graph (``GaussianFilter._few``) run the same formulas in compiled loops, equal to rounding."""
         y = o - self.model.observe(mean, u)  # (B, Z)
+        kern = self._few(mean, graph or y.requires_grad)
+        if kern is not None:
+            hit = self._update_selected_few(kern, mean, cov, y, sel, noise, innovation)
+            if hit is not None:
+                return hit
         PHt = cov[:, :, sel]  # (B, S, Z)
         S = sym(PHt[:, sel, :] + noise[1])  # (B, Z, Z) H P H^T + R
         K, Kt, L, ok, all_ok = _gain_from(PHt, S)
@@ -107,6 +119,25 @@ class EKF(GaussianFilter):
         new_cov = self._joseph(cov, K, Kt, None, noise, IKH=IKH)
         new_mean = self.apply_bounds(new_mean, new_cov, noise)
         return new_mean, new_cov, (_innovation(y, S, L, ok, all_ok=all_ok) if innovation else None)
+
+    def _update_selected_few(self, kern, mean: Tensor, cov: Tensor, y: Tensor, sel, noise: tuple, innovation: bool):
+        """:meth:`_update_selected` in :mod:`._few_rows`'s loops for a few rows without a graph; None (a row's S
+        does not factor: the torch path's LU gain) hands the call back."""
+        consts = self._few_consts(noise)
+        mn, cv, yn = _c64(mean), _c64(cov), _c64(y)
+        b, n = mn.shape
+        nz = yn.shape[1]
+        cols = self._sel_np(sel)
+        S, Ct = np.empty((b, nz, nz)), np.empty((b, nz, n))
+        kern.gather_selected(cv, cols, consts[1], S, Ct)
+        m_out, P_out, nis, ll = np.empty_like(mn), np.empty_like(cv), np.empty(b), np.empty(b)
+        if not kern.kalman_joseph(mn, cv, yn, cols, S, consts[1], consts[2], consts[3], consts[4], consts[7],
+                                  m_out, P_out, nis, ll):
+            return None
+        inn = None
+        if innovation:
+            inn = Innovation(y, torch.from_numpy(S), torch.from_numpy(ll), torch.from_numpy(nis))
+        return torch.from_numpy(m_out), torch.from_numpy(P_out), inn
 
 
 def _gain_from(PHt: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, bool]:

@@ -169,6 +169,26 @@ _NUMPY_CHECK_MAX_ROWS = 8
 _NUMPY_DTYPES = (torch.float64, torch.float32)
 
 
+FEW_ROWS = 8
+"""Unchecked predicts and updates of at most this many float64 CPU rows without an autograd graph run their
+arithmetic in the compiled loops of :mod:`._few_rows` (0: never; the torch path is the reference)."""
+
+
+@functools.lru_cache(maxsize=1)
+def _few_kernels():
+    """The :mod:`._few_rows` kernels, or None when numba does not import (then the torch path)."""
+    try:
+        from . import _few_rows
+    except Exception:  # numba missing or broken
+        return None
+    return _few_rows
+
+
+def _c64(t: Tensor) -> np.ndarray:
+    """A C-contiguous float64 numpy array of a CPU tensor's values (a view when it already is one)."""
+    return np.ascontiguousarray(_np(t), dtype=np.float64)
+
+
 def _few_cpu_rows(t: Tensor) -> bool:
     """Whether a check of t takes the numpy path: at most ``_NUMPY_CHECK_MAX_ROWS`` rows on the CPU, float."""
     return t.device.type == "cpu" and t.shape[0] <= _NUMPY_CHECK_MAX_ROWS and t.dtype in _NUMPY_DTYPES
@@ -325,6 +345,43 @@ class GaussianFilter(nn.Module):
         _, _, _, lb, ub = self._noise()
         return torch.minimum(torch.maximum(s, lb), ub)
 
+    # ----- a few rows: compiled loops -----------------------------------------------------------------
+    def _few(self, mean: Tensor, graph: bool):
+        """The :mod:`._few_rows` kernels when (mean (B, S)) may take them: 1 <= B <= ``FEW_ROWS`` float64 CPU
+        rows and no graph to keep; else None."""
+        if graph or not 0 < mean.shape[0] <= FEW_ROWS or mean.dtype != torch.float64 or mean.device.type != "cpu":
+            return None
+        return _few_kernels()
+
+    def _few_consts(self, noise: tuple) -> tuple:
+        """numpy forms of the :meth:`_noise` tuple for the kernels, cached with it: (Q (S, S), R (Z, Z), the
+        bounded states' indices (nb,), their lower and upper bounds (nb,), the parameters' lower and upper
+        bounds (P,), ``bound_mode`` as the kernels' integer, whether sigma points are held inside the bounds)."""
+        hit = self.__dict__.get("_few_cache")
+        if hit is not None and hit[0] is noise:
+            return hit[1]
+        from . import _few_rows as k
+
+        Q, R, _, lb, ub = noise
+        x = self.model.x_dim
+        bf = self._bound_floats()
+        mode = {"project": k.PROJECT, "clamp": k.CLAMP, "none": k.NONE}[self.config.bound_mode]
+        val = (_c64(Q).copy(), _c64(R).copy(), np.array([i for i, _, _ in bf], dtype=np.int64),
+               np.array([lo for _, lo, _ in bf], dtype=np.float64), np.array([hi for _, _, hi in bf], dtype=np.float64),
+               _c64(lb[x:]).copy(), _c64(ub[x:]).copy(), mode, bool(bf) and mode != k.NONE)
+        self.__dict__["_few_cache"] = (noise, val)
+        return val
+
+    def _sel_np(self, sel) -> np.ndarray:
+        """The states a selection ``sel`` (slice or index tensor, :meth:`_selection`) picks, as int64 (Z,)."""
+        hit = self.__dict__.get("_sel_np_cache")
+        if hit is not None and hit[0] is sel:
+            return hit[1]
+        cols = np.arange(self.model.s_dim)[sel] if isinstance(sel, slice) else sel.cpu().numpy()
+        cols = np.ascontiguousarray(cols, dtype=np.int64)
+        self.__dict__["_sel_np_cache"] = (sel, cols)
+        return cols
+
     # ----- to implement -------------------------------------------------------------------------------
     def _predict(self, mean: Tensor, cov: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         raise NotImplementedError
@@ -372,7 +429,14 @@ class GaussianFilter(nn.Module):
         means all hold; False means "maybe not" and :meth:`_explain` decides (a sum that overflows reads
         as non-finite: a false alarm, never a miss)."""
         if _few_cpu_rows(cov):
-            return self._values_ok_numpy(mean, cov, u, o)
+            kern = _few_kernels() if cov.dtype == torch.float64 and cov.shape[0] <= FEW_ROWS else None
+            if kern is None:
+                return self._values_ok_numpy(mean, cov, u, o)
+            bounds = self.config.bound_mode != "none" and bool(self._bounded)
+            lo, hi = self._bounds_numpy(tolerances=True)
+            mn = _c64(mean)
+            return kern.values_ok(mn, _c64(cov), _c64(u), mn if o is None else _c64(o), o is not None, lo, hi,
+                                  bounds)
         if not bool(_psd_fast_rows(cov, 1e-9, (mean, u) if o is None else (mean, u, o)).all()):
             return False
         if self.config.bound_mode != "none" and self._bounded:

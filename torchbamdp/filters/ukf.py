@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from ..models.base import Model
-from .gaussian import FilterConfig, GaussianFilter, _few_cpu_rows, innovation
+from .gaussian import FilterConfig, GaussianFilter, Innovation, _c64, _few_cpu_rows, innovation
 from .smallmat import cholesky, cholesky_all, eig_root, solve_lower, solve_upper_t, sym
 
 __all__ = ["UKF", "UKFConfig", "merwe_weights", "sigma_points"]
@@ -255,16 +255,27 @@ class UKF(GaussianFilter):
         return out.reshape(b, k, -1)
 
     def _predict(self, mean: Tensor, cov: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-        Q = self._noise()[0]
+        noise, graph, _ = self._prepare(mean, cov, u)
+        kern = self._few(mean, graph)
+        if kern is not None:
+            hit = self._predict_few(kern, mean, cov, u, noise)
+            if hit is not None:
+                return hit
+        Q = noise[0]
         pts = sigma_points(mean, cov, self._c)
         y = self._through(self.model.dynamics, pts, u, keep_params=True)  # (B, K, S)
         m, P = self._mean_cov(y)
         return m, sym(P + Q)
 
     def _update(self, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, *, innovation: bool = False):
-        noise, _, cacheable = self._prepare(mean, cov, u, o)
-        R = noise[1]
+        noise, graph, cacheable = self._prepare(mean, cov, u, o)
         sel = self._linear_selection(mean, u, cacheable)
+        kern = self._few(mean, graph)
+        if kern is not None:
+            hit = self._update_few(kern, mean, cov, u, o, noise, sel, innovation)
+            if hit is not None:
+                return hit
+        R = noise[1]
         if sel is not None:
             # h picks states that are never clamped: the sigma points reproduce the Gaussian's first two
             # moments exactly, so z = H m, S = H P H^T + R and C = P H^T (equal to the points' sums to
@@ -288,6 +299,83 @@ class UKF(GaussianFilter):
         new_cov = sym(cov - W.transpose(-1, -2) @ W)
         new_mean = self.apply_bounds(new_mean, new_cov, noise)
         return new_mean, new_cov, (_innov(y, S, L, ok, all_ok=all_ok) if innovation else None)
+
+    # ----- a few rows (GaussianFilter._few): the arithmetic in compiled loops, the model's calls in torch ----------
+    def _weights_np(self) -> tuple[np.ndarray, np.ndarray]:
+        w = self.__dict__.get("_w_np")
+        if w is None:
+            w = self.__dict__["_w_np"] = (np.array(self._wm_list), np.array(self._wc_list))
+        return w
+
+    def _points_few(self, kern, mn: np.ndarray, cv: np.ndarray, consts: tuple):
+        """(pts (B, K, S), held: pts with the parameters inside their bounds, saved (B, K, P), status of
+        :func:`._few_rows.ukf_points`)."""
+        b, n = mn.shape
+        k, p = 2 * n + 1, consts[5].shape[0]
+        pts, held, saved = np.empty((b, k, n)), np.empty((b, k, n)), np.empty((b, k, p))
+        st = kern.ukf_points(mn, cv, math.sqrt(self._c), consts[5], consts[6], consts[8], pts, held, saved)
+        return pts, held, saved, st
+
+    def _at_points(self, fn, held: np.ndarray, u: Tensor, out_dim: int) -> np.ndarray | None:
+        """fn at the points held (B, K, S), each with its row's action: (B, K, out_dim) float64 (a writable
+        array of the call's own result), or None when the result keeps a graph or has another shape."""
+        b, k, n = held.shape
+        u_k = u.expand(k, u.shape[1]) if b == 1 else u.repeat_interleave(k, 0)
+        out = fn(torch.from_numpy(held.reshape(b * k, n)), u_k)
+        if not isinstance(out, Tensor) or out.requires_grad or tuple(out.shape) != (b * k, out_dim):
+            return None
+        y = out.numpy() if out.dtype == torch.float64 and out.is_contiguous() else _c64(out).copy()
+        if np.shares_memory(y, held):
+            y = y.copy()
+        return y.reshape(b, k, out_dim)
+
+    def _predict_few(self, kern, mean: Tensor, cov: Tensor, u: Tensor, noise: tuple):
+        """:meth:`_predict` in :mod:`._few_rows`'s loops; None hands the call back to the torch path (a
+        covariance without a Cholesky factor, whose jitter and eigenvalue fallbacks live there)."""
+        consts = self._few_consts(noise)
+        mn, cv = _c64(mean), _c64(cov)
+        _, held, saved, st = self._points_few(kern, mn, cv, consts)
+        if st < 0:
+            return None
+        y = self._at_points(self.model.dynamics, held, u, mn.shape[1])
+        if y is None:
+            return None
+        wm, wc = self._weights_np()
+        m_out, P_out = np.empty_like(mn), np.empty_like(cv)
+        kern.ukf_moments(y, saved, st == 1, wm, wc, consts[0], m_out, P_out)
+        return torch.from_numpy(m_out), torch.from_numpy(P_out)
+
+    def _update_few(self, kern, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, noise: tuple, sel,
+                    innovation: bool):
+        """:meth:`_update` in :mod:`._few_rows`'s loops (``sel``: :meth:`_linear_selection`'s); None hands
+        the call back to the torch path."""
+        consts = self._few_consts(noise)
+        mn, cv = _c64(mean), _c64(cov)
+        b, n = mn.shape
+        nz = self.model.z_dim
+        S, Ct = np.empty((b, nz, nz)), np.empty((b, nz, n))
+        if sel is not None:
+            hm = self.model.observe(mean, u)
+            if hm.requires_grad or tuple(hm.shape) != (b, nz):
+                return None
+            y = _c64(o - hm)
+            kern.gather_selected(cv, self._sel_np(sel), consts[1], S, Ct)
+        else:
+            pts, held, _, st = self._points_few(kern, mn, cv, consts)
+            if st < 0:
+                return None
+            zs = self._at_points(self.model.observe, held, u, nz)
+            if zs is None:
+                return None
+            wm, wc = self._weights_np()
+            y = np.empty((b, nz))
+            kern.ukf_obs_moments(zs, pts, mn, _c64(o), wm, wc, consts[1], y, S, Ct)
+        m_out, P_out, nis, ll = np.empty_like(mn), np.empty_like(cv), np.empty(b), np.empty(b)
+        kern.kalman_ukf(mn, cv, y, Ct, S, consts[2], consts[3], consts[4], consts[7], m_out, P_out, nis, ll)
+        inn = None
+        if innovation:
+            inn = Innovation(torch.from_numpy(y), torch.from_numpy(S), torch.from_numpy(ll), torch.from_numpy(nis))
+        return torch.from_numpy(m_out), torch.from_numpy(P_out), inn
 
     def _linear_selection(self, mean: Tensor, u: Tensor, cacheable: bool):
         """``sel`` of :meth:`_selection` when the observation picks states and none of them is a bounded
