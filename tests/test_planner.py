@@ -195,10 +195,10 @@ def test_closed_loop_paired_and_reproducible():
 
 def _mcts_vs_rollout(n, W, trials):
     # the paper's setting (EKF on m), where these margins were measured; with the default EKF on 1/m the
-    # n = 200 margin over 4 trials was +25 +- 232 (docs/results.md, issue 9 item 7)
+    # n = 200 margin over 4 trials is +412.6 +- 107.3 (docs/results.md, issue 9 item 7)
     sc = tb.Scenario().replace(process_noise_std=0.1)
     model = sc.make_model()
-    kw = dict(trials=trials, steps=40, generator=torch.Generator().manual_seed(11), record=False)
+    kw = dict(trials=trials, steps=40, seed=11, record=False)  # a fresh generator per run: paired
     mcts = tb.simulate(sc, MCTSDPW(model, DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=W)), **kw)
     roll = tb.simulate(sc, PositionController(model, 4.0), **kw)
     diff = mcts.total_reward - roll.total_reward
@@ -209,13 +209,13 @@ def _mcts_vs_rollout(n, W, trials):
 def test_mcts_beats_its_rollout_policy_in_closed_loop():
     # Paired seeds: the same true masses and noise for both controllers; 40 steps from p = 10 at sigma = 0.1.
     # The un-damped roll-out controller alone overshoots and keeps oscillating around the goal, which the
-    # search avoids. Small search (n = 200, 20 in flight): measured +212 +- 79 over 4 trials.
+    # search avoids. Small search (n = 200, 20 in flight): measured +599.7 +- 217.1 over 4 trials.
     _mcts_vs_rollout(200, 20, 4)
 
 
 @pytest.mark.slow
 def test_mcts_with_the_paper_preset_beats_its_rollout_policy_in_closed_loop():
-    # The paper's 1D preset (n = 2000) with the default 100 in flight: measured +1310 +- 169 over 6 trials.
+    # The paper's 1D preset (n = 2000) with 100 in flight: measured +1681.8 +- 297.5 over 6 trials.
     _mcts_vs_rollout(2000, 100, 6)
 
 

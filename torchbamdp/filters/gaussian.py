@@ -348,8 +348,9 @@ class GaussianFilter(nn.Module):
     # ----- a few rows: compiled loops -----------------------------------------------------------------
     def _few(self, mean: Tensor, graph: bool):
         """The :mod:`._few_rows` kernels when (mean (B, S)) may take them: 1 <= B <= ``FEW_ROWS`` float64 CPU
-        rows and no graph to keep; else None."""
-        if graph or not 0 < mean.shape[0] <= FEW_ROWS or mean.dtype != torch.float64 or mean.device.type != "cpu":
+        rows, no graph to keep, and not inside ``torch.compile`` (which traces the torch path); else None."""
+        if graph or not 0 < mean.shape[0] <= FEW_ROWS or mean.dtype != torch.float64 or mean.device.type != "cpu" \
+                or torch.compiler.is_compiling():
             return None
         return _few_kernels()
 
