@@ -115,7 +115,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     The true parameters of each trial are drawn from the scenario's prior and held at the bounds. The
     environment (true parameters, process and measurement noise) draws from ``generator`` and the planner
     from ``planner_generator`` (default: a generator seeded from ``generator``), on per-trial streams: for
-    one seed every planner meets the same true parameters and noise sequence (paired comparisons).
+    one seed every planner meets the same true parameters and noise sequence (paired comparisons). A run
+    advances ``generator``: hand each run its own (``seed=``, or a freshly seeded generator) to pair them; one
+    generator object passed to two runs gives the second run other draws.
     ``seed`` seeds every generator not given (``generator = Generator().manual_seed(seed)``; default seed 0;
     with a ``generator`` it must equal ``generator.initial_seed()``, else ValueError),
     and the logs record the seeds used: ``seed`` (None when a ``generator`` was passed without one) and

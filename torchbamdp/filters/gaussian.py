@@ -184,6 +184,9 @@ def _few_kernels():
     return _few_rows
 
 
+_is_compiling = getattr(torch.compiler, "is_compiling", None) or (lambda: False)  # torch < 2.3: no such hook
+
+
 def _c64(t: Tensor) -> np.ndarray:
     """A C-contiguous float64 numpy array of a CPU tensor's values (a view when it already is one)."""
     return np.ascontiguousarray(_np(t), dtype=np.float64)
@@ -350,7 +353,7 @@ class GaussianFilter(nn.Module):
         """The :mod:`._few_rows` kernels when (mean (B, S)) may take them: 1 <= B <= ``FEW_ROWS`` float64 CPU
         rows, no graph to keep, and not inside ``torch.compile`` (which traces the torch path); else None."""
         if graph or not 0 < mean.shape[0] <= FEW_ROWS or mean.dtype != torch.float64 or mean.device.type != "cpu" \
-                or torch.compiler.is_compiling():
+                or _is_compiling():
             return None
         return _few_kernels()
 
