@@ -402,35 +402,82 @@ def test_few_row_kernels_move_bounded_estimates_as_the_torch_path_does(gen, monk
         _close(outs[1].cov, outs[0].cov, 1e-10)
 
 
+def _same_bits(got, want):
+    for g_, w_ in zip(got, want):
+        assert torch.equal(g_.isnan(), w_.isnan()) and torch.equal(g_.nan_to_num(7.0), w_.nan_to_num(7.0))
+
+
 def test_few_row_kernels_hand_back_what_the_torch_path_decides(gen, monkeypatch):
     # a covariance without a Cholesky factor (a state known exactly): the UKF's points need the torch path's
-    # jitter; an S that does not factor (R = 0 and no uncertainty in what is observed): the EKF's LU gain. Both
-    # calls go back to the torch path whole, so the results are its bits; a NaN row stays NaN alone
+    # jitter; an S that does not factor (R = 0 and no uncertainty in what is observed): the EKF's LU gain; a value
+    # that is not finite (a NaN or infinite entry, an overflow): the torch path's NaN / infinity pattern. Each call
+    # goes back to the torch path whole, so the results are its bits
     model = DoubleIntegrator1D(param_form="inverse", measurement_noise_std=0.0)
     mean, cov, u, o = _few_rows_inputs(model, 3, gen)
     singular = cov.clone()
     singular[1, :2, :] = 0.0
     singular[1, :, :2] = 0.0
-    for name, fn in (("ukf", lambda f: f._predict(mean, singular, u)),
-                     ("ekf", lambda f: f._update(mean, singular, u, o, innovation=True)[:2])):
+    nan_mean = mean.clone()
+    nan_mean[0, 2] = math.nan
+    inf_cov = cov.clone()
+    inf_cov[2, 2, 2] = math.inf
+    big_u = u * 1e200  # F P F^T (and the points' spread) overflow
+    cases = [("ukf", lambda f: f._predict(mean, singular, u)),
+             ("ekf", lambda f: f._update(mean, singular, u, o, innovation=True)[:2])]
+    for name in ("ekf", "iekf", "ukf"):
+        cases += [(name, lambda f: f._predict(nan_mean, cov, u)), (name, lambda f: f._predict(mean, inf_cov, u)),
+                  (name, lambda f: f._predict(mean, cov, big_u)),
+                  (name, lambda f: f._update(nan_mean, cov, u, o)[:2]), (name, lambda f: f._update(mean, inf_cov, u, o)[:2])]
+    calls = _count_kernel_calls(monkeypatch)
+    for k, (name, fn) in enumerate(cases):
         f = make_filter(name, model, min_measurement_var=0.0)
         monkeypatch.setattr(gaussian, "FEW_ROWS", 0)
         want = fn(f)
         monkeypatch.setattr(gaussian, "FEW_ROWS", 8)
+        n = len(calls)
         got = fn(f)
-        for g_, w_ in zip(got, want):
-            assert torch.equal(g_.nan_to_num(7.0), w_.nan_to_num(7.0))
-    f = UKF(model)
-    bad = mean.clone()
-    bad[0, 2] = math.nan
+        assert len(calls) > n  # the kernels ran and handed back
+        _same_bits(got, want)
+        assert k < 2 or not all(bool(torch.isfinite(w_).all()) for w_ in want)  # the non-finite cases are so
+
+
+def test_few_row_kernels_follow_model_and_config_changes(gen, monkeypatch):
+    # the kernels' constants are cached with the noise tuple (model.cache_key()) and the config: a parameter
+    # bound made finite in place (planar r_x, unbounded at construction: clamped, not projected, as apply_bounds
+    # does) and a config replaced on the filter reach them
+    import dataclasses
+    from torchbamdp.models import PlanarManipulation
+    m = PlanarManipulation(measurement_noise_std=0.05)
+    f = UKF(m)
+    mean = torch.zeros(1, m.s_dim, dtype=f64)
+    mean[0, 6:9] = 2.0
+    mean[0, 9] = -1.0
+    cov = 0.01 * torch.eye(m.s_dim, dtype=f64)[None]
+    u, o = torch.zeros(1, m.u_dim, dtype=f64), torch.zeros(1, m.z_dim, dtype=f64)
+    f._update(mean, cov, u, o)
+    with torch.no_grad():
+        m.param_lower[3] = 0.0
     outs = []
     for rows in (0, 8):
         monkeypatch.setattr(gaussian, "FEW_ROWS", rows)
-        pm, pc = f._predict(bad, cov, u)
-        outs.append(f._update(pm, pc, u, o)[:2])
-    for g_, w_ in zip(*outs):
-        assert torch.isnan(g_[0]).any() and torch.isfinite(g_[1:]).all()
-        _close(g_[1:], w_[1:], 1e-10)
+        outs.append(f._update(mean, cov, u, o)[:2])
+    assert float(outs[0][0][0, 9]) == 0.0
+    _close(outs[1][0], outs[0][0], 1e-10)
+    _close(outs[1][1], outs[0][1], 1e-10)
+    model = DoubleIntegrator1D(param_form="mass", measurement_noise_std=0.05)
+    ekf = EKF(model)
+    mean = torch.tensor([[0.0, 0.0, 1.05]], dtype=f64)
+    cov = torch.diag(torch.tensor([0.1, 0.1, 0.5], dtype=f64))[None].clone()
+    cov[0, 1, 2] = cov[0, 2, 1] = 0.2
+    u, o = torch.ones(1, 1, dtype=f64), torch.tensor([[0.0, -3.0]], dtype=f64)
+    ekf._update(mean, cov, u, o)
+    ekf.config = dataclasses.replace(ekf.config, bound_mode="none")
+    outs = []
+    for rows in (0, 8):
+        monkeypatch.setattr(gaussian, "FEW_ROWS", rows)
+        outs.append(ekf._update(mean, cov, u, o)[0])
+    assert bool((outs[0][:, 2] < float(model.param_lower[0])).any())  # no bound: left below it
+    _close(outs[1], outs[0], 1e-10)
 
 
 def test_few_row_kernels_serve_a_model_tensor_that_requires_grad_under_no_grad(gen, monkeypatch):

@@ -15,11 +15,13 @@ the model's calls to these kernels, on numpy views of the same memory (``Gaussia
 * :func:`gather_selected`: C^T = P[sel] and S = P[sel, sel] + R for an observation that picks states;
 * :func:`ekf_predict`: F P F^T + Q;
 * :func:`kalman_ukf` / :func:`kalman_joseph`: the gain by a Cholesky of S and two triangular solves, the
-  updated mean, the covariance (UKF: P - K S K^T; EKF: Joseph form; a row whose S does not factor: NaN), the
-  parameter bounds (``bound_mode`` project / clamp, batch-wide test as ``GaussianFilter.apply_bounds``) and the
-  innovation's NIS and log-likelihood.
+  updated mean, the covariance (UKF: P - K S K^T; EKF: Joseph form), the parameter bounds (``bound_mode``
+  project / clamp, batch-wide test as ``GaussianFilter.apply_bounds``) and the innovation's NIS and
+  log-likelihood.
 
-The same formulas as the torch path, in loops: results agree with it to rounding (~1e-15 relative;
+A kernel that meets or makes a value that is not finite (a diverged belief, an overflow) or a matrix that does
+not factor says so, and the caller hands the whole call to the torch path, whose NaN and infinity patterns are
+the reference. The same formulas as the torch path, in loops: results agree with it to rounding (~1e-15 relative;
 tests/test_filter_fast_paths.py compares every filter's few-row path with the torch path it replaces).
 Compiled on first use and cached on disk (``cache=True``); importing this module compiles nothing.
 """
@@ -111,10 +113,12 @@ def ukf_points(mean, cov, sc, lo, hi, clamp, pts, held, saved):
     1 + i and 1 + S + i the mean +- sc L[:, i] (sc = sqrt(n + lambda), L = chol(cov)). With ``clamp``, held
     (B, K, S) is pts with the last P columns held inside [lo, hi] (P,) when any point of any row is outside
     (or NaN), and saved (B, K, P) their unclamped values. Returns 0: no point clamped (held = pts); 1: some
-    clamped; -1: a covariance has no Cholesky factor (nothing usable written)."""
+    clamped; -1: a non-finite entry, or a covariance without a Cholesky factor (nothing usable written)."""
     b, n = mean.shape
     p = lo.shape[0]
     x = n - p
+    if not (np.isfinite(mean).all() and np.isfinite(cov).all()):
+        return -1
     L = np.empty((n, n))
     for r in range(b):
         if not _chol(cov[r], L, 0.0):
@@ -176,7 +180,7 @@ def _weighted(y, wm, wc, m, P):
 def ukf_moments(y, saved, restore, wm, wc, Q, m_out, P_out):
     """The predict's moments of the propagated points y (B, K, S): with ``restore`` the last P columns are first
     set to ``saved`` (B, K, P) (the parameters carried unclamped); m_out (B, S), P_out (B, S, S) =
-    the weighted covariance + Q, symmetrised."""
+    the weighted covariance + Q, symmetrised. Returns whether every value is finite."""
     b, k, n = y.shape
     p = saved.shape[2]
     if restore:
@@ -190,6 +194,7 @@ def ukf_moments(y, saved, restore, wm, wc, Q, m_out, P_out):
         for i in range(n):
             for j in range(n):
                 P_out[r, i, j] = 0.5 * ((P[i, j] + Q[i, j]) + (P[j, i] + Q[j, i]))
+    return np.isfinite(m_out).all() and np.isfinite(P_out).all()
 
 
 @njit(cache=True, error_model="numpy")
@@ -229,7 +234,7 @@ def gather_selected(cov, sel, R, S, Ct):
 
 @njit(cache=True, error_model="numpy")
 def ekf_predict(F, cov, Q, P_out):
-    """P_out (B, S, S) = sym(F P F^T + Q) for F, cov (B, S, S)."""
+    """P_out (B, S, S) = sym(F P F^T + Q) for F, cov (B, S, S); returns whether every entry is finite."""
     b, n, _ = cov.shape
     FP = np.empty((n, n))
     A = np.empty((n, n))
@@ -249,6 +254,7 @@ def ekf_predict(F, cov, Q, P_out):
         for i in range(n):
             for j in range(n):
                 P_out[r, i, j] = 0.5 * (A[i, j] + A[j, i])
+    return np.isfinite(P_out).all()
 
 
 @njit(cache=True, inline="always")
@@ -294,19 +300,22 @@ def _innovation(y, L, ok, r, nis, ll):
 
 
 @njit(cache=True, inline="always")
-def _bounds(mean, cov, bidx, lo, hi, mode):
-    """``GaussianFilter.apply_bounds`` on mean (B, S), cov (B, S, S): nothing unless some row's bounded state
-    bidx (nb,) is outside [lo, hi] (nb,); then (project) each bounded state in turn moves the row by
-    -P[:, i] (s_i - clamp(s_i)) / P_ii (0 where P_ii <= 0), and every bounded state is clamped."""
+def _bounds(mean, cov, bidx, blo, bhi, plo, phi, mode):
+    """``GaussianFilter.apply_bounds`` on mean (B, S), cov (B, S, S): nothing unless some row's parameter (the last
+    P states) is outside [plo, phi] (P,) (the model's bounds now); then (project) each of the filter's bounded
+    states bidx (nb,) in turn moves the row by -P[:, i] (s_i - clamp(s_i)) / P_ii (bounds blo, bhi (nb,); 0 where
+    P_ii <= 0), and every parameter is clamped to [plo, phi]."""
     b, n = mean.shape
     nb = bidx.shape[0]
+    p = plo.shape[0]
+    x = n - p
     if mode == NONE or nb == 0:
         return
     out = False
     for r in range(b):
-        for t in range(nb):
-            v = mean[r, bidx[t]]
-            if v < lo[t] or v > hi[t]:
+        for i in range(p):
+            v = mean[r, x + i]
+            if v < plo[i] or v > phi[i]:
                 out = True
     if not out:
         return
@@ -316,31 +325,30 @@ def _bounds(mean, cov, bidx, lo, hi, mode):
                 i = bidx[t]
                 mi = mean[r, i]
                 c = mi
-                if c < lo[t]:
-                    c = lo[t]
-                elif c > hi[t]:
-                    c = hi[t]
+                if c < blo[t]:
+                    c = blo[t]
+                elif c > bhi[t]:
+                    c = bhi[t]
                 d = mi - c
                 pii = cov[r, i, i]
                 coef = d / pii if pii > 0 else 0.0  # 0 where d = 0 or P_ii <= 0 (0 * inf: NaN, as in torch)
                 for j in range(n):
                     mean[r, j] = mean[r, j] - cov[r, j, i] * coef
-        for t in range(nb):
-            i = bidx[t]
-            v = mean[r, i]
-            if v < lo[t]:
-                v = lo[t]
-            elif v > hi[t]:
-                v = hi[t]
-            mean[r, i] = v
+        for i in range(p):
+            v = mean[r, x + i]
+            if v < plo[i]:
+                v = plo[i]
+            elif v > phi[i]:
+                v = phi[i]
+            mean[r, x + i] = v
 
 
 @njit(cache=True, error_model="numpy")
-def kalman_ukf(mean, cov, y, Ct, S, bidx, lo, hi, mode, m_out, P_out, nis, ll):
+def kalman_ukf(mean, cov, y, Ct, S, bidx, blo, bhi, plo, phi, mode, m_out, P_out, nis, ll):
     """The UKF's measurement update from (y (B, Z), Ct (B, Z, S), S (B, Z, Z)): m_out = mean + K y,
     P_out = sym(P - W^T W) (W = L^-1 Ct, K S K^T = W^T W), the bounds (``bound_mode`` as an integer), NIS and
-    log-likelihood (B,) (NaN where S does not factor, as is that row's belief, as on the torch path). Returns
-    whether every row's S factored."""
+    log-likelihood (B,). Returns False when a row's S does not factor or a value is not finite (the caller
+    then hands the call to the torch path, whose NaN and infinity patterns are the reference)."""
     b, n = mean.shape
     nz = y.shape[1]
     L = np.empty((nz, nz))
@@ -368,16 +376,17 @@ def kalman_ukf(mean, cov, y, Ct, S, bidx, lo, hi, mode, m_out, P_out, nis, ll):
                 v = 0.5 * ((cov[r, i, j] - s) + (cov[r, j, i] - s))
                 P_out[r, i, j] = v
                 P_out[r, j, i] = v
-    _bounds(m_out, P_out, bidx, lo, hi, mode)
-    return all_ok
+    _bounds(m_out, P_out, bidx, blo, bhi, plo, phi, mode)
+    return all_ok and np.isfinite(m_out).all() and np.isfinite(P_out).all() and np.isfinite(nis).all() and \
+        np.isfinite(ll).all()
 
 
 @njit(cache=True, error_model="numpy")
-def kalman_joseph(mean, cov, y, sel, S, R, bidx, lo, hi, mode, m_out, P_out, nis, ll):
+def kalman_joseph(mean, cov, y, sel, S, R, bidx, blo, bhi, plo, phi, mode, m_out, P_out, nis, ll):
     """The EKF's measurement update for H = I[sel] (Z,): C^T = P[sel, :]; K = C S^-1; m_out = mean + K y;
     P_out = sym((I - KH) P (I - KH)^T + K R K^T) (Joseph form); bounds, NIS and log-likelihood as
     :func:`kalman_ukf`. Returns False, with nothing usable written, when a row's S does not factor (the torch
-    path takes that row's gain by LU: the caller hands the batch to it)."""
+    path takes that row's gain by LU: the caller hands the batch to it) or a value is not finite."""
     b, n = mean.shape
     nz = y.shape[1]
     L = np.empty((nz, nz))
@@ -425,5 +434,6 @@ def kalman_joseph(mean, cov, y, sel, S, R, bidx, lo, hi, mode, m_out, P_out, nis
                 v = 0.5 * (P_out[r, i, j] + P_out[r, j, i])
                 P_out[r, i, j] = v
                 P_out[r, j, i] = v
-    _bounds(m_out, P_out, bidx, lo, hi, mode)
-    return True
+    _bounds(m_out, P_out, bidx, blo, bhi, plo, phi, mode)
+    return np.isfinite(m_out).all() and np.isfinite(P_out).all() and np.isfinite(nis).all() and \
+        np.isfinite(ll).all()

@@ -49,8 +49,8 @@ class EKF(GaussianFilter):
         kern = self._few(mean, graph)
         if kern is not None and not (fm.requires_grad or F.requires_grad):  # F P F^T + Q in a compiled loop
             P_out = np.empty(tuple(cov.shape))
-            kern.ekf_predict(_c64(F), _c64(cov), self._few_consts(noise)[0], P_out)
-            return fm, torch.from_numpy(P_out)
+            if kern.ekf_predict(_c64(F), _c64(cov), self._few_consts(noise)[0], P_out):
+                return fm, torch.from_numpy(P_out)  # else a value that is not finite: the torch path's pattern
         return fm, sym(mm(mm(F, cov), F.transpose(-1, -2)) + noise[0])
 
     def _obs_jacobian(self, mean: Tensor, u: Tensor, graph: bool) -> tuple[Tensor, Tensor]:
@@ -122,7 +122,7 @@ class EKF(GaussianFilter):
 
     def _update_selected_few(self, kern, mean: Tensor, cov: Tensor, y: Tensor, sel, noise: tuple, innovation: bool):
         """:meth:`_update_selected` in :mod:`._few_rows`'s loops for a few rows without a graph; None (a row's S
-        does not factor: the torch path's LU gain) hands the call back."""
+        does not factor: the torch path's LU gain; a value that is not finite) hands the call back."""
         consts = self._few_consts(noise)
         mn, cv, yn = _c64(mean), _c64(cov), _c64(y)
         b, n = mn.shape
@@ -131,8 +131,8 @@ class EKF(GaussianFilter):
         S, Ct = np.empty((b, nz, nz)), np.empty((b, nz, n))
         kern.gather_selected(cv, cols, consts[1], S, Ct)
         m_out, P_out, nis, ll = np.empty_like(mn), np.empty_like(cv), np.empty(b), np.empty(b)
-        if not kern.kalman_joseph(mn, cv, yn, cols, S, consts[1], consts[2], consts[3], consts[4], consts[7],
-                                  m_out, P_out, nis, ll):
+        if not kern.kalman_joseph(mn, cv, yn, cols, S, consts[1], consts[2], consts[3], consts[4], consts[5],
+                                  consts[6], consts[7], m_out, P_out, nis, ll):
             return None
         inn = None
         if innovation:

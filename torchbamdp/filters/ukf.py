@@ -331,7 +331,8 @@ class UKF(GaussianFilter):
 
     def _predict_few(self, kern, mean: Tensor, cov: Tensor, u: Tensor, noise: tuple):
         """:meth:`_predict` in :mod:`._few_rows`'s loops; None hands the call back to the torch path (a
-        covariance without a Cholesky factor, whose jitter and eigenvalue fallbacks live there)."""
+        covariance without a Cholesky factor, whose jitter and eigenvalue fallbacks live there, or a value that is
+        not finite)."""
         consts = self._few_consts(noise)
         mn, cv = _c64(mean), _c64(cov)
         _, held, saved, st = self._points_few(kern, mn, cv, consts)
@@ -342,7 +343,8 @@ class UKF(GaussianFilter):
             return None
         wm, wc = self._weights_np()
         m_out, P_out = np.empty_like(mn), np.empty_like(cv)
-        kern.ukf_moments(y, saved, st == 1, wm, wc, consts[0], m_out, P_out)
+        if not kern.ukf_moments(y, saved, st == 1, wm, wc, consts[0], m_out, P_out):
+            return None  # a value that is not finite: the torch path's NaN / infinity pattern
         return torch.from_numpy(m_out), torch.from_numpy(P_out)
 
     def _update_few(self, kern, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor, noise: tuple, sel,
@@ -371,7 +373,9 @@ class UKF(GaussianFilter):
             y = np.empty((b, nz))
             kern.ukf_obs_moments(zs, pts, mn, _c64(o), wm, wc, consts[1], y, S, Ct)
         m_out, P_out, nis, ll = np.empty_like(mn), np.empty_like(cv), np.empty(b), np.empty(b)
-        kern.kalman_ukf(mn, cv, y, Ct, S, consts[2], consts[3], consts[4], consts[7], m_out, P_out, nis, ll)
+        if not kern.kalman_ukf(mn, cv, y, Ct, S, consts[2], consts[3], consts[4], consts[5], consts[6], consts[7],
+                               m_out, P_out, nis, ll):
+            return None  # an S that does not factor or a value that is not finite: as the torch path has them
         inn = None
         if innovation:
             inn = Innovation(torch.from_numpy(y), torch.from_numpy(S), torch.from_numpy(ll), torch.from_numpy(nis))
