@@ -27,13 +27,19 @@ import torchbamdp as tb
 from torchbamdp.filters import EKF, make_filter
 
 
-def _median_time(fn, repeats: int) -> float:
+def _median_time(fn, repeats: int, *, min_sample_s: float = 0.02) -> float:
+    """Median seconds per call of fn over ``repeats`` samples; a sample times a block of calls lasting at least
+    ``min_sample_s`` (one call for large B, hundreds at B = 1, where a single call is near the timer's noise)."""
     fn()
+    t = time.perf_counter()
+    fn()
+    inner = max(1, int(min_sample_s / max(time.perf_counter() - t, 1e-9)))
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
+        for _ in range(inner):
+            fn()
+        ts.append((time.perf_counter() - t) / inner)
     return statistics.median(ts)
 
 
