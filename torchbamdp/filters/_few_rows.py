@@ -300,11 +300,11 @@ def _innovation(y, L, ok, r, nis, ll):
 
 
 @njit(cache=True, inline="always")
-def _bounds(mean, cov, bidx, blo, bhi, plo, phi, mode):
+def _bounds(mean, cov, bidx, plo, phi, mode):
     """``GaussianFilter.apply_bounds`` on mean (B, S), cov (B, S, S): nothing unless some row's parameter (the last
     P states) is outside [plo, phi] (P,) (the model's bounds now); then (project) each of the filter's bounded
-    states bidx (nb,) in turn moves the row by -P[:, i] (s_i - clamp(s_i)) / P_ii (bounds blo, bhi (nb,); 0 where
-    P_ii <= 0), and every parameter is clamped to [plo, phi]."""
+    states bidx (nb,) in turn moves the row by -P[:, i] (s_i - clamp(s_i)) / P_ii (0 where P_ii <= 0), and every
+    parameter is clamped to [plo, phi]."""
     b, n = mean.shape
     nb = bidx.shape[0]
     p = plo.shape[0]
@@ -325,10 +325,10 @@ def _bounds(mean, cov, bidx, blo, bhi, plo, phi, mode):
                 i = bidx[t]
                 mi = mean[r, i]
                 c = mi
-                if c < blo[t]:
-                    c = blo[t]
-                elif c > bhi[t]:
-                    c = bhi[t]
+                if c < plo[i - x]:
+                    c = plo[i - x]
+                elif c > phi[i - x]:
+                    c = phi[i - x]
                 d = mi - c
                 pii = cov[r, i, i]
                 coef = d / pii if pii > 0 else 0.0  # 0 where d = 0 or P_ii <= 0 (0 * inf: NaN, as in torch)
@@ -343,8 +343,14 @@ def _bounds(mean, cov, bidx, blo, bhi, plo, phi, mode):
             mean[r, x + i] = v
 
 
+@njit(cache=True, inline="always")
+def _finite(m_out, P_out, nis, ll):
+    """Whether every entry of an update's outputs is finite."""
+    return np.isfinite(m_out).all() and np.isfinite(P_out).all() and np.isfinite(nis).all() and np.isfinite(ll).all()
+
+
 @njit(cache=True, error_model="numpy")
-def kalman_ukf(mean, cov, y, Ct, S, bidx, blo, bhi, plo, phi, mode, m_out, P_out, nis, ll):
+def kalman_ukf(mean, cov, y, Ct, S, bidx, plo, phi, mode, m_out, P_out, nis, ll):
     """The UKF's measurement update from (y (B, Z), Ct (B, Z, S), S (B, Z, Z)): m_out = mean + K y,
     P_out = sym(P - W^T W) (W = L^-1 Ct, K S K^T = W^T W), the bounds (``bound_mode`` as an integer), NIS and
     log-likelihood (B,). Returns False when a row's S does not factor or a value is not finite (the caller
@@ -376,13 +382,12 @@ def kalman_ukf(mean, cov, y, Ct, S, bidx, blo, bhi, plo, phi, mode, m_out, P_out
                 v = 0.5 * ((cov[r, i, j] - s) + (cov[r, j, i] - s))
                 P_out[r, i, j] = v
                 P_out[r, j, i] = v
-    _bounds(m_out, P_out, bidx, blo, bhi, plo, phi, mode)
-    return all_ok and np.isfinite(m_out).all() and np.isfinite(P_out).all() and np.isfinite(nis).all() and \
-        np.isfinite(ll).all()
+    _bounds(m_out, P_out, bidx, plo, phi, mode)
+    return all_ok and _finite(m_out, P_out, nis, ll)
 
 
 @njit(cache=True, error_model="numpy")
-def kalman_joseph(mean, cov, y, sel, S, R, bidx, blo, bhi, plo, phi, mode, m_out, P_out, nis, ll):
+def kalman_joseph(mean, cov, y, sel, S, R, bidx, plo, phi, mode, m_out, P_out, nis, ll):
     """The EKF's measurement update for H = I[sel] (Z,): C^T = P[sel, :]; K = C S^-1; m_out = mean + K y;
     P_out = sym((I - KH) P (I - KH)^T + K R K^T) (Joseph form); bounds, NIS and log-likelihood as
     :func:`kalman_ukf`. Returns False, with nothing usable written, when a row's S does not factor (the torch
@@ -434,6 +439,5 @@ def kalman_joseph(mean, cov, y, sel, S, R, bidx, blo, bhi, plo, phi, mode, m_out
                 v = 0.5 * (P_out[r, i, j] + P_out[r, j, i])
                 P_out[r, i, j] = v
                 P_out[r, j, i] = v
-    _bounds(m_out, P_out, bidx, blo, bhi, plo, phi, mode)
-    return np.isfinite(m_out).all() and np.isfinite(P_out).all() and np.isfinite(nis).all() and \
-        np.isfinite(ll).all()
+    _bounds(m_out, P_out, bidx, plo, phi, mode)
+    return _finite(m_out, P_out, nis, ll)

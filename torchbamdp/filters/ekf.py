@@ -132,7 +132,7 @@ class EKF(GaussianFilter):
         kern.gather_selected(cv, cols, consts[1], S, Ct)
         m_out, P_out, nis, ll = np.empty_like(mn), np.empty_like(cv), np.empty(b), np.empty(b)
         if not kern.kalman_joseph(mn, cv, yn, cols, S, consts[1], consts[2], consts[3], consts[4], consts[5],
-                                  consts[6], consts[7], m_out, P_out, nis, ll):
+                                  m_out, P_out, nis, ll):
             return None
         inn = None
         if innovation:

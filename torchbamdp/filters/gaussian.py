@@ -358,10 +358,9 @@ class GaussianFilter(nn.Module):
         return _few_kernels()
 
     def _few_consts(self, noise: tuple) -> tuple:
-        """numpy forms of the :meth:`_noise` tuple for the kernels, cached with it: (Q (S, S), R (Z, Z), the
-        bounded states' indices (nb,), their lower and upper bounds (nb,), the parameters' lower and upper
-        bounds (P,), ``bound_mode`` as the kernels' integer, whether sigma points are held inside the bounds),
-        cached with the tuple and the config."""
+        """numpy forms of the :meth:`_noise` tuple for the kernels: (Q (S, S), R (Z, Z), the bounded states'
+        indices (nb,), the parameters' lower and upper bounds (P,), ``bound_mode`` as the kernels' integer,
+        whether sigma points are held inside the bounds), cached with the tuple and the config."""
         hit = self.__dict__.get("_few_cache")
         if hit is not None and hit[0] is noise and hit[2] is self.config:
             return hit[1]
@@ -369,11 +368,9 @@ class GaussianFilter(nn.Module):
 
         Q, R, _, lb, ub = noise
         x = self.model.x_dim
-        bf = self._bound_floats()
         mode = {"project": k.PROJECT, "clamp": k.CLAMP, "none": k.NONE}[self.config.bound_mode]
-        val = (_c64(Q).copy(), _c64(R).copy(), np.array([i for i, _, _ in bf], dtype=np.int64),
-               np.array([lo for _, lo, _ in bf], dtype=np.float64), np.array([hi for _, _, hi in bf], dtype=np.float64),
-               _c64(lb[x:]).copy(), _c64(ub[x:]).copy(), mode, bool(bf) and mode != k.NONE)
+        val = (_c64(Q).copy(), _c64(R).copy(), np.array(self._bounded, dtype=np.int64), _c64(lb[x:]).copy(),
+               _c64(ub[x:]).copy(), mode, bool(self._bounded) and mode != k.NONE)
         self.__dict__["_few_cache"] = (noise, val, self.config)
         return val
 

@@ -311,9 +311,9 @@ class UKF(GaussianFilter):
         """(pts (B, K, S), held: pts with the parameters inside their bounds, saved (B, K, P), status of
         :func:`._few_rows.ukf_points`)."""
         b, n = mn.shape
-        k, p = 2 * n + 1, consts[5].shape[0]
+        k, p = 2 * n + 1, consts[3].shape[0]
         pts, held, saved = np.empty((b, k, n)), np.empty((b, k, n)), np.empty((b, k, p))
-        st = kern.ukf_points(mn, cv, math.sqrt(self._c), consts[5], consts[6], consts[8], pts, held, saved)
+        st = kern.ukf_points(mn, cv, math.sqrt(self._c), consts[3], consts[4], consts[6], pts, held, saved)
         return pts, held, saved, st
 
     def _at_points(self, fn, held: np.ndarray, u: Tensor, out_dim: int) -> np.ndarray | None:
@@ -373,7 +373,7 @@ class UKF(GaussianFilter):
             y = np.empty((b, nz))
             kern.ukf_obs_moments(zs, pts, mn, _c64(o), wm, wc, consts[1], y, S, Ct)
         m_out, P_out, nis, ll = np.empty_like(mn), np.empty_like(cv), np.empty(b), np.empty(b)
-        if not kern.kalman_ukf(mn, cv, y, Ct, S, consts[2], consts[3], consts[4], consts[5], consts[6], consts[7],
+        if not kern.kalman_ukf(mn, cv, y, Ct, S, consts[2], consts[3], consts[4], consts[5],
                                m_out, P_out, nis, ll):
             return None  # an S that does not factor or a value that is not finite: as the torch path has them
         inn = None
