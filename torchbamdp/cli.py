@@ -158,48 +158,69 @@ def _out_root(out: str | None):
 
 def _demo_args(d: argparse.ArgumentParser) -> None:
     d.add_argument("--trials", type=_positive_int("--trials", 10000), default=4,
-                   help="trials side by side (default 4)")
-    d.add_argument("--steps", type=_positive_int("--steps", 100000), default=50,
-                   help="closed-loop steps (default 50)")
+                   help="paired trials, each planner on the same masses and noise (default 4)")
+    d.add_argument("--steps", type=_positive_int("--steps", 100000), default=40,
+                   help="closed-loop steps per trial (default 40)")
+    d.add_argument("--iterations", type=_positive_int("--iterations", 100000), default=400,
+                   help="MCTS-DPW simulations per step (default 400; the paper's 2000 takes ~5x longer)")
     d.add_argument("--process-noise", type=_nonneg_float("--process-noise"), default=0.1,
                    help="process noise sigma on (v, p) (default 0.1)")
     d.add_argument("--seed", type=_seed(), default=0, help="random seed (default 0)")
+    d.add_argument("--out", default=None, help="folder under which the demo's log folder is written "
+                                                "(default $TORCHBAMDP_RUNS_DIR or ./runs)")
+    d.add_argument("--no-record", action="store_true", help="write nothing (no MCAP logs, no figure)")
+    d.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
 
 
 def _demo(args: argparse.Namespace) -> int:
-    """The scenario's filter tracking the unknown mass of the 1D system under a proportional controller."""
+    """MCTS-DPW against CE-MPC on paired 1D trials: logged, compared, drawn (:mod:`torchbamdp.demo`)."""
+    os.environ.setdefault("TORCHBAMDP_COMPILE", "0")  # eager: a run this small does not pay for compiling
+    root = None if args.no_record else _out_root(args.out)
+    backend = "compiled" if os.environ.get("TORCHBAMDP_COMPILE") == "1" else "eager"
+    from .experiments import default_in_flight
+
+    print(f"torchbamdp demo: a point mass in 1D with an unknown mass (prior 5 +- 3.16), the EKF's belief over "
+          f"state and mass;\nMCTS-DPW (paper preset, {args.iterations} simulations per step, "
+          f"{default_in_flight(args.iterations)} in flight, {backend}) against certainty-equivalent MPC on "
+          f"{args.trials} paired trials x {args.steps} steps,\nprocess noise {args.process_noise:g}, seed "
+          f"{args.seed}: both planners meet the same true masses and noise.", flush=True)
     import torch
 
-    from .scenarios import default_scenario
+    from .demo import PLANNER_LABELS, DemoConfig, run_demo
 
     torch.set_num_threads(1)
-    sc = default_scenario().replace(process_noise_std=args.process_noise)
-    model, truth_model = sc.make_model(), sc.make_model(for_filter=False)
-    ekf = sc.make_filter(model)
-    gen = torch.Generator().manual_seed(args.seed)
-    b = sc.initial_belief(args.trials)
-    s = sc.sample_true_state(args.trials, generator=gen, model=model)
-    noise = torch.Generator().manual_seed(args.seed + 1)
-    print(f"1D double integrator, {args.trials} trials, process noise {args.process_noise}, "
-          f"prior mass 5 +- {sc.param_std[0]:.2f}")
-    true_m = model.physical_params(s, torch.zeros(args.trials, 3, 3, dtype=s.dtype))[0][:, 0]
-    print(f"filter {type(ekf).__name__} on {model.param_names[0]} (param_form {model.param_form!r}); masses "
-          f"reported as {model.physical_param_names[0]} (Model.physical_params)")
-    print("true masses: " + " ".join(f"{v:.2f}" for v in true_m.tolist()))
-    print(f"{'step':>4}  " + "  ".join(f"{'m_hat +- std':>15}" for _ in range(args.trials)))
-    for t in range(args.steps + 1):
-        if t % max(1, args.steps // 10) == 0:
-            pm, ps = model.physical_params(b.mean, b.cov)
-            print(f"{t:>4}  " + "  ".join(f"{m:7.3f} +- {sd:5.3f}" for m, sd in zip(pm[:, 0].tolist(),
-                                                                                     ps[:, 0].tolist())))
-        if t == args.steps:
-            break
-        u = (-4.0 * b.mean[:, 1:2]).clamp(-300, 300)
-        s = truth_model.dynamics(s, u)
-        s[:, :2] += sc.process_noise_std * torch.randn(args.trials, 2, generator=noise, dtype=s.dtype)
-        b = ekf.step(b, u, truth_model.observe(s, u))
-    err = (model.physical_params(b.mean, b.cov)[0][:, 0] - true_m).abs()
-    print(f"final |m_hat - m|: mean {err.mean():.4f}, max {err.max():.4f}")
+    cfg = DemoConfig(trials=args.trials, steps=args.steps, iterations=args.iterations,
+                     process_noise=args.process_noise, seed=args.seed)
+    bars: dict = {}
+
+    def on_progress(name: str, done: int, total: int) -> None:
+        bar = bars.get(name)
+        if bar is None:
+            _close_bars()
+            bar = bars[name] = _bar(total, f"{PLANNER_LABELS[name]} x{args.trials}")
+        bar.update(done - bar.n)
+
+    res = run_demo(cfg, out=root, record=not args.no_record, on_progress=None if args.no_progress else on_progress,
+                   on_message=None if args.no_progress else _message)
+    _close_bars()
+    print()
+    print(res.report())
+    secs = ", ".join(f"{PLANNER_LABELS[k]} {res.seconds[k]:.1f} s" for k in ("mpc", "mcts"))
+    print(f"closed loops: {secs} (warm-up {res.seconds['prepare']:.1f} s)")
+    if res.folder is None:
+        print("nothing written (--no-record)")
+        return 0
+    n_files = sum(len(v) for v in res.log_paths.values())
+    print(f"\nlogs:   {res.folder}/  ({n_files} MCAP files: mpc/ and mcts/, one per trial)")
+    print(f"figure: {res.figure}  (trial 0: position, velocity, force, mass estimate +- 1 sd against the truth)")
+    print("next:")
+    for cmd, what in ((f"torchbamdp inspect {res.folder}", "one row per trial: status, reward, planner, seed"),
+                      (f"torchbamdp plot {res.folder} --out plots/", "profiles of the logged trials (PNG, PDF)"),
+                      ("notebooks/log_analysis.ipynb", "the logs in pandas (in the repository)"),
+                      ("docs/results.md", "both planners at the paper's settings, 30 paired trials x 100 steps"),
+                      ("torchbamdp run --planner mcts --iterations 2000 --trials 10", "the paper's n, compiled "
+                       "(a few minutes of compiling the first time)")):
+        print(f"  {cmd:<60}  # {what}")
     return 0
 
 
@@ -613,7 +634,8 @@ Handler = Callable[[argparse.Namespace], int]
 
 #: name -> (one-line help, function adding the options, handler or "package.module:function")
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handler | str]] = {
-    "demo": ("the EKF tracking the unknown mass of the 1D system under a P controller", _demo_args, _demo),
+    "demo": ("MCTS-DPW against MPC on paired 1D trials with an unknown mass: logged, compared, plotted (<1 min)",
+             _demo_args, _demo),
     "run": ("one closed-loop experiment (Algorithm 1) with a planner", _run_args, _run),
     "sweep": ("a named or user-defined sweep, all planners on the same seeds", _sweep_args, _sweep),
     "inspect": ("one row per trial log: status, steps, reward, model, planner, seed", _inspect_args, _inspect),
