@@ -176,11 +176,12 @@ def test_experiment_figures_are_plain_figures_saved_as_png_and_pdf(tmp_path):
     paths = save_figure(fig, tmp_path / "figs", "rewardcomp")
     assert [p.suffix for p in paths] == [".png", ".pdf"] and all(p.stat().st_size > 1000 for p in paths)
     voi = experiment("value-of-information")
-    paired = [{**c.extra, "diff": float(i), "p_value": 0.01 if i % 2 else 0.5} for i, c in enumerate(voi.cases)]
+    paired = [{**c.extra, "diff": float(i), "se": 1.0, "p_value": 0.005 if i % 2 else 0.02}
+              for i, c in enumerate(voi.cases)]
     hm = experiment_figure(voi, [], paired)
     assert len(hm.axes) == 4  # three measurement-noise panels and the colour bar
     texts = [t.get_text() for t in hm.axes[0].texts]
-    assert len(texts) == 9 and sum("*" in t for t in texts) == 4  # p < 0.05 cells starred
+    assert len(texts) == 9 and sum("*" in t for t in texts) == 4  # p < 0.01 cells starred (not p = 0.02)
 
 
 def test_reproduce_resumes_chunks_do_not_change_rows_and_no_partial_logs_remain(tmp_path):

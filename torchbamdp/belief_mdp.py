@@ -40,14 +40,28 @@ class BeliefMDP:
     v ~ N(0, diag(Q, P_drift)), parameters again held at their bounds; (3) a random observation o = h(s', a) + w, w ~ N(0, R) (not the most likely
     one); (4) b' = EKF.step(b, a, o); (5) r = R(mean(b), a), the reward at the current belief mean.
 
+    ``learn_params=False`` is the information ablation: a model of the future that does not learn the
+    parameters. Step (4)'s update leaves the parameters' mean and their covariance block at the predicted
+    values (the state block and the state-parameter cross-covariance are updated as usual). Where the
+    observation does not depend on the parameters (dh/dp = 0, the 1D model) this is exactly the
+    Schmidt-Kalman "consider" update, the Kalman update with the parameters' gain rows set to zero (Schmidt,
+    1966; Simon, "Optimal State Estimation", 2006, Sec. 7.5). Elsewhere it keeps the updated state block and
+    restores the parameter block, which keeps the covariance PSD (only a diagonal block grows). The planner's
+    beliefs then keep their parameter uncertainty along every simulated future, while the closed loop's
+    filter still learns: planning-to-learn minus this is the value the planner places on what it will learn.
+
     Args:
         model: the system.
         filter: the EKF used for the update (default: ``EKF(model)``).
+        learn_params: False for the information ablation (see above). Default True.
     """
 
-    def __init__(self, model: Model, filter: EKF | None = None) -> None:
+    def __init__(self, model: Model, filter: EKF | None = None, *, learn_params: bool = True) -> None:
+        if not isinstance(learn_params, bool):
+            raise ValueError(f"learn_params: expected True or False, got {learn_params!r}")
         self.model = model
         self.filter = filter if filter is not None else EKF(model)
+        self.learn_params = learn_params
 
     def generate(self, belief: Belief, action: Tensor, *, generator: torch.Generator | RowRNG,
                  tag: tuple[int, ...] = (0,)) -> tuple[Belief, Tensor]:
@@ -110,4 +124,9 @@ class BeliefMDP:
         f = self.filter
         pm, pc = f._predict(mean, cov, u)
         nm, nc, _ = f._update(pm, pc, u, o)
+        if not self.learn_params:  # the information ablation: the parameters' marginal stays as predicted
+            X = self.model.x_dim
+            nm = torch.cat([nm[:, :X], pm[:, X:]], 1)
+            nc = nc.clone()
+            nc[:, X:, X:] = pc[:, X:, X:]
         return nm, nc, r

@@ -247,6 +247,10 @@ def _run_args(r: argparse.ArgumentParser) -> None:
     _filter_options(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_rollout_gains_option(r)
+    r.add_argument("--oracle-params", action="store_true",
+                   help="the oracle bound: the planner's belief holds the true parameters at zero variance at every "
+                        "step (the physical state is estimated as usual); oracle minus a normal run on the same "
+                        "seed is the value of perfect information")
     r.add_argument("--json", action="store_true", help="print one JSON object instead of the table "
                                                        "(progress stays on stderr)")
 
@@ -271,7 +275,7 @@ def _run(args: argparse.Namespace) -> int:
                                filter=flt, rollout_policy=rollout)
     except ValueError as e:
         raise UsageError(f"--planner {args.planner}: {e}") from None
-    label = args.planner
+    label = args.planner + ("-oracle" if args.oracle_params else "")
     bar = None
 
     def progress(t: int, rec: dict) -> None:
@@ -289,7 +293,7 @@ def _run(args: argparse.Namespace) -> int:
     bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
     tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label, filter=flt,
                   on_step=progress, record=not args.no_record, runs_dir=root,
-                  extra_config=gains_cfg)
+                  extra_config=gains_cfg, oracle_params=args.oracle_params)
     _close_bars()
     files = [str(p) for p in tr.log_paths]
     summary = {"mean_total_reward": tr.mean_total_reward,
@@ -401,7 +405,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _reproduce_args(p: argparse.ArgumentParser) -> None:
-    from .reproduce import EXPERIMENTS
+    from .reproduce import EXPERIMENTS, GROUPS
 
     p.add_argument("--trials", type=_positive_int("--trials"), default=None,
                    help="paired trials per case (default 30; --quick: 3)")
@@ -410,8 +414,9 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="reproduction",
                    help="output folder (default ./reproduction); the folder of a killed run is resumed")
     p.add_argument("--quick", action="store_true", help="3 trials, 20 steps, small MCTS n, fewer cases: a smoke run")
-    p.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT", choices=EXPERIMENTS,
-                   help=f"run only these: {', '.join(EXPERIMENTS)} (default: the paper's five)")
+    p.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT", choices=EXPERIMENTS + tuple(GROUPS),
+                   help=f"run only these: {', '.join(EXPERIMENTS + tuple(GROUPS))} (default: the paper's five; "
+                        f"information: the value-of-information maps {', '.join(GROUPS['information'])})")
     p.add_argument("--ablations", action="store_true", help="also run the ablations (1D, sigma 0.1 and 1.0)")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local (default: this process) or ray (pip install -e '.[ray]')")

@@ -44,6 +44,7 @@ class PlannerSpec:
         planner_model_options: model options of the planner's own model (None: the scenario's); e.g.
             ``{"b_form": "physical"}`` plans with B = [dt/m, dt^2/(2m)] against the printed system.
         paper_label: the planner's name in the paper's results (None: not in the paper).
+        oracle_params: run with the true parameters (``simulate(oracle_params=True)``: the oracle bound).
     """
 
     label: str
@@ -55,6 +56,7 @@ class PlannerSpec:
     order: str = "propagate-first"
     planner_model_options: Mapping[str, Any] | None = None
     paper_label: str | None = None
+    oracle_params: bool = False
 
     def make(self, scenario):
         """The planner for ``scenario`` (built on the scenario's model, or on the planner model's options)."""
@@ -149,6 +151,7 @@ def run_task(task: Task, out: str | Path, *, on_step: Callable[[int, dict], None
     tr = simulate(task.scenario, planner, trials=len(task.trial_ids), steps=task.steps,
                   trial_ids=list(task.trial_ids),
                   order=task.spec.order, record=tmp, seed=task.seed, planner_name=task.spec.label, on_step=on_step,
+                  oracle_params=task.spec.oracle_params,
                   extra_config={"sweep": {"name": task.experiment, "swept": task.swept, "x": task.x,
                                           "planner": task.spec.label, "case": task.case, **dict(task.extra)}})
     wall = time.perf_counter() - t0

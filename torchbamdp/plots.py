@@ -266,41 +266,49 @@ def experiment_figure(exp, summary: Sequence[dict], paired: Sequence[dict]):
 
 
 def heatmap_figure(exp, paired: Sequence[dict]):
-    """One heat-map panel per measurement noise level of the paired difference (``exp.comparisons[0]``) over
-    u_max x prior mass std, significant cells (p < 0.05) starred (the ``value-of-information`` experiment)."""
+    """Heat maps of the paired difference (``exp.comparisons[0]``) laid out by ``exp.grid`` = (panel row key,
+    panel column key, y key, x key) over the cells' ``Case.extra`` values (a panel key may be None); each cell
+    shows the difference, its SE and p, significant cells (p < 0.01) starred."""
     import numpy as np
     from matplotlib.colors import TwoSlopeNorm
     from matplotlib.figure import Figure
 
-    rs = [r for r in paired if "measurement_noise_std" in r]
-    meas = sorted({r["measurement_noise_std"] for r in rs})
-    umax = sorted({r["u_max"] for r in rs})
-    mstd = sorted({r["initial_mass_std"] for r in rs})
+    prow, pcol, ykey, xkey = exp.grid
+    rs = [r for r in paired if ykey in r and xkey in r]
+    levels = lambda key: sorted({r[key] for r in rs}) if key is not None else [None]  # noqa: E731
+    rows_, cols_, ys, xs = levels(prow), levels(pcol), levels(ykey), levels(xkey)
     vmax = max([abs(r["diff"]) for r in rs] + [1.0])
-    k_panels = max(1, len(meas))
-    fig = Figure(figsize=(4 * k_panels + 0.6, 3.6))
-    axes = fig.subplots(1, k_panels + 1, squeeze=False, gridspec_kw={"width_ratios": [1.0] * k_panels + [0.06]})
+    fig = Figure(figsize=(3.2 * len(cols_) + 0.8, 2.9 * len(rows_) + 0.5))
+    axes = fig.subplots(len(rows_), len(cols_) + 1, squeeze=False,
+                        gridspec_kw={"width_ratios": [1.0] * len(cols_) + [0.06]})
     im = None
-    for k, r_std in enumerate(meas):
-        ax = axes[0][k]
-        grid = np.full((len(umax), len(mstd)), np.nan)
-        for r in rs:
-            if r["measurement_noise_std"] != r_std:
-                continue
-            i, j = umax.index(r["u_max"]), mstd.index(r["initial_mass_std"])
-            grid[i, j] = r["diff"]
-            sig = math.isfinite(r["p_value"]) and r["p_value"] < 0.05
-            ax.text(j, i, f"{r['diff']:.0f}{'*' if sig else ''}\np={format_p(r['p_value'])}", ha="center", va="center",
-                    fontsize=7, fontweight="bold" if sig else "normal")
-        im = ax.imshow(grid, cmap="RdBu", norm=TwoSlopeNorm(0.0, -vmax, vmax), origin="lower", aspect="auto")
-        ax.set_xticks(range(len(mstd)))
-        ax.set_xticklabels([f"{v:g}" for v in mstd])
-        ax.set_yticks(range(len(umax)))
-        ax.set_yticklabels([f"{v:g}" for v in umax])
-        ax.set_xlabel("prior mass std")
-        ax.set_ylabel("u_max")
-        ax.set_title(f"measurement noise std {r_std:g}", fontsize=9)
+    for a, rv in enumerate(rows_):
+        for b, cv in enumerate(cols_):
+            ax = axes[a][b]
+            grid = np.full((len(ys), len(xs)), np.nan)
+            for r in rs:
+                if (prow is not None and r[prow] != rv) or (pcol is not None and r[pcol] != cv):
+                    continue
+                i, j = ys.index(r[ykey]), xs.index(r[xkey])
+                grid[i, j] = r["diff"]
+                sig = math.isfinite(r["p_value"]) and r["p_value"] < 0.01
+                se = f"+-{r['se']:.0f}" if math.isfinite(r.get("se", math.nan)) else ""
+                ax.text(j, i, f"{r['diff']:.0f}{'*' if sig else ''}\n{se}\np={format_p(r['p_value'])}", ha="center",
+                        va="center", fontsize=6, fontweight="bold" if sig else "normal")
+            im = ax.imshow(grid, cmap="RdBu", norm=TwoSlopeNorm(0.0, -vmax, vmax), origin="lower", aspect="auto")
+            ax.set_xticks(range(len(xs)))
+            ax.set_xticklabels([f"{v:.3g}" for v in xs])
+            ax.set_yticks(range(len(ys)))
+            ax.set_yticklabels([f"{v:.3g}" for v in ys])
+            ax.set_xlabel(xkey.replace("_", " "), fontsize=8)
+            ax.set_ylabel(ykey.replace("_", " "), fontsize=8)
+            title = ", ".join(f"{k.replace('_', ' ')} {v:.3g}" for k, v in ((prow, rv), (pcol, cv)) if k is not None)
+            ax.set_title(title, fontsize=8)
+        if a:
+            axes[a][-1].axis("off")
     if im is not None:
         fig.colorbar(im, cax=axes[0][-1], label=f"{exp.comparisons[0][0]} - {exp.comparisons[0][1]}")
-    fig.suptitle("paired difference (blue: MCTS better; * p < 0.05)", fontsize=9)
+    fig.suptitle(f"paired difference {exp.comparisons[0][0]} - {exp.comparisons[0][1]} (blue: the first "
+                 "collects more; * p < 0.01)", fontsize=9)
+    fig.tight_layout()
     return fig

@@ -31,7 +31,7 @@ from .paper import PAPER_X
 from .plots import format_p as _p
 from .executors import PARTIAL, Executor, LocalExecutor, PlannerSpec, Task, done_rows
 
-__all__ = ["Experiment", "EXPERIMENTS", "PAPER_EXPERIMENTS", "ABLATIONS", "VOI", "experiment",
+__all__ = ["Experiment", "EXPERIMENTS", "PAPER_EXPERIMENTS", "ABLATIONS", "VOI", "INFORMATION", "GROUPS", "experiment",
            "build_tasks", "reproduce", "write_outputs", "render_report", "summarize_rows", "paired_rows"]
 
 PAPER_EXPERIMENTS = ("1d-process-noise", "1d-mass-uncertainty", "1d-l1-vs-l2", "pm-process-noise",
@@ -65,6 +65,8 @@ class Experiment:
         kind: ``"line"`` (reward against a log-scaled x), ``"bar"`` (categorical x) or ``"heatmap"``.
         xlabel: the swept variable's name on the figure.
         note: what the reader must know (departures from the paper's text, quirks).
+        grid: for ``kind="heatmap"``: the keys of ``Case.extra`` laid out as (panel row, panel column, y, x);
+            a panel key may be None (one row or one column of panels).
     """
 
     name: str
@@ -76,6 +78,7 @@ class Experiment:
     kind: str = "line"
     xlabel: str = ""
     note: str = ""
+    grid: tuple = (None, "measurement_noise_std", "u_max", "initial_mass_std")
 
 
 # ----- the catalogue ---------------------------------------------------------------------------------------
@@ -196,6 +199,56 @@ def _voi() -> Experiment:
              "affordable).")
 
 
+INFO_1D = {"process_noise_std": (0.1, 1.0, math.sqrt(5.0)), "measurement_noise_std": (0.0, 1.0, 3.0),
+           "u_max": (30.0, 100.0, 300.0), "initial_mass_std": (1.0, math.sqrt(10.0), 10.0)}
+"""The 1D value-of-information map's levels (3^4 cells, every combination)."""
+
+INFO_PLANAR = {"process_noise_std": (0.1, 1.0), "measurement_noise_std": (0.0, 1.0), "u_max": (30.0, 100.0),
+               "initial_mass_std": (1.0, 10.0)}
+"""The planar map's levels (2^4 cells: a planar closed loop costs ~3x a 1D one)."""
+
+INFORMATION = "information"
+INFORMATION_EXPERIMENTS = ("information-1d", "information-planar")
+"""``--only information`` runs these."""
+
+
+def _information_map(name: str, base, levels: Mapping[str, Sequence[float]], model_label: str) -> Experiment:
+    """VPI of CE-MPC on every combination of ``levels``: MPC given the true parameters (the oracle bound)
+    against MPC that learns them, paired."""
+    import itertools
+
+    keys = ("process_noise_std", "measurement_noise_std", "u_max", "initial_mass_std")
+    cases = []
+    for combo in itertools.product(*(levels[k] for k in keys)):
+        q, r, um, ms = combo
+        sc = base.replace(process_noise_std=q, measurement_noise_std=r,
+                          model_options={**dict(base.model_options), "u_max": um}).with_mass_std(ms)
+        cases.append(Case(sc, "initial_mass_std", ms, label=f"q={q:.3g} r={r:g} u_max={um:g} mass std={ms:.3g}",
+                          extra=dict(zip(keys, combo))))
+    return Experiment(
+        name, "", f"Beyond the paper: the value of perfect information (VPI) of CE-MPC, {model_label}",
+        tuple(cases), (_mpc(), _mpc("MPC oracle", oracle_params=True)), (("MPC oracle", "MPC"),),
+        kind="heatmap", xlabel="initial mass std", grid=("process_noise_std", "measurement_noise_std", "u_max",
+                                                         "initial_mass_std"),
+        note="MPC oracle: the same MPC whose belief holds the true parameters at zero variance at every step "
+             "(simulate(oracle_params=True)); the physical state is filtered as usual. Oracle minus learning is "
+             "the most that planning to learn could add to this planner. Levels: "
+             + "; ".join(f"{k} {tuple(round(v, 3) for v in levels[k])}" for k in keys) + ".")
+
+
+def _information_1d() -> Experiment:
+    from .scenarios import default_scenario
+
+    return _information_map("information-1d", default_scenario(), INFO_1D, "1D double integrator (EKF on 1/m)")
+
+
+def _information_planar() -> Experiment:
+    from .scenarios import default_scenario
+
+    return _information_map("information-planar", default_scenario("planar-manipulation"), INFO_PLANAR,
+                            "planar manipulation")
+
+
 def experiment(name: str) -> Experiment:
     """A named experiment: one of :data:`PAPER_EXPERIMENTS`, ``"ablations"`` or ``"value-of-information"``."""
     if name in PAPER_EXPERIMENTS:
@@ -204,10 +257,17 @@ def experiment(name: str) -> Experiment:
         return _ablations()
     if name == VOI:
         return _voi()
+    if name == "information-1d":
+        return _information_1d()
+    if name == "information-planar":
+        return _information_planar()
     raise ValueError(f"experiment: expected one of {list(EXPERIMENTS)}, got {name!r}")
 
 
-EXPERIMENTS = PAPER_EXPERIMENTS + (ABLATIONS, VOI)
+EXPERIMENTS = PAPER_EXPERIMENTS + (ABLATIONS, VOI) + INFORMATION_EXPERIMENTS
+
+GROUPS = {INFORMATION: INFORMATION_EXPERIMENTS}
+"""Names that ``only`` expands to several experiments."""
 
 
 # ----- quick mode ------------------------------------------------------------------------------------------
@@ -505,12 +565,12 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
-    chosen = list(only) if only else list(PAPER_EXPERIMENTS)
+    chosen = [x for n in (only or PAPER_EXPERIMENTS) for x in (GROUPS.get(n, (n,)) if isinstance(n, str) else (n,))]
     if ablations and ABLATIONS not in chosen:
         chosen.append(ABLATIONS)
     for n in chosen:
         if not isinstance(n, Experiment) and n not in EXPERIMENTS:
-            raise ValueError(f"only: expected experiment names from {list(EXPERIMENTS)}, got {n!r}")
+            raise ValueError(f"only: expected experiment names from {list(EXPERIMENTS) + list(GROUPS)}, got {n!r}")
     names = [n.name if isinstance(n, Experiment) else n for n in chosen]
     executor = executor or LocalExecutor()
     settings = {"trials": trials, "steps": steps, "seed": seed, "quick": quick_mode, "chunk": chunk,

@@ -81,6 +81,16 @@ class Trajectory:
         return float(self.plan_time_s.median()) * 1e3 / self.rewards.shape[0]
 
 
+def _oracle_belief(mean: Tensor, cov: Tensor, s: Tensor, X: int) -> Belief:
+    """The belief (mean (B, S), cov (B, S, S)) with its parameter block replaced by the true parameters
+    s[:, X:] (B, P) at zero variance and zero cross-covariance: ``simulate(oracle_params=True)``."""
+    mean = torch.cat([mean[:, :X], s[:, X:]], 1)
+    cov = cov.clone()
+    cov[:, X:, :] = 0.0
+    cov[:, :, X:] = 0.0
+    return Belief(mean, cov)
+
+
 def _is_planar(model) -> bool:
     from .models.planar import PlanarManipulation
 
@@ -104,7 +114,7 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
              trial_ids: Tensor | None = None, order: str = "propagate-first", filter: GaussianFilter | None = None,
              on_step: Callable[[int, dict[str, Any]], None] | None = None, record: bool | str | Path = True,
              seed: int | None = None, planner_name: str | None = None, extra_config: dict | None = None,
-             runs_dir: str | Path | None = None) -> Trajectory:
+             runs_dir: str | Path | None = None, oracle_params: bool = False) -> Trajectory:
     """Run Algorithm 1 for ``trials`` trials at once.
 
     Each step: u_t = planner(b_t); s_{t+1} = f(s_t, u_t) + v_t; o = h(s_{t+1}, u_t) (+ w_t);
@@ -146,6 +156,12 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
         extra_config: more entries for the run's configuration (a sweep's name, swept variable and value).
         runs_dir: where ``record=True`` creates the run's new folder (default
             :func:`~torchbamdp.recording.default_runs_dir`).
+        oracle_params: the oracle bound. True: the belief's parameter block is the trial's true parameters
+            with zero variance (and zero cross-covariance with the state) at t = 0 and after every filter
+            step, so the planner acts knowing the parameters while the physical state is estimated as usual.
+            Oracle minus learning, on paired trials, is the value of perfect information (VPI) about the
+            parameters for that planner: the ceiling on what planning to learn can add. Recorded in the
+            run's configuration (``oracle_params``).
     """
     from .models.base import Model
 
@@ -187,8 +203,12 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     if planner_generator is None:
         planner_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
         planner_generator = torch.Generator().manual_seed(planner_seed)
+    if not isinstance(oracle_params, bool):
+        raise ValueError(f"oracle_params: expected True or False, got {oracle_params!r}")
     s = scenario.sample_true_state(B, generator=env, model=model)
     b = scenario.initial_belief(B)
+    if oracle_params:
+        b = _oracle_belief(b.mean, b.cov, s, model.x_dim)
     X = model.x_dim
     lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
     rstd = truth.measurement_noise_std
@@ -198,6 +218,8 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                  "velocity_index": list(model.velocity_index)}
     cfg = {"scenario": scenario.to_dict(), "model": model_cfg, "planner": planner.config_dict(),
            "filter": ekf.config_dict(), "order": order, "trials": B, "steps": T, **(extra_config or {})}
+    if oracle_params:
+        cfg["oracle_params"] = True
     pname = planner_name or type(planner).__name__
     recorder = None
     if record is not False:
@@ -240,7 +262,7 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
             # planner a broken one; update_ok also flags an innovation far outside its covariance
             nm, nc, valid, nis = closed_loop_filter_step(ekf, b.mean, b.cov, u, o)
             ok = valid & (nis <= nis_max)
-            b = Belief(nm, nc)
+            b = _oracle_belief(nm, nc, s, X) if oracle_params else Belief(nm, nc)
             update_ok.append(ok)
             states.append(s)
             means.append(b.mean)

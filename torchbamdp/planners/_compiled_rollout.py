@@ -360,9 +360,9 @@ class CompiledRollout:
     @staticmethod
     def usable(planner) -> bool:
         """True when the compiled steps compute what the eager ones do: an exact :class:`EKF` and a model
-        whose tensors do not require grad."""
+        whose tensors do not require grad, with a belief MDP that learns (``learn_in_search``)."""
         f = planner.mdp.filter
-        return type(f) is EKF and planner.model.cache_key() is not None
+        return type(f) is EKF and planner.model.cache_key() is not None and planner.mdp.learn_params
 
     # ---------------------------------------------------------------------------------------- graphs
     def _pessimistic(self):

@@ -87,6 +87,11 @@ class DPWConfig:
             Measured (1D, n = 2000, W = 100, g in {0.1, 0.2, 0.5}, 10 paired trials x 100 steps): no better than
             fixed waves of 100 against exact W = 1 (docs/results.md): the late waves' size is what costs reward,
             so the default batched mode caps W instead (``experiments.default_in_flight``).
+        learn_in_search: True (default): the search's belief MDP G updates the parameters like the closed
+            loop's filter. False: the information ablation, a search whose model of the future never learns
+            the parameters (``BeliefMDP(learn_params=False)``: the update leaves the parameters' mean and
+            covariance as predicted); eager only. Planning-to-learn minus this ablation, on paired trials, is
+            the value of planning to learn.
         descent: the kernel that runs a wave's descents: ``"numba"`` (one compiled CPU loop over all B
             trees and W descents), ``"torch"`` (tensor operations over B per level: any device, the
             reference), ``"auto"`` (default): numba for CPU tensors when numba imports, else torch. Both give
@@ -121,6 +126,7 @@ class DPWConfig:
     proposal_std: float = 0.1
     simulations_in_flight: int = 1
     wave_growth: float | None = None
+    learn_in_search: bool = True
     descent: str = "auto"
 
     def __post_init__(self) -> None:
@@ -155,6 +161,8 @@ class DPWConfig:
         if self.wave_growth is not None and (isinstance(self.wave_growth, bool) or not isinstance(
                 self.wave_growth, (int, float)) or not math.isfinite(self.wave_growth) or self.wave_growth <= 0):
             bad("wave_growth", "None or a finite number > 0")
+        if not isinstance(self.learn_in_search, bool):
+            bad("learn_in_search", "True or False")
         if self.descent not in DESCENT_KERNELS:
             bad("descent", f"one of {DESCENT_KERNELS}")
         if self.rollout_depth is not None and (not isinstance(self.rollout_depth, int) or self.rollout_depth < 0):
