@@ -43,8 +43,8 @@ class BeliefMDP:
     ``learn_params=False`` is the information ablation: a model of the future that does not learn the
     parameters. Step (4)'s update leaves the parameters' mean and their covariance block at the predicted
     values (the state block and the state-parameter cross-covariance are updated as usual). Where the
-    observation does not depend on the parameters (dh/dp = 0, the 1D model) this is exactly the
-    Schmidt-Kalman "consider" update, the Kalman update with the parameters' gain rows set to zero (Schmidt,
+    observation does not depend on the parameters (dh/dp = 0, the 1D model) and no bound is active this is
+    exactly the Schmidt-Kalman "consider" update, the Kalman update with the parameters' gain rows set to zero (Schmidt,
     1966; Simon, "Optimal State Estimation", 2006, Sec. 7.5). Elsewhere it keeps the updated state block and
     restores the parameter block, which keeps the covariance PSD (only a diagonal block grows). The planner's
     beliefs then keep their parameter uncertainty along every simulated future, while the closed loop's

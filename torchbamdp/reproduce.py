@@ -212,6 +212,11 @@ INFORMATION_EXPERIMENTS = ("information-1d", "information-planar")
 """``--only information`` runs these."""
 
 
+def expand_names(only: Sequence[str | Experiment]) -> list:
+    """``only`` with each group name (:data:`GROUPS`) replaced by its experiments, in order."""
+    return [x for n in only for x in (GROUPS.get(n, (n,)) if isinstance(n, str) else (n,))]
+
+
 def _information_map(name: str, base, levels: Mapping[str, Sequence[float]], model_label: str) -> Experiment:
     """VPI of CE-MPC on every combination of ``levels``: MPC given the true parameters (the oracle bound)
     against MPC that learns them, paired."""
@@ -565,7 +570,7 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
-    chosen = [x for n in (only or PAPER_EXPERIMENTS) for x in (GROUPS.get(n, (n,)) if isinstance(n, str) else (n,))]
+    chosen = expand_names(only or PAPER_EXPERIMENTS)
     if ablations and ABLATIONS not in chosen:
         chosen.append(ABLATIONS)
     for n in chosen:

@@ -1,0 +1,150 @@
+"""The oracle bound (simulate(oracle_params=True)), the information ablation (BeliefMDP(learn_params=False),
+DPWConfig.learn_in_search) and the value-of-information experiments of ``reproduce --only information``."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import torchbamdp as tb
+from torchbamdp.belief_mdp import BeliefMDP
+from torchbamdp.experiments import make_planner
+from torchbamdp.planners import DPWConfig
+from torchbamdp.random import RowRNG
+
+
+def _noisy_1d(r=1.0):
+    return tb.Scenario(measurement_noise_std=r, process_noise_std=0.3, param_std=(2.0,))
+
+
+def test_oracle_belief_holds_the_truth_and_the_state_block_is_the_exact_kalman_filter():
+    sc = _noisy_1d()
+    model = sc.make_model()
+    tr = tb.simulate(sc, make_planner("rollout", model), trials=3, steps=12, seed=4, record=False,
+                     oracle_params=True)
+    X = model.x_dim
+    assert tr.config["oracle_params"] is True
+    torch.testing.assert_close(tr.means[:, :, X:], tr.states[:, :, X:], rtol=0, atol=0)
+    assert bool((tr.covs[:, :, X:, :] == 0).all()) and bool((tr.covs[:, :, :, X:] == 0).all())
+    # known mass, linear in (v, p): the state block must be the exact Kalman filter's (numpy, by hand)
+    dt, q2, r2 = model.dt, 0.3 ** 2, 1.0 ** 2
+    A = np.array([[1.0, 0.0], [dt, 1.0]])
+    for i in range(3):
+        m = float(tr.states[i, 0, X])
+        Bm = np.array([dt / m, (dt / m) ** 2])
+        x, P = tr.means[i, 0, :X].numpy().copy(), np.zeros((2, 2))
+        for t in range(12):
+            u = float(tr.actions[i, t, 0])
+            x, P = A @ x + Bm * u, A @ P @ A.T + q2 * np.eye(2)
+            K = P @ np.linalg.inv(P + r2 * np.eye(2))
+            x = x + K @ (tr.observations[i, t].numpy() - x)
+            P = (np.eye(2) - K) @ P
+            np.testing.assert_allclose(tr.means[i, t + 1, :X].numpy(), x, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(tr.covs[i, t + 1, :X, :X].numpy(), P, rtol=1e-9, atol=1e-12)
+
+
+def test_oracle_changes_only_the_belief_not_the_truth_and_rejects_non_bool():
+    sc = _noisy_1d()
+    model = sc.make_model()
+    a = tb.simulate(sc, make_planner("mpc", model), trials=2, steps=3, seed=1, record=False)
+    b = tb.simulate(sc, make_planner("mpc", model), trials=2, steps=3, seed=1, record=False, oracle_params=True)
+    torch.testing.assert_close(a.states[:, 0], b.states[:, 0], rtol=0, atol=0)  # paired: the same trials
+    assert "oracle_params" not in a.config
+    with pytest.raises(ValueError, match="oracle_params: expected True or False"):
+        tb.simulate(sc, make_planner("mpc", model), trials=1, steps=1, record=False, oracle_params=1)
+
+
+def _belief(B, model, gen):
+    S = model.s_dim
+    mean = torch.tensor([1.0, 5.0, 0.2], dtype=torch.float64).repeat(B, 1)
+    mean = mean + 0.1 * torch.randn(B, S, generator=gen, dtype=torch.float64)
+    L = 0.3 * torch.randn(B, S, S, generator=gen, dtype=torch.float64)
+    cov = L @ L.transpose(1, 2) + 0.05 * torch.eye(S, dtype=torch.float64)
+    return mean, cov
+
+
+def test_ablation_is_the_schmidt_kalman_consider_update_on_the_1d_model():
+    from torchbamdp.filters import EKF, EKFConfig
+
+    sc = tb.default_scenario().replace(measurement_noise_std=0.5)
+    model = sc.make_model()
+    flt = EKF(model, EKFConfig(bound_mode="none"))  # (an active bound's projection is not part of the formula)
+    gen = torch.Generator().manual_seed(0)
+    mean, cov = _belief(5, model, gen)
+    u = torch.full((5, 1), 20.0, dtype=torch.float64)
+    learn, fixed = BeliefMDP(model, flt), BeliefMDP(model, flt, learn_params=False)
+    rng = RowRNG.from_generator(torch.Generator().manual_seed(3), 5)
+    m1, c1, r1 = learn._generate(mean, cov, u, rng, (7,))
+    m0, c0, r0 = fixed._generate(mean, cov, u, rng, (7,))
+    torch.testing.assert_close(r0, r1, rtol=0, atol=0)
+    # the Schmidt-Kalman update by hand: the prediction, then the Kalman gain with the parameter's row zeroed
+    _, o = learn.sample_transition(mean, cov, u, rng, (7,))
+    pm, pc = flt._predict(mean, cov, u)
+    X, Z = model.x_dim, model.z_dim
+    H = torch.zeros(Z, model.s_dim, dtype=torch.float64)
+    H[:, :X] = torch.eye(X, dtype=torch.float64)
+    R = 0.25 * torch.eye(Z, dtype=torch.float64)
+    S = H @ pc @ H.T + R
+    K = pc @ H.T @ torch.linalg.inv(S)
+    K[:, X:] = 0.0 if K.shape[1] == 0 else K[:, X:]
+    K[:, X:, :] = 0.0
+    IKH = torch.eye(model.s_dim, dtype=torch.float64) - K @ H
+    want_m = pm + (K @ (o - pm[:, :X]).unsqueeze(-1)).squeeze(-1)
+    want_c = IKH @ pc @ IKH.transpose(1, 2) + K @ R @ K.transpose(1, 2)
+    torch.testing.assert_close(m0, want_m, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(c0, want_c, rtol=1e-10, atol=1e-10)
+    # the state block and the cross-covariance are the learning update's; the parameter marginal is not
+    torch.testing.assert_close(c0[:, :X, :], c1[:, :X, :], rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(m0[:, :X], m1[:, :X], rtol=0, atol=0)
+    assert bool((c1[:, X:, X:] < c0[:, X:, X:]).all())  # learning shrinks the parameter variance
+
+
+def test_mcts_without_learning_in_search_plans_eagerly_and_differently(monkeypatch):
+    from torchbamdp.planners._compiled_rollout import CompiledRollout
+
+    sc = tb.default_scenario().replace(measurement_noise_std=1.0)
+    model = sc.make_model()
+    flt = sc.make_filter(model)
+    b = sc.initial_belief(3)
+    res = {}
+    for learn in (True, False):
+        pl = make_planner("mcts", model, iterations=40, filter=flt, learn_in_search=learn)
+        assert pl.mdp.learn_params is learn and pl.config_dict()["learn_in_search"] is learn
+        assert CompiledRollout.usable(pl) is learn  # the compiled steps restate the learning update only
+        res[learn] = pl.plan(b, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(res[True].action, res[False].action)
+    with pytest.raises(ValueError, match="DPWConfig.learn_in_search: expected True or False"):
+        DPWConfig(learn_in_search="no")
+    with pytest.raises(ValueError, match="learn_params: expected True or False"):
+        BeliefMDP(model, flt, learn_params=0)
+
+
+def test_information_experiments_pair_mpc_with_its_oracle_on_every_cell():
+    from torchbamdp.reproduce import GROUPS, INFO_1D, INFO_PLANAR, expand_names, experiment
+
+    assert expand_names(["information", "ablations"]) == ["information-1d", "information-planar", "ablations"]
+    for name, levels in (("information-1d", INFO_1D), ("information-planar", INFO_PLANAR)):
+        e = experiment(name)
+        assert name in GROUPS["information"]
+        assert len(e.cases) == int(np.prod([len(v) for v in levels.values()]))
+        assert [(s.label, s.oracle_params) for s in e.planners] == [("MPC", False), ("MPC oracle", True)]
+        assert e.comparisons == (("MPC oracle", "MPC"),)
+        seen = set()
+        for c in e.cases:
+            sc, ex = c.scenario, c.extra
+            assert sc.process_noise_std == ex["process_noise_std"]
+            assert sc.measurement_noise_std == ex["measurement_noise_std"]
+            assert sc.make_model().u_max.tolist() == [ex["u_max"]] * sc.make_model().u_dim
+            assert sc.param_std[0] == pytest.approx(ex["initial_mass_std"])
+            seen.add(tuple(ex.values()))
+        assert len(seen) == len(e.cases)
+
+
+def test_run_oracle_params_from_the_command_line(tmp_path, capsys):
+    from torchbamdp.cli import main
+
+    assert main(["run", "--planner", "mpc", "--oracle-params", "--trials", "2", "--steps", "3", "--json",
+                 "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["config"]["oracle_params"] is True and "mpc-oracle" in out["files"][0]
