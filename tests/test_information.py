@@ -123,7 +123,8 @@ def test_mcts_without_learning_in_search_plans_eagerly_and_differently(monkeypat
 def test_information_experiments_pair_mpc_with_its_oracle_on_every_cell():
     from torchbamdp.reproduce import GROUPS, INFO_1D, INFO_PLANAR, expand_names, experiment
 
-    assert expand_names(["information", "ablations"]) == ["information-1d", "information-planar", "ablations"]
+    assert expand_names(["information", "ablations"]) == ["information-1d", "information-planar",
+                                                           "information-planners", "ablations"]
     for name, levels in (("information-1d", INFO_1D), ("information-planar", INFO_PLANAR)):
         e = experiment(name)
         assert name in GROUPS["information"]
@@ -141,6 +142,20 @@ def test_information_experiments_pair_mpc_with_its_oracle_on_every_cell():
         assert len(seen) == len(e.cases)
 
 
+def test_information_planners_experiment_pairs_each_mcts_with_its_ablation():
+    from torchbamdp.reproduce import INFO_PLANNER_N, experiment
+
+    e = experiment("information-planners")
+    assert e.cases[0].label == "light-dark" and e.cases[0].scenario.model == "light-dark"
+    made = {s.label: s.make(c.scenario) for c in e.cases[:1] for s in e.planners if s.planner == "mcts"}
+    m = f"MCTS n={INFO_PLANNER_N}"
+    assert {k: (p.config.learn_in_search, p.config.reward_at) for k, p in made.items()} == {
+        m: (True, "mean"), f"{m} no-learn": (False, "mean"), f"{m} E[R]": (True, "sample"),
+        f"{m} E[R] no-learn": (False, "sample")}
+    labels = {s.label for s in e.planners}
+    assert all(a in labels and b in labels for a, b in e.comparisons)
+
+
 def test_run_oracle_params_from_the_command_line(tmp_path, capsys):
     from torchbamdp.cli import main
 
@@ -148,3 +163,38 @@ def test_run_oracle_params_from_the_command_line(tmp_path, capsys):
                  "--out", str(tmp_path)]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["config"]["oracle_params"] is True and "mpc-oracle" in out["files"][0]
+
+
+def test_sampled_reward_is_an_unbiased_estimate_of_the_expected_l1_reward():
+    from scipy.stats import norm
+
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    flt = sc.make_filter(model)
+    B = 40000
+    mean = torch.tensor([0.5, 1.0, 0.2], dtype=torch.float64).repeat(B, 1)
+    sd = torch.tensor([0.7, 2.0, 0.0], dtype=torch.float64)
+    cov = torch.diag_embed(sd ** 2).repeat(B, 1, 1)
+    u = torch.full((B, 1), 3.0, dtype=torch.float64)
+    rng = RowRNG.from_generator(torch.Generator().manual_seed(11), B)
+    _, _, r_mean = BeliefMDP(model, flt)._generate(mean, cov, u, rng, (5,))
+    _, _, r = BeliefMDP(model, flt, reward_at="sample")._generate(mean, cov, u, rng, (5,))
+    s, _, _ = BeliefMDP(model, flt)._transition(mean, cov, u, rng, (5,))
+    torch.testing.assert_close(r, model.reward(s, u), rtol=0, atol=0)  # the drawn state's reward
+    torch.testing.assert_close(r_mean, model.reward(mean, u), rtol=0, atol=0)  # the paper's: at the mean
+
+    def e_abs(mu, sig):  # E|x| for x ~ N(mu, sig^2)
+        return sig * np.sqrt(2 / np.pi) * np.exp(-mu ** 2 / (2 * sig ** 2)) + mu * (1 - 2 * norm.cdf(-mu / sig))
+
+    want = -3.0 * e_abs(0.5, 0.7) - 10.0 * e_abs(1.0, 2.0) - 1.0 * 3.0  # R_vel, R_pos, R_u (Table I), L1
+    se = float(r.std()) / np.sqrt(B)
+    assert abs(float(r.mean()) - want) < 4 * se
+    assert float(r_mean[0]) > want + 10 * se  # the mean reward ignores the spread (|E p| < E|p|)
+    with pytest.raises(ValueError, match="reward_at: expected one of"):
+        BeliefMDP(model, flt, reward_at="mode")
+    with pytest.raises(ValueError, match="DPWConfig.reward_at"):
+        DPWConfig(reward_at="mode")
+    pl = make_planner("mcts", model, iterations=20, filter=flt, reward_at="sample")
+    from torchbamdp.planners._compiled_rollout import CompiledRollout
+
+    assert pl.mdp.reward_at == "sample" and not CompiledRollout.usable(pl)

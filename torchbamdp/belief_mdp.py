@@ -12,7 +12,10 @@ from .models.base import Model
 from .random import RowRNG
 from .shapes import check_tensor
 
-__all__ = ["BeliefMDP", "sample_gaussian"]
+__all__ = ["BeliefMDP", "sample_gaussian", "REWARD_AT"]
+
+REWARD_AT = ("mean", "sample")
+"""Where G evaluates the reward: at the belief mean (the paper) or at the state it draws from the belief."""
 
 
 def _chol_psd(cov: Tensor) -> Tensor:
@@ -54,14 +57,23 @@ class BeliefMDP:
         model: the system.
         filter: the EKF used for the update (default: ``EKF(model)``).
         learn_params: False for the information ablation (see above). Default True.
+        reward_at: ``"mean"`` (default, the paper): r = R(mean(b), a), blind to the belief's spread.
+            ``"sample"``: r = R(s, a) at the state s ~ b that step (1) draws, a one-sample unbiased estimate of
+            E_b[R(s, a)]. The L1 and L2 rewards' expectations grow with the variance (E|p| >= |E p|), so a
+            search on these rewards values information about the state and the parameters, which the mean
+            reward values only through its effect on later means.
     """
 
-    def __init__(self, model: Model, filter: EKF | None = None, *, learn_params: bool = True) -> None:
+    def __init__(self, model: Model, filter: EKF | None = None, *, learn_params: bool = True,
+                 reward_at: str = "mean") -> None:
         if not isinstance(learn_params, bool):
             raise ValueError(f"learn_params: expected True or False, got {learn_params!r}")
+        if reward_at not in REWARD_AT:
+            raise ValueError(f"reward_at: expected one of {REWARD_AT}, got {reward_at!r}")
         self.model = model
         self.filter = filter if filter is not None else EKF(model)
         self.learn_params = learn_params
+        self.reward_at = reward_at
 
     def generate(self, belief: Belief, action: Tensor, *, generator: torch.Generator | RowRNG,
                  tag: tuple[int, ...] = (0,)) -> tuple[Belief, Tensor]:
@@ -93,6 +105,11 @@ class BeliefMDP:
     def sample_transition(self, mean: Tensor, cov: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
                           ) -> tuple[Tensor, Tensor]:
         """Steps (1)-(3): s' (B, S) and o (B, Z)."""
+        return self._transition(mean, cov, u, rng, tag)[1:]
+
+    def _transition(self, mean: Tensor, cov: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Steps (1)-(3) with the drawn state: s (B, S), s' (B, S), o (B, Z)."""
         m = self.model
         s = m.clamp_params(sample_gaussian(mean, cov, rng, tag + (1,)))
         lq, lr = self._noise_factors()
@@ -100,7 +117,7 @@ class BeliefMDP:
         o = m.observe(s_next, u)
         if lr is not None:
             o = o + rng.normal(tag + (3,), m.z_dim, dtype=mean.dtype) @ lr.T
-        return s_next, o
+        return s, s_next, o
 
     def _noise_factors(self) -> tuple[Tensor, Tensor | None]:
         """Lower factors of the process noise (S, S) and of the measurement noise (Z, Z), or None for no
@@ -119,8 +136,8 @@ class BeliefMDP:
     def _generate(self, mean: Tensor, cov: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
                   ) -> tuple[Tensor, Tensor, Tensor]:
         """Unchecked G on raw tensors: (mean', cov', r)."""
-        r = self.model.reward(mean, u)
-        _, o = self.sample_transition(mean, cov, u, rng, tag)
+        s, _, o = self._transition(mean, cov, u, rng, tag)
+        r = self.model.reward(s if self.reward_at == "sample" else mean, u)
         f = self.filter
         pm, pc = f._predict(mean, cov, u)
         nm, nc, _ = f._update(pm, pc, u, o)

@@ -207,8 +207,15 @@ INFO_PLANAR = {"process_noise_std": (0.1, 1.0), "measurement_noise_std": (0.0, 1
                "initial_mass_std": (1.0, 10.0)}
 """The planar map's levels (2^4 cells: a planar closed loop costs ~3x a 1D one)."""
 
+INFO_PLANNER_N = 500
+"""MCTS simulations per step in ``information-planners`` (eager: the ablation and the sampled reward have no
+compiled steps, and the light-dark default filter is the UKF)."""
+
+INFO_PLANNER_CELLS_1D: tuple = ()
+"""1D cells of the value-of-information map where the planners are compared (the map's largest VPI)."""
+
 INFORMATION = "information"
-INFORMATION_EXPERIMENTS = ("information-1d", "information-planar")
+INFORMATION_EXPERIMENTS = ("information-1d", "information-planar", "information-planners")
 """``--only information`` runs these."""
 
 
@@ -241,6 +248,38 @@ def _information_map(name: str, base, levels: Mapping[str, Sequence[float]], mod
              + "; ".join(f"{k} {tuple(round(v, 3) for v in levels[k])}" for k in keys) + ".")
 
 
+def _information_planners() -> Experiment:
+    """MPC, its oracle and four MCTS variants (the paper's reward at the belief mean or the sampled E_b[R],
+    each with and without learning in its search) on the light-dark benchmark and at the 1D map's cells of
+    largest VPI."""
+    from .scenarios import default_scenario
+
+    keys = ("process_noise_std", "measurement_noise_std", "u_max", "initial_mass_std")
+    ld = default_scenario("light-dark")
+    cases = [Case(ld, "case", 0.0, label="light-dark", extra={"model": "light-dark"})]
+    base = default_scenario()
+    for k, cell in enumerate(INFO_PLANNER_CELLS_1D, start=1):
+        q, r, um, ms = (cell[key] for key in keys)
+        sc = base.replace(process_noise_std=q, measurement_noise_std=r,
+                          model_options={**dict(base.model_options), "u_max": um}).with_mass_std(ms)
+        cases.append(Case(sc, "case", float(k), label=f"1D q={q:.3g} r={r:g} u_max={um:g} mass std={ms:.3g}",
+                          extra={"model": "double-integrator", **cell}))
+    n = INFO_PLANNER_N
+    mc = lambda label, **dpw: _mcts(n, f"MCTS n={n}{label}", paper=False, dpw=dpw)  # noqa: E731
+    planners = (_mpc(), _mpc("MPC oracle", oracle_params=True), mc(""), mc(" no-learn", learn_in_search=False),
+                mc(" E[R]", reward_at="sample"), mc(" E[R] no-learn", reward_at="sample", learn_in_search=False))
+    m = f"MCTS n={n}"
+    comps = (("MPC oracle", "MPC"), (m, "MPC"), (m, f"{m} no-learn"), (f"{m} E[R]", "MPC"),
+             (f"{m} E[R]", f"{m} E[R] no-learn"), (f"{m} E[R]", m))
+    return Experiment(
+        "information-planners", "", "Beyond the paper: belief planners where information pays (light-dark and the "
+        "1D map's largest-VPI cells)", tuple(cases), planners, comps, kind="bar", xlabel="case",
+        note=f"MCTS: the paper's 1D preset at n = {n}, W = 20, eager. no-learn: the information ablation (the "
+             "search's G leaves the parameters' belief as predicted, DPWConfig.learn_in_search=False); E[R]: G "
+             "rewards the state it draws from the belief (DPWConfig.reward_at='sample'), not the belief mean. "
+             "MPC oracle: MPC with the true parameters (the VPI of MPC).")
+
+
 def _information_1d() -> Experiment:
     from .scenarios import default_scenario
 
@@ -266,6 +305,8 @@ def experiment(name: str) -> Experiment:
         return _information_1d()
     if name == "information-planar":
         return _information_planar()
+    if name == "information-planners":
+        return _information_planners()
     raise ValueError(f"experiment: expected one of {list(EXPERIMENTS)}, got {name!r}")
 
 

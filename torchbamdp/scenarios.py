@@ -13,16 +13,19 @@ import torch
 from .belief import Belief
 from .models.base import REWARDS, Model
 from .models.double_integrator import DoubleIntegrator1D
+from .models.light_dark import LightDark1D
 from .models.planar import PlanarManipulation
 from .random import RowRNG
 
 __all__ = ["Scenario", "MODELS", "default_scenario", "resolve_model"]
 
-MODELS = {"double-integrator": DoubleIntegrator1D, "planar-manipulation": PlanarManipulation}
+MODELS = {"double-integrator": DoubleIntegrator1D, "planar-manipulation": PlanarManipulation,
+          "light-dark": LightDark1D}
 
 # Scenario fields that a model *instance* carries itself (they are read from it, and cannot be replaced)
 _MODEL_OWNED = ("process_noise_std", "measurement_noise_std", "param_drift_std", "reward", "model_options")
 _NOISE_MAX = 1e8  # largest accepted noise / prior std (its square, times horizons, must stay finite)
+_TAG_PARAMS, _TAG_X0 = 7, 8  # the environment stream's tags of the true parameters and the true initial state
 
 
 def resolve_model(spec: str) -> Any:
@@ -99,7 +102,7 @@ class Scenario:
     """One closed-loop experiment setting (the paper is silent on most of these; see docs/scenarios.md).
 
     Attributes:
-        model: the system: a name (``"double-integrator"``, ``"planar-manipulation"``), a
+        model: the system: a name (``"double-integrator"``, ``"planar-manipulation"``, ``"light-dark"``), a
             ``"package.module:Class"`` string, a :class:`~torchbamdp.models.Model` subclass or factory
             (called with the keywords it accepts among ``process_noise_std``, ``measurement_noise_std``,
             ``param_drift_std``, ``reward``, ``dtype`` and ``model_options``), or a Model *instance*, used
@@ -110,7 +113,8 @@ class Scenario:
         param_mean: prior mean of the unknown parameters (P,), the filter's initial estimate.
         param_std: prior standard deviation of each parameter (P,). The true parameters of each trial are
             drawn from N(param_mean, diag(param_std^2)) and held at the lower bounds.
-        x0: the initial physical state (X,), observed exactly at t = 0 (zero initial covariance on x).
+        x0: the initial physical state (X,): the true one and the belief's mean at t = 0; known exactly
+            (zero initial covariance on x) unless ``x0_std`` says otherwise.
         reward: ``"l1"`` or ``"l2"``.
         steps: closed-loop steps per trial (T).
         trials: trials per case.
@@ -123,6 +127,10 @@ class Scenario:
             ``param_drift_std`` stay physical; the model maps them to its coordinates.
         filter: the filter of every belief update of a run, closed loop and planner (G) alike: ``"ekf"``,
             ``"iekf"`` or ``"ukf"`` with its default config (:meth:`make_filter`).
+        x0_std: prior std of the physical state (X,), or None. Each trial's true initial state is drawn from
+            N(x0, diag(x0_std^2)) and the initial belief's state block is diag(x0_std^2). None or all zeros:
+            the state starts exactly at x0, known exactly (no draw is made, so the runs are those without
+            the field).
     """
 
     model: Any = "double-integrator"
@@ -137,6 +145,7 @@ class Scenario:
     measurement_noise_std: float = 0.0
     model_options: Mapping[str, Any] = field(default_factory=dict)
     filter: str = "ekf"
+    x0_std: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         from .filters import FILTERS
@@ -175,6 +184,13 @@ class Scenario:
             raise ValueError(f"scenario.param_std: expected numbers in [0, {_NOISE_MAX:g}], got {self.param_std}")
         if len(self.x0) != len(x):
             raise ValueError(f"scenario.x0: expected {len(x)} values for {x}, got {len(self.x0)}")
+        if self.x0_std is not None:
+            std = _floats("x0_std", self.x0_std)
+            if len(std) != len(x):
+                raise ValueError(f"scenario.x0_std: expected {len(x)} values for {x} (or None), got {len(std)}")
+            if any(not (0 <= s <= _NOISE_MAX) for s in std):
+                raise ValueError(f"scenario.x0_std: expected numbers in [0, {_NOISE_MAX:g}], got {std}")
+            object.__setattr__(self, "x0_std", std)
         for name in ("steps", "trials"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int) and v >= 1):
@@ -244,28 +260,39 @@ class Scenario:
 
         return make_filter(self.filter, model if model is not None else self.make_model(), **config)
 
+    @property
+    def uncertain_x0(self) -> bool:
+        """Whether the initial physical state is uncertain (``x0_std`` has an entry > 0)."""
+        return self.x0_std is not None and any(s > 0 for s in self.x0_std)
+
     def initial_belief(self, batch: int, *, dtype: torch.dtype = torch.float64,
                        device: torch.device | str | None = None) -> Belief:
-        """b_0: mean (x0, param_mean), covariance diag(0, param_std^2), repeated ``batch`` times (an inverse
-        parameter form maps the prior: ``Model.prior_moments``)."""
+        """b_0: mean (x0, param_mean), covariance diag(x0_std^2 (0 without ``x0_std``), param_std^2), repeated
+        ``batch`` times (an inverse parameter form maps the prior: ``Model.prior_moments``)."""
         pm = torch.tensor(self.param_mean, dtype=torch.float64)
         pv = torch.tensor(self.param_std, dtype=torch.float64) ** 2
         ref = self.reference_model()
         if getattr(ref, "param_form", "mass") not in ("mass", "direct"):
             pm, pv = ref.prior_moments(pm, pv.sqrt())
         mean = torch.cat([torch.tensor(self.x0, dtype=torch.float64), pm]).to(dtype=dtype, device=device)
-        var = torch.cat([torch.zeros(len(self.x0), dtype=torch.float64), pv]).to(dtype=dtype, device=device)
+        xv = torch.tensor(self.x0_std, dtype=torch.float64) ** 2 if self.uncertain_x0 else \
+            torch.zeros(len(self.x0), dtype=torch.float64)
+        var = torch.cat([xv, pv]).to(dtype=dtype, device=device)
         return Belief(mean.expand(batch, -1).clone(), torch.diag_embed(var.expand(batch, -1)).clone())
 
     def sample_true_state(self, batch: int, *, generator: torch.Generator | RowRNG, model: Model | None = None,
                           dtype: torch.dtype = torch.float64) -> torch.Tensor:
-        """True augmented states s_0 (B, S): x0 and physical parameters drawn from the prior, held at the
-        bounds, in the model's coordinates (``Model.params_from_physical``)."""
+        """True augmented states s_0 (B, S): x0 (drawn from N(x0, diag(x0_std^2)) when ``x0_std`` has an entry
+        > 0) and physical parameters drawn from the prior, held at the bounds, in the model's coordinates
+        (``Model.params_from_physical``). Each row's draws come from its own stream (``RowRNG``), the
+        parameters' and the state's under their own tags, so row j does not depend on B."""
         model = model or self.make_model(dtype=dtype)
         rng = generator if isinstance(generator, RowRNG) else RowRNG.from_generator(generator, batch)
-        z = rng.normal((7,), len(self.param_mean), dtype=dtype)
+        z = rng.normal((_TAG_PARAMS,), len(self.param_mean), dtype=dtype)
         p = torch.tensor(self.param_mean, dtype=dtype) + torch.tensor(self.param_std, dtype=dtype) * z
         x = torch.tensor(self.x0, dtype=dtype).expand(batch, -1)
+        if self.uncertain_x0:
+            x = x + torch.tensor(self.x0_std, dtype=dtype) * rng.normal((_TAG_X0,), len(self.x0), dtype=dtype)
         return torch.cat([x, model.params_from_physical(p)], -1)
 
     def to_dict(self) -> dict:
@@ -280,14 +307,15 @@ class Scenario:
                 d["model_is_instance"] = True
         d["param_mean"], d["param_std"], d["x0"] = list(self.param_mean), list(self.param_std), list(self.x0)
         d["model_options"] = dict(self.model_options)
+        d["x0_std"] = None if self.x0_std is None else list(self.x0_std)
         return d
 
 
 def default_scenario(model: Any = "double-integrator") -> Scenario:
-    """The default scenario of a model (docs/scenarios.md): the 1D one of the core issue, the planar one, or,
-    for your own model (class, factory, instance or ``"package.module:Class"``), the prior and initial state
-    its class declares in an optional ``scenario_defaults`` dict (``x0``, ``param_mean``, ``param_std`` and
-    any other Scenario field)."""
+    """The default scenario of a model (docs/scenarios.md): the 1D one of the core issue, the planar one, the
+    light-dark one (``LightDark1D.scenario_defaults``), or, for your own model (class, factory, instance or
+    ``"package.module:Class"``), the prior and initial state its class declares in an optional
+    ``scenario_defaults`` dict (``x0``, ``param_mean``, ``param_std`` and any other Scenario field)."""
     if model == "double-integrator":  # the filter and parameter form from the consistency table
         # (docs/results.md): the EKF on theta = 1/m keeps |error| > 3 std at 0.25% (on m: 12-24%), at the
         # EKF's speed; Scenario() itself stays the paper's literal setting (EKF on m)
@@ -297,5 +325,5 @@ def default_scenario(model: Any = "double-integrator") -> Scenario:
                         param_std=(math.sqrt(10.0), math.sqrt(10.0), math.sqrt(10.0), 0.5, 0.5),
                         x0=(10.0, 10.0, 1.0, 0.0, 0.0, 0.0))
     obj = resolve_model(model) if isinstance(model, str) else model
-    defaults = dict(getattr(obj, "scenario_defaults", None) or {})
+    defaults = copy.deepcopy(dict(getattr(obj, "scenario_defaults", None) or {}))  # nested dicts not shared
     return Scenario(model=model, **defaults)

@@ -360,9 +360,11 @@ class CompiledRollout:
     @staticmethod
     def usable(planner) -> bool:
         """True when the compiled steps compute what the eager ones do: an exact :class:`EKF` and a model
-        whose tensors do not require grad, with a belief MDP that learns (``learn_in_search``)."""
-        f = planner.mdp.filter
-        return type(f) is EKF and planner.model.cache_key() is not None and planner.mdp.learn_params
+        whose tensors do not require grad, with a belief MDP that learns (``learn_in_search``) and rewards the
+        belief mean (``reward_at="mean"``)."""
+        f, mdp = planner.mdp.filter, planner.mdp
+        return type(f) is EKF and planner.model.cache_key() is not None and mdp.learn_params and \
+            mdp.reward_at == "mean"
 
     # ---------------------------------------------------------------------------------------- graphs
     def _pessimistic(self):

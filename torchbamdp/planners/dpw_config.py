@@ -92,6 +92,10 @@ class DPWConfig:
             the parameters (``BeliefMDP(learn_params=False)``: the update leaves the parameters' mean and
             covariance as predicted); eager only. Planning-to-learn minus this ablation, on paired trials, is
             the value of planning to learn.
+        reward_at: ``"mean"`` (default, the paper: R(b, a) = R(mean(b), a)) or ``"sample"``: G rewards the
+            state it draws from the belief, a one-sample estimate of E_b[R(s, a)] that charges the belief's
+            spread, so the search can value what it will learn about the state too
+            (``BeliefMDP(reward_at=)``); eager only.
         descent: the kernel that runs a wave's descents: ``"numba"`` (one compiled CPU loop over all B
             trees and W descents), ``"torch"`` (tensor operations over B per level: any device, the
             reference), ``"auto"`` (default): numba for CPU tensors when numba imports, else torch. Both give
@@ -127,6 +131,7 @@ class DPWConfig:
     simulations_in_flight: int = 1
     wave_growth: float | None = None
     learn_in_search: bool = True
+    reward_at: str = "mean"
     descent: str = "auto"
 
     def __post_init__(self) -> None:
@@ -163,6 +168,8 @@ class DPWConfig:
             bad("wave_growth", "None or a finite number > 0")
         if not isinstance(self.learn_in_search, bool):
             bad("learn_in_search", "True or False")
+        if self.reward_at not in ("mean", "sample"):
+            bad("reward_at", "'mean' or 'sample'")
         if self.descent not in DESCENT_KERNELS:
             bad("descent", f"one of {DESCENT_KERNELS}")
         if self.rollout_depth is not None and (not isinstance(self.rollout_depth, int) or self.rollout_depth < 0):

@@ -247,7 +247,8 @@ class MCTSDPW:
                  rollout_policy=None) -> None:
         self.model = model
         self.config = config or DPWConfig()
-        self.mdp = BeliefMDP(model, filter, learn_params=self.config.learn_in_search)
+        self.mdp = BeliefMDP(model, filter, learn_params=self.config.learn_in_search,
+                             reward_at=self.config.reward_at)
         self._custom_rollout = rollout_policy is not None
         self.rollout_policy = rollout_policy if rollout_policy is not None else \
             PositionController(model, self.config.rollout_kp, self.config.rollout_kd)
