@@ -97,8 +97,9 @@ def _message(text: str) -> None:
 def _add_scenario_options(p: argparse.ArgumentParser) -> None:
     """--model, --process-noise, --param-std, --reward: the scenario of ``run`` (and friends)."""
     p.add_argument("--model", default="double-integrator", metavar="NAME|package.module:Class",
-                   help="the system: double-integrator, planar-manipulation, or your own Model subclass or "
-                        "factory as package.module:Class (default double-integrator; see docs/scenarios.md)")
+                   help="the system: double-integrator, planar-manipulation, light-dark, or your own Model "
+                        "subclass or factory as package.module:Class (default double-integrator; see "
+                        "docs/scenarios.md)")
     p.add_argument("--process-noise", type=_nonneg_float("--process-noise"), default=None,
                    help="process noise sigma (default: the scenario's, 0.1)")
     p.add_argument("--param-std", type=_nonneg_float("--param-std"), default=None,
