@@ -198,3 +198,31 @@ def test_sampled_reward_is_an_unbiased_estimate_of_the_expected_l1_reward():
     from torchbamdp.planners._compiled_rollout import CompiledRollout
 
     assert pl.mdp.reward_at == "sample" and not CompiledRollout.usable(pl)
+
+
+def test_a_small_value_of_information_map_runs_end_to_end(tmp_path):
+    import csv
+    from dataclasses import replace
+
+    from torchbamdp.executors import PlannerSpec
+    from torchbamdp.reproduce import _information_map, reproduce
+
+    levels = {"process_noise_std": (0.1,), "measurement_noise_std": (0.0, 1.0), "u_max": (300.0,),
+              "initial_mass_std": (1.0, 3.0)}
+    e = _information_map("tiny-info", tb.default_scenario(), levels, "1D")
+    # the roll-out controller instead of MPC (cvxpy's compile would dominate a fast test): the same pipeline
+    e = replace(e, planners=(PlannerSpec("MPC", "rollout"), PlannerSpec("MPC oracle", "rollout", oracle_params=True)))
+    res = reproduce(tmp_path, only=[e], trials=3, steps=4)
+    paired = list(csv.DictReader((tmp_path / "tiny-info_paired.csv").open()))
+    trials = list(csv.DictReader((tmp_path / "tiny-info_trials.csv").open()))
+    assert len(paired) == 4 and {(r["a"], r["b"]) for r in paired} == {("MPC oracle", "MPC")}
+    for r in paired:
+        tot = {lab: [float(t["total_reward"]) for t in trials if t["case"] == r["case"] and t["planner"] == lab]
+               for lab in ("MPC", "MPC oracle")}
+        assert float(r["diff"]) == pytest.approx(np.mean(tot["MPC oracle"]) - np.mean(tot["MPC"]), abs=1e-9)
+    assert (tmp_path / "figures" / "tiny-info.png").stat().st_size > 1000
+    assert "## tiny-info" in res["report"].read_text()
+    from torchbamdp.recording import load_runs
+
+    table = load_runs(tmp_path / "logs")
+    assert set(table.loc[table["sweep.planner"] == "MPC oracle", "oracle_params"]) == {True}
