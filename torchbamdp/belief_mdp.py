@@ -41,17 +41,19 @@ class BeliefMDP:
 
     One call: (1) sample s ~ b with the parameters held at their lower bounds; (2) s' = f(s, a) + v,
     v ~ N(0, diag(Q, P_drift)), parameters again held at their bounds; (3) a random observation o = h(s', a) + w, w ~ N(0, R) (not the most likely
-    one); (4) b' = EKF.step(b, a, o); (5) r = R(mean(b), a), the reward at the current belief mean.
+    one); (4) b' = EKF.step(b, a, o); (5) r = R(mean(b), a), the reward at the current belief mean
+    (``reward_at="sample"``: at the state drawn in (1)).
 
     ``learn_params=False`` is the information ablation: a model of the future that does not learn the
     parameters. Step (4)'s update leaves the parameters' mean and their covariance block at the predicted
     values (the state block and the state-parameter cross-covariance are updated as usual). Where the
     observation does not depend on the parameters (dh/dp = 0, the 1D model) and no bound is active this is
-    exactly the Schmidt-Kalman "consider" update, the Kalman update with the parameters' gain rows set to zero (Schmidt,
-    1966; Simon, "Optimal State Estimation", 2006, Sec. 7.5). Elsewhere it keeps the updated state block and
-    restores the parameter block, which keeps the covariance PSD (only a diagonal block grows). The planner's
-    beliefs then keep their parameter uncertainty along every simulated future, while the closed loop's
-    filter still learns: planning-to-learn minus this is the value the planner places on what it will learn.
+    exactly the Schmidt-Kalman "consider" update, the Kalman update with the parameters' gain rows set to
+    zero (Schmidt, 1966; Simon, "Optimal State Estimation", 2006, Sec. 7.5). Elsewhere it keeps the updated
+    state block and restores the parameter block, which keeps the covariance PSD (a PSD matrix, the
+    update's parameter-block decrease, is added back to one diagonal block). The planner's beliefs then
+    keep their parameter uncertainty along every simulated future, while the closed loop's filter still
+    learns: planning-to-learn minus this is the value the planner places on what it will learn.
 
     Args:
         model: the system.
