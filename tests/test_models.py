@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torchbamdp.filters import value_and_jacobian
-from torchbamdp.models import DoubleIntegrator1D, LinearGaussianModel, PlanarManipulation, check_model
+from torchbamdp.models import DoubleIntegrator1D, LightDark1D, LinearGaussianModel, PlanarManipulation, check_model
 from helpers import make_spring
 
 ALL_MODELS = [
@@ -15,6 +15,8 @@ ALL_MODELS = [
     lambda: PlanarManipulation(),
     lambda: PlanarManipulation(torque_form="paper", reward="l2"),
     make_spring,
+    lambda: LightDark1D(),
+    lambda: LightDark1D(param_form="inverse", light_position=-3.0),
 ]
 
 

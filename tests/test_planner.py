@@ -135,13 +135,24 @@ def test_rows_independent_of_batch_and_seed_deterministic():
 
 
 @pytest.mark.parametrize("W,extra", [(1, {}), (7, {}), (7, dict(action_proposal="policy_gaussian",
-                                                                 rollout_mode="state", descent="torch"))])
+                                                                 rollout_mode="state", descent="torch")),
+                                     (7, dict(learn_in_search=False, reward_at="sample"))])
 def test_check_planner_on_mcts_and_rollout(W, extra):
     sc = tb.default_scenario("planar-manipulation")
     model = sc.make_model()
     check_planner(MCTSDPW(model, DPWConfig.paper_planar(10, depth=6, simulations_in_flight=W, **extra)),
                   sc.initial_belief(3))
     check_planner(PositionController(model, 8.0), sc.initial_belief(3))
+
+
+def test_check_planner_on_the_light_dark_model():
+    from torchbamdp.experiments import make_planner
+
+    sc = tb.default_scenario("light-dark")
+    model = sc.make_model()
+    for name in ("mcts", "mpc", "rollout"):
+        kw = dict(iterations=20, filter=sc.make_filter(model), reward_at="sample") if name == "mcts" else {}
+        check_planner(make_planner(name, model, **kw), sc.initial_belief(3))
 
 
 def test_parallel_mode_keeps_the_counts():
