@@ -248,6 +248,7 @@ def _run_args(r: argparse.ArgumentParser) -> None:
     _filter_options(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_rollout_gains_option(r)
+    _add_planner_options(r)
     r.add_argument("--oracle-params", action="store_true",
                    help="the oracle bound: the planner's belief holds the true parameters at zero variance at every "
                         "step (the physical state is estimated as usual); oracle minus a normal run on the same "
@@ -270,10 +271,17 @@ def _run(args: argparse.Namespace) -> int:
     sc = _scenario_from_args(args)
     model = sc.make_model()
     flt = sc.make_filter(model)
+    if args.rollout_gains is not None and args.planner == "mpc":
+        raise UsageError("--rollout-gains: the MPC planner has no roll-out policy; use it with --planner mcts or "
+                         "rollout")
+    for opt, v in (("--iterations", args.iterations), ("--in-flight", args.in_flight)):
+        if v is not None and args.planner != "mcts":
+            raise UsageError(f"{opt}: only --planner mcts uses it, got --planner {args.planner}")
+    changes = _planner_options(args, [args.planner]).get(args.planner, {})
     rollout, gains_cfg = _rollout_gains(args, model)
     try:
         planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight,
-                               filter=flt, rollout_policy=rollout)
+                               filter=flt, rollout_policy=rollout, **changes)
     except ValueError as e:
         raise UsageError(f"--planner {args.planner}: {e}") from None
     label = args.planner + ("-oracle" if args.oracle_params else "")
@@ -335,6 +343,7 @@ def _sweep_args(w: argparse.ArgumentParser) -> None:
     _filter_options(w)
     w.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     _add_rollout_gains_option(w)
+    _add_planner_options(w)
     w.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local (default: this process) or ray: each (case, planner) one Ray task (pip install "
                         "-e '.[ray]'; logs are always written; no per-step progress)")
@@ -353,6 +362,7 @@ def _sweep(args: argparse.Namespace) -> int:
             sw = sw.replace(iterations=tuple(args.iterations))
     except ValueError as e:
         raise UsageError(str(e)) from None
+    popts = _planner_options(args, sw.planners)
     from .recording.writer import run_folder_name
 
     out = _out_root(args.out) if args.out else None
@@ -386,7 +396,7 @@ def _sweep(args: argparse.Namespace) -> int:
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed, out=out, in_flight=args.in_flight,
                      record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name,
                      filter=args.filter, param_form=args.param_form,
-                     rollout_gains=args.rollout_gains, executor=executor)
+                     rollout_gains=args.rollout_gains, executor=executor, planner_options=popts)
     csv_path = None if out is None else out / f"{run_name}.csv"
     if cases is not None:
         while steps_bar:
@@ -576,6 +586,55 @@ def _add_rollout_gains_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rollout-gains", default=None, metavar="GAINS.json",
                    help="tuned roll-out policy (torchbamdp tune --out): MCTS values its leaves with it, "
                         "--planner rollout runs it alone; recorded in the logs' config")
+
+
+def _add_planner_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--planner-option", action="append", default=None, metavar="NAME=VALUE",
+                   help="set a field of the planner's config (DPWConfig for mcts, MPCConfig for mpc), e.g. "
+                        "reward_at=sample, learn_in_search=false, exploration=30, rollout_kp=4,1; repeatable; "
+                        "recorded in the logs' planner config")
+    p.add_argument("--planner-config", default=None, metavar="FILE.toml",
+                   help="the same as NAME = VALUE lines of a TOML file (--planner-option wins)")
+
+
+def _planner_options(args: argparse.Namespace, planners) -> dict:
+    """{planner: {field: value}} from --planner-config and --planner-option for the planners named; each
+    option goes to the planner whose config has the field; errors name the option (exit 2)."""
+    from .planners.options import CONFIG_CLASSES, load_planner_config, parse_planner_options, planner_changes
+
+    raw: dict = {}
+    if getattr(args, "planner_config", None):
+        try:
+            raw.update(load_planner_config(args.planner_config))
+        except ValueError as e:
+            raise UsageError(f"--planner-config {e}") from None
+    try:
+        raw.update(parse_planner_options(getattr(args, "planner_option", None)))
+    except ValueError as e:
+        raise UsageError(f"--planner-option: {e}") from None
+    if not raw:
+        return {}
+    planners = list(dict.fromkeys(planners))
+    out: dict = {}
+    for name, value in raw.items():
+        errors = []
+        for pl in planners:
+            try:
+                out.setdefault(pl, {}).update(planner_changes(pl, {name: value}))
+                break
+            except ValueError as e:
+                errors.append(str(e))
+        else:
+            usable = [pl for pl in planners if pl in CONFIG_CLASSES]
+            why = errors[0] if len(usable) <= 1 and errors else \
+                f"no planner of this run ({', '.join(planners)}) takes it"
+            raise UsageError(f"--planner-option {name}={value}: {why}")
+    for pl, changes in out.items():  # the fields together (a config may check one field against another)
+        try:
+            planner_changes(pl, changes)
+        except ValueError as e:
+            raise UsageError(f"--planner-option: {e}") from None
+    return out
 
 
 def _rollout_gains(args: argparse.Namespace, model):

@@ -9,7 +9,7 @@ import os
 import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 
@@ -50,7 +50,7 @@ def default_in_flight(n_iterations: int) -> int:
 
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
                  filter: Any = None, rollout_policy=None,
-                 **dpw_changes) -> Any:
+                 **changes) -> Any:
     """A planner by name for ``model``, with the paper's preset for the model (Table I).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
@@ -60,6 +60,9 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
     ``rollout_policy`` (e.g. tuned gains, :func:`torchbamdp.tuning.load_policy`) replaces the paper's roll-out
     policy: MCTS values its leaves with it, ``rollout`` runs it alone; MPC ignores it.
+    ``changes``: config fields changed from the preset, :class:`DPWConfig` fields for ``mcts``,
+    :class:`MPCConfig` fields for ``mpc`` (``planners.options.planner_changes`` converts them from text);
+    the roll-out controller takes none.
     """
     planar = model.u_dim > 1
     for opt, v in (("iterations", iterations), ("in_flight", in_flight)):
@@ -69,11 +72,13 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = cfg.n_iterations if iterations is None else iterations
         w = in_flight if in_flight is not None else default_in_flight(n)
-        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **dpw_changes), filter=filter,
+        return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **changes), filter=filter,
                        rollout_policy=rollout_policy)
     if name == "mpc":
-        return MPC(model, MPCConfig(fallback_gain=8.0 if planar else 4.0))
+        return MPC(model, MPCConfig(**{"fallback_gain": 8.0 if planar else 4.0, **changes}))
     if name == "rollout":
+        if changes:
+            raise ValueError(f"planner 'rollout' takes no config fields, got {', '.join(sorted(changes))}")
         return rollout_policy if rollout_policy is not None else PositionController(model, 8.0 if planar else 4.0)
     raise ValueError(f"planner: expected one of {PLANNERS}, got {name!r}")
 
@@ -222,7 +227,8 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
               on_run: Callable[[str, int], None] | None = None,
               on_step: Callable[[int, dict], None] | None = None, filter: str | None = None,
               param_form: str | None = None,
-              rollout_gains: str | Path | None = None, executor: Any = None) -> list[dict]:
+              rollout_gains: str | Path | None = None, executor: Any = None,
+              planner_options: Mapping[str, Mapping[str, Any]] | None = None) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
 
     ``filter`` (``"ekf"``, ``"iekf"``, ``"ukf"``) and ``param_form`` (``"mass"``, ``"inverse"``) override the
@@ -243,6 +249,8 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         executor: a :class:`~torchbamdp.executors.Executor` (e.g. ``make_executor("ray")``) that runs each
             (case, planner) as a task instead of this loop; the rows are the same, logs are always written
             (``record=False`` is ignored), ``on_run``/``on_step`` are not called.
+        planner_options: planner name -> config fields changed from its preset (``{"mcts": {"reward_at":
+            "sample"}}``; :func:`make_planner`'s ``changes``), recorded in every log's planner config.
     """
     from .recording.writer import default_runs_dir, run_folder_name
 
@@ -251,7 +259,8 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
             raise ValueError("rollout_gains: not supported with an executor yet; run the sweep locally")
         return _run_sweep_on(executor, sweep, trials=trials, steps=steps, seed=seed, out=out, in_flight=in_flight,
                              record=record, progress=progress, run_name=run_name, filter=filter,
-                             param_form=param_form)
+                             param_form=param_form, planner_options=planner_options)
+    opts = {k: dict(v) for k, v in (planner_options or {}).items()}
 
     rows = []
     name = run_name or run_folder_name(f"sweep-{sweep.name}", "all", seed=seed)
@@ -273,7 +282,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
                     pol = load_policy(rollout_gains, model)
                     extra_cfg = {"rollout_gains": {"path": str(rollout_gains), **pol.config_dict()}}
                 planner = make_planner(pname, model, iterations=n, in_flight=in_flight, filter=flt,
-                                       rollout_policy=pol)
+                                       rollout_policy=pol, **opts.get(pname, {}))
                 label = pname if pname != "mcts" else f"mcts n={planner.config.n_iterations}"
                 T = steps or sc.steps
                 if progress:
@@ -308,7 +317,7 @@ def _case_scenario(case, filter: str | None, param_form: str | None) -> Scenario
 
 
 def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight, record, progress,
-                  run_name, filter=None, param_form=None) -> list[dict]:
+                  run_name, filter=None, param_form=None, planner_options=None) -> list[dict]:
     """run_sweep through an executor: one task per (case, planner), rows aggregated from its trials."""
     from .executors import PlannerSpec, Task
     from .recording.writer import default_runs_dir, run_folder_name
@@ -327,7 +336,9 @@ def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight
                     label = f"mcts n={n_eff}"
                 else:
                     n_eff, label = None, pname
-                spec = PlannerSpec(label, pname, iterations=n_eff, in_flight=in_flight)
+                po = dict((planner_options or {}).get(pname, {}))
+                spec = PlannerSpec(label, pname, iterations=n_eff, in_flight=in_flight,
+                                   dpw=po if pname == "mcts" else {}, mpc=po if pname == "mpc" else {})
                 tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
                 B = trials or sc.trials
                 tasks.append(Task(tag, sweep.name, ci, case.swept, case.x, sc, spec, tuple(range(B)), seed,

@@ -1,0 +1,133 @@
+"""Planner settings from text: ``name=value`` pairs (the CLI's ``--planner-option``) and TOML files
+(``--planner-config``), checked against the chosen planner's config dataclass.
+
+Each planner name maps to its config class (:data:`CONFIG_CLASSES`): ``mcts`` -> :class:`DPWConfig`, ``mpc`` ->
+:class:`MPCConfig`; the roll-out controller has none. A value is converted by the field's annotated
+type (bool, int, float, str, None, or a tuple of numbers written ``4,2``), and the config's own checks
+then run, so every error names the option and what it expects.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+__all__ = ["CONFIG_CLASSES", "parse_planner_options", "load_planner_config", "planner_changes"]
+
+
+def _classes() -> dict[str, type]:
+    from .dpw_config import DPWConfig
+    from .mpc import MPCConfig
+
+    return {"mcts": DPWConfig, "mpc": MPCConfig}
+
+
+CONFIG_CLASSES = ("mcts", "mpc")
+"""Planners whose config fields can be set by name."""
+
+# fields that other options own: the iteration count and the in-flight width (--iterations, --in-flight)
+_RESERVED = {"mcts": {"n_iterations": "--iterations", "simulations_in_flight": "--in-flight"}}
+
+_TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
+
+
+def _kinds(annotation: Any) -> set[str]:
+    """The base types a field's annotation admits ({"bool", "int", "float", "tuple", "str", "None"})."""
+    text = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", str(annotation))
+    out = {k for k in ("bool", "int", "float", "tuple", "str") if k in text}
+    if "None" in text or "Optional" in text:
+        out.add("None")
+    return out
+
+
+def _convert(name: str, text: Any, kinds: set[str]) -> Any:
+    """``text`` (a string, or an already typed TOML value) as the field's type (``kinds``: :func:`_kinds`)."""
+    if not isinstance(text, str) or "str" in kinds and text.strip().lower() != "none":
+        if isinstance(text, str):
+            return text
+        if "float" in kinds and isinstance(text, int) and not isinstance(text, bool) and "int" not in kinds:
+            return float(text)
+        if "tuple" in kinds and isinstance(text, list):
+            return tuple(float(v) for v in text)
+        return text
+    t = text.strip()
+    if t.lower() == "none" and "None" in kinds:
+        return None
+    if "bool" in kinds:
+        if t.lower() in _TRUE:
+            return True
+        if t.lower() in _FALSE:
+            return False
+        raise ValueError(f"{name}: expected true or false, got {text!r}")
+    try:
+        if "tuple" in kinds and "," in t:
+            return tuple(float(v) for v in t.split(","))
+        if "int" in kinds and "float" not in kinds:
+            return int(t)
+        return float(t)
+    except ValueError:
+        want = "an integer" if "int" in kinds and "float" not in kinds else "a number"
+        raise ValueError(f"{name}: expected {want}{' or none' if 'None' in kinds else ''}, got {text!r}") from None
+
+
+def planner_changes(planner: str, options: Mapping[str, Any]) -> dict:
+    """``options`` (name -> text or typed value) checked and converted for ``planner``'s config class.
+
+    Raises:
+        ValueError: a planner without settable fields, an unknown or reserved field, a value of the wrong
+            type, or one the config rejects; the message names the option.
+    """
+    if not options:
+        return {}
+    classes = _classes()
+    if planner not in classes:
+        raise ValueError(f"planner {planner!r} has no settable options (options are for {', '.join(classes)}); "
+                         f"got {', '.join(sorted(options))}")
+    cls = classes[planner]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    out = {}
+    for name, value in options.items():
+        if name in _RESERVED.get(planner, {}):
+            raise ValueError(f"{name}: set it with {_RESERVED[planner][name]}, not as a planner option")
+        if name not in fields:
+            raise ValueError(f"{name}: not a {cls.__name__} field; expected one of {', '.join(sorted(fields))}")
+        v = _convert(name, value, _kinds(fields[name].type))
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        out[name] = v
+    try:
+        cls(**out)  # the config's own checks, each naming its field
+    except (TypeError, ValueError) as e:
+        raise ValueError(str(e)) from None
+    return out
+
+
+def parse_planner_options(pairs: list[str] | None) -> dict[str, str]:
+    """``["name=value", ...]`` -> {name: value} (later pairs win); ValueError for a pair without ``=``."""
+    out: dict[str, str] = {}
+    for p in pairs or []:
+        name, sep, value = p.partition("=")
+        if not sep or not name.strip():
+            raise ValueError(f"expected NAME=VALUE, got {p!r}")
+        out[name.strip()] = value
+    return out
+
+
+def load_planner_config(path: str | Path) -> dict[str, Any]:
+    """A TOML file's top-level ``name = value`` pairs (a ``[planner]`` table is read too)."""
+    try:
+        import tomllib
+    except ImportError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except OSError as e:
+        raise ValueError(f"{p}: cannot read the file ({e.strerror or e})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{p}: not valid TOML ({e})") from None
+    if isinstance(data.get("planner"), dict):
+        data = {**{k: v for k, v in data.items() if k != "planner"}, **data["planner"]}
+    return data
