@@ -211,8 +211,12 @@ INFO_PLANNER_N = 500
 """MCTS simulations per step in ``information-planners`` (eager: the ablation and the sampled reward have no
 compiled steps, and the light-dark default filter is the UKF)."""
 
-INFO_PLANNER_CELLS_1D: tuple = ()
-"""1D cells of the value-of-information map where the planners are compared (the map's largest VPI)."""
+INFO_PLANNER_CELLS_1D: tuple = (
+    {"process_noise_std": 0.1, "measurement_noise_std": 3.0, "u_max": 30.0, "initial_mass_std": math.sqrt(10.0)},
+    {"process_noise_std": math.sqrt(5.0), "measurement_noise_std": 1.0, "u_max": 100.0, "initial_mass_std": 1.0},
+)
+"""1D cells of the value-of-information map where the planners are compared: the two largest VPIs of CE-MPC
+significant at p < 0.01 in ``information-1d`` (+115 +- 40 and +102 +- 37; docs/results.md)."""
 
 INFORMATION = "information"
 INFORMATION_EXPERIMENTS = ("information-1d", "information-planar", "information-planners")
