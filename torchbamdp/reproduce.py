@@ -213,10 +213,12 @@ compiled steps, and the light-dark default filter is the UKF)."""
 
 INFO_PLANNER_CELLS_1D: tuple = (
     {"process_noise_std": 0.1, "measurement_noise_std": 3.0, "u_max": 30.0, "initial_mass_std": math.sqrt(10.0)},
-    {"process_noise_std": math.sqrt(5.0), "measurement_noise_std": 1.0, "u_max": 100.0, "initial_mass_std": 1.0},
+    {"process_noise_std": math.sqrt(5.0), "measurement_noise_std": 3.0, "u_max": 30.0,
+     "initial_mass_std": math.sqrt(10.0)},
 )
-"""1D cells of the value-of-information map where the planners are compared: the two largest VPIs of CE-MPC
-significant at p < 0.01 in ``information-1d`` (+115 +- 40 and +102 +- 37; docs/results.md)."""
+"""1D cells of the value-of-information map where the planners are compared: the largest VPI of CE-MPC
+significant at p < 0.01 (+115 +- 40) and the largest VPI of the map (+3767 +- 1582, p = 0.024) in
+``information-1d`` (docs/results.md)."""
 
 INFORMATION = "information"
 INFORMATION_EXPERIMENTS = ("information-1d", "information-planar", "information-planners")
