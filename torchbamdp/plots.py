@@ -255,8 +255,11 @@ def experiment_figure(exp, summary: Sequence[dict], paired: Sequence[dict]):
                 if math.isfinite(r["paper_mean"]):
                     ax.bar(xpos, r["paper_mean"], width * 0.9, fill=False, ls="--", edgecolor=f"C{k}",
                            label=f"paper {lab}" if ci == 0 else None)
+        import textwrap
+
         ax.set_xticks(range(len(exp.cases)))
-        ax.set_xticklabels(labels)
+        ax.set_xticklabels(["\n".join(textwrap.wrap(t, 18)) for t in labels], fontsize=7)
+        fig.set_size_inches(max(6.0, 2.2 * len(exp.cases)), 4.5)
     ax.set_xlabel(exp.xlabel)
     ax.set_ylabel("total reward")
     ax.set_title(exp.name + (f" (Fig. {exp.figure})" if exp.figure else ""))
