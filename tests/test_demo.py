@@ -64,10 +64,10 @@ def test_demo_no_record_writes_nothing_and_same_seed_same_run(tmp_path, capsys, 
     res = run_demo(DemoConfig(trials=3, steps=4, iterations=20, seed=5), record=False)
     assert res.folder is None and res.figure is None
     rows = [m.groups() for m in map(_ROW.match, out.splitlines()) if m]
+    # same seed, same run: the library call repeats the command's trials
+    np.testing.assert_allclose([float(r[2]) for r in rows], res.totals["mpc"], atol=0.051)
     np.testing.assert_allclose([float(r[3]) for r in rows], res.totals["mcts"], atol=0.051)
-    again = run_demo(DemoConfig(trials=3, steps=4, iterations=20, seed=5), record=False)
-    for k in ("mpc", "mcts"):
-        np.testing.assert_array_equal(again.totals[k], res.totals[k])
+    assert res.report().splitlines()[1:4] == [ln for ln in out.splitlines() if _ROW.match(ln)]
 
 
 @pytest.mark.parametrize("field,value", [("trials", 0), ("steps", 1.5), ("iterations", True),
