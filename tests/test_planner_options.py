@@ -69,6 +69,10 @@ def test_sweep_routes_each_option_to_the_planner_that_has_the_field(tmp_path, ca
     table = load_runs(tmp_path)
     mpc, mcts = table[table["planner.class"] == "MPC"], table[table["planner.class"] == "MCTSDPW"]
     assert set(mpc["planner.horizon"]) == {5} and set(mcts["planner.reward_at"]) == {"sample"}
+    assert "oracle_params" not in table.columns
+    assert main(["sweep", str(spec), "--trials", "1", "--steps", "2", "--iterations", "8", "--out",
+                 str(tmp_path / "o"), "--oracle-params", "--no-progress"]) == 0
+    assert set(load_runs(tmp_path / "o")["oracle_params"]) == {True}
     assert main(["sweep", str(spec), "--trials", "1", "--steps", "1", "--no-record",
                  "--planner-option", "no_such=1"]) == 2
     assert "no planner of this run (mpc, mcts) takes it" in capsys.readouterr().err

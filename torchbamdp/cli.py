@@ -344,6 +344,8 @@ def _sweep_args(w: argparse.ArgumentParser) -> None:
     w.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     _add_rollout_gains_option(w)
     _add_planner_options(w)
+    w.add_argument("--oracle-params", action="store_true",
+                   help="every run with the true parameters at zero variance in the belief (the oracle bound)")
     w.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local (default: this process) or ray: each (case, planner) one Ray task (pip install "
                         "-e '.[ray]'; logs are always written; no per-step progress)")
@@ -396,7 +398,8 @@ def _sweep(args: argparse.Namespace) -> int:
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed, out=out, in_flight=args.in_flight,
                      record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name,
                      filter=args.filter, param_form=args.param_form,
-                     rollout_gains=args.rollout_gains, executor=executor, planner_options=popts)
+                     rollout_gains=args.rollout_gains, executor=executor, planner_options=popts,
+                     oracle_params=args.oracle_params)
     csv_path = None if out is None else out / f"{run_name}.csv"
     if cases is not None:
         while steps_bar:

@@ -228,7 +228,8 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
               on_step: Callable[[int, dict], None] | None = None, filter: str | None = None,
               param_form: str | None = None,
               rollout_gains: str | Path | None = None, executor: Any = None,
-              planner_options: Mapping[str, Mapping[str, Any]] | None = None) -> list[dict]:
+              planner_options: Mapping[str, Mapping[str, Any]] | None = None,
+              oracle_params: bool = False) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
 
     ``filter`` (``"ekf"``, ``"iekf"``, ``"ukf"``) and ``param_form`` (``"mass"``, ``"inverse"``) override the
@@ -251,6 +252,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
             (``record=False`` is ignored), ``on_run``/``on_step`` are not called.
         planner_options: planner name -> config fields changed from its preset (``{"mcts": {"reward_at":
             "sample"}}``; :func:`make_planner`'s ``changes``), recorded in every log's planner config.
+        oracle_params: every run with the true parameters (``simulate(oracle_params=True)``: the oracle bound).
     """
     from .recording.writer import default_runs_dir, run_folder_name
 
@@ -259,7 +261,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
             raise ValueError("rollout_gains: not supported with an executor yet; run the sweep locally")
         return _run_sweep_on(executor, sweep, trials=trials, steps=steps, seed=seed, out=out, in_flight=in_flight,
                              record=record, progress=progress, run_name=run_name, filter=filter,
-                             param_form=param_form, planner_options=planner_options)
+                             param_form=param_form, planner_options=planner_options, oracle_params=oracle_params)
     opts = {k: dict(v) for k, v in (planner_options or {}).items()}
 
     rows = []
@@ -292,7 +294,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
                 tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
                 rec = False if folder is None else folder / tag
                 tr: Trajectory = simulate(sc, planner, trials=trials or sc.trials, steps=T, seed=seed, record=rec, filter=flt,
-                                          planner_name=label, on_step=on_step,
+                                          planner_name=label, on_step=on_step, oracle_params=oracle_params,
                                           extra_config={"sweep": {"name": sweep.name, "swept": case.swept,
                                                                   "x": case.x, "planner": label,
                                                                   "run": name}, **extra_cfg})
@@ -317,7 +319,8 @@ def _case_scenario(case, filter: str | None, param_form: str | None) -> Scenario
 
 
 def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight, record, progress,
-                  run_name, filter=None, param_form=None, planner_options=None) -> list[dict]:
+                  run_name, filter=None, param_form=None, planner_options=None,
+                  oracle_params=False) -> list[dict]:
     """run_sweep through an executor: one task per (case, planner), rows aggregated from its trials."""
     from .executors import PlannerSpec, Task
     from .recording.writer import default_runs_dir, run_folder_name
@@ -338,7 +341,8 @@ def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight
                     n_eff, label = None, pname
                 po = dict((planner_options or {}).get(pname, {}))
                 spec = PlannerSpec(label, pname, iterations=n_eff, in_flight=in_flight,
-                                   dpw=po if pname == "mcts" else {}, mpc=po if pname == "mpc" else {})
+                                   dpw=po if pname == "mcts" else {}, mpc=po if pname == "mpc" else {},
+                                   oracle_params=oracle_params)
                 tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
                 B = trials or sc.trials
                 tasks.append(Task(tag, sweep.name, ci, case.swept, case.x, sc, spec, tuple(range(B)), seed,
