@@ -87,7 +87,6 @@ def test_ablation_is_the_schmidt_kalman_consider_update_on_the_1d_model():
     R = 0.25 * torch.eye(Z, dtype=torch.float64)
     S = H @ pc @ H.T + R
     K = pc @ H.T @ torch.linalg.inv(S)
-    K[:, X:] = 0.0 if K.shape[1] == 0 else K[:, X:]
     K[:, X:, :] = 0.0
     IKH = torch.eye(model.s_dim, dtype=torch.float64) - K @ H
     want_m = pm + (K @ (o - pm[:, :X]).unsqueeze(-1)).squeeze(-1)

@@ -76,3 +76,43 @@ def test_sweep_routes_each_option_to_the_planner_that_has_the_field(tmp_path, ca
     assert main(["sweep", str(spec), "--trials", "1", "--steps", "1", "--no-record",
                  "--planner-option", "no_such=1"]) == 2
     assert "no planner of this run (mpc, mcts) takes it" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("options,needle", [
+    ({"rollout_kp": [[1]]}, "rollout_kp: expected a number or numbers separated by commas"),
+    ({"exploration": True}, "exploration: expected a number"),
+    ({"rollout_depth": True}, "rollout_depth: expected an integer or none"),
+    ({"root_action": "none"}, "DPWConfig.root_action"),
+])
+def test_typed_toml_values_are_checked_too(options, needle):
+    with pytest.raises(ValueError, match=needle):
+        planner_changes("mcts", options)
+
+
+def test_the_field_owners_message_wins_and_rollout_gains_conflict(tmp_path, capsys):
+    spec = tmp_path / "s.json"
+    spec.write_text(json.dumps({"name": "t", "swept": "process_noise_std", "values": [0.1],
+                                "planners": ["mpc", "mcts"]}))
+    assert main(["sweep", str(spec), "--trials", "1", "--steps", "1", "--no-record",
+                 "--planner-option", "exploration=-1"]) == 2
+    assert "DPWConfig.exploration: expected a finite number >= 0" in capsys.readouterr().err
+    g = tmp_path / "g.json"
+    g.write_text("{}")
+    assert main(["run", "--planner", "mcts", "--trials", "1", "--steps", "1", "--no-record", "--rollout-gains",
+                 str(g), "--planner-option", "rollout_kp=2"]) == 2
+    assert "--rollout-gains already sets the roll-out policy" in capsys.readouterr().err
+
+
+def test_sweep_through_an_executor_takes_mpc_options(tmp_path):
+    from torchbamdp.executors import LocalExecutor
+    from torchbamdp.experiments import load_sweep, run_sweep
+
+    spec = tmp_path / "s.json"
+    spec.write_text(json.dumps({"name": "t", "swept": "process_noise_std", "values": [0.1], "planners": ["mpc"]}))
+    rows = run_sweep(load_sweep(str(spec)), trials=1, steps=2, out=tmp_path, executor=LocalExecutor(),
+                     planner_options={"mpc": {"fallback_gain": 2.0}}, oracle_params=True)
+    from torchbamdp.recording import load_runs
+
+    table = load_runs(tmp_path)
+    assert set(table["planner.fallback_gain"]) == {2.0} and set(table["oracle_params"]) == {True}
+    assert rows[0]["oracle_params"] is True

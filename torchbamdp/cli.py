@@ -278,6 +278,9 @@ def _run(args: argparse.Namespace) -> int:
         if v is not None and args.planner != "mcts":
             raise UsageError(f"{opt}: only --planner mcts uses it, got --planner {args.planner}")
     changes = _planner_options(args, [args.planner]).get(args.planner, {})
+    if args.rollout_gains is not None and {"rollout_kp", "rollout_kd"} & set(changes):
+        raise UsageError("--planner-option rollout_kp/rollout_kd: --rollout-gains already sets the roll-out policy; "
+                         "give one of them")
     rollout, gains_cfg = _rollout_gains(args, model)
     try:
         planner = make_planner(args.planner, model, iterations=args.iterations, in_flight=args.in_flight,
@@ -594,7 +597,7 @@ def _add_rollout_gains_option(p: argparse.ArgumentParser) -> None:
 def _add_planner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planner-option", action="append", default=None, metavar="NAME=VALUE",
                    help="set a field of the planner's config (DPWConfig for mcts, MPCConfig for mpc), e.g. "
-                        "reward_at=sample, learn_in_search=false, exploration=30, rollout_kp=4,1; repeatable; "
+                        "reward_at=sample, learn_in_search=false, exploration=30, rollout_kd=2; repeatable; "
                         "recorded in the logs' planner config")
     p.add_argument("--planner-config", default=None, metavar="FILE.toml",
                    help="the same as NAME = VALUE lines of a TOML file (--planner-option wins)")
@@ -603,7 +606,8 @@ def _add_planner_options(p: argparse.ArgumentParser) -> None:
 def _planner_options(args: argparse.Namespace, planners) -> dict:
     """{planner: {field: value}} from --planner-config and --planner-option for the planners named; each
     option goes to the planner whose config has the field; errors name the option (exit 2)."""
-    from .planners.options import CONFIG_CLASSES, load_planner_config, parse_planner_options, planner_changes
+    from .planners.options import (CONFIG_CLASSES, config_fields, load_planner_config, parse_planner_options,
+                                   planner_changes)
 
     raw: dict = {}
     if getattr(args, "planner_config", None):
@@ -620,18 +624,21 @@ def _planner_options(args: argparse.Namespace, planners) -> dict:
     planners = list(dict.fromkeys(planners))
     out: dict = {}
     for name, value in raw.items():
-        errors = []
-        for pl in planners:
+        owners = [pl for pl in planners if pl in CONFIG_CLASSES and name in config_fields(pl)]
+        if not owners:
+            why = None
+            if len(planners) == 1:  # the planner's own message: unknown field, or no settable options
+                try:
+                    planner_changes(planners[0], {name: value})
+                except ValueError as e:
+                    why = str(e)
+            why = why or f"no planner of this run ({', '.join(planners)}) takes it"
+            raise UsageError(f"--planner-option {name}={value}: {why}")
+        for pl in owners:
             try:
                 out.setdefault(pl, {}).update(planner_changes(pl, {name: value}))
-                break
             except ValueError as e:
-                errors.append(str(e))
-        else:
-            usable = [pl for pl in planners if pl in CONFIG_CLASSES]
-            why = errors[0] if len(usable) <= 1 and errors else \
-                f"no planner of this run ({', '.join(planners)}) takes it"
-            raise UsageError(f"--planner-option {name}={value}: {why}")
+                raise UsageError(f"--planner-option {name}={value}: {e}") from None
     for pl, changes in out.items():  # the fields together (a config may check one field against another)
         try:
             planner_changes(pl, changes)

@@ -163,7 +163,8 @@ def run_demo(config: DemoConfig | None = None, *, out: str | Path | None = None,
     t0 = time.perf_counter()
     say("preparing the planners on one throw-away trial (numba kernels: compiled once per machine and cached on "
         "disk, ~10-20 s the first time)")
-    for pl in _planners(model, flt, cfg).values():
+    planners = _planners(model, flt, cfg)  # (a plan depends only on its belief, seed and row: reusing is safe)
+    for pl in planners.values():
         simulate(sc, pl, trials=1, steps=1, seed=cfg.seed, filter=flt, record=False)
     seconds["prepare"] = time.perf_counter() - t0
     say(f"prepared in {seconds['prepare']:.1f} s")
@@ -177,7 +178,7 @@ def run_demo(config: DemoConfig | None = None, *, out: str | Path | None = None,
         folder.mkdir(parents=True, exist_ok=False)
 
     trajs, configs = {}, {}
-    for name, pl in _planners(model, flt, cfg).items():
+    for name, pl in planners.items():
         step_cb = None
         if on_progress is not None:
             on_progress(name, 0, cfg.steps)

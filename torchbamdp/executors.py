@@ -67,7 +67,7 @@ class PlannerSpec:
             scenario.replace(model_options={**dict(scenario.model_options), **dict(self.planner_model_options)})
         model = sc.make_model()
         if self.planner == "mpc":
-            return MPC(model, MPCConfig(fallback_gain=8.0 if model.u_dim > 1 else 4.0, **dict(self.mpc)))
+            return MPC(model, MPCConfig(**{"fallback_gain": 8.0 if model.u_dim > 1 else 4.0, **dict(self.mpc)}))
         return make_planner(self.planner, model, iterations=self.iterations, in_flight=self.in_flight,
                             filter=sc.make_filter(model), **dict(self.dpw))
 

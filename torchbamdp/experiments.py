@@ -302,7 +302,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
                              "planner": label, "reward_function": sc.reward, "trials": tr.rewards.shape[0],
                              "steps": T, "seed": seed, "mean_total_reward": tr.mean_total_reward,
                              "sem": tr.sem_total_reward, "ms_per_step": tr.ms_per_step,
-                             "logs": str(rec) if rec else ""})
+                             "logs": str(rec) if rec else "", "oracle_params": bool(oracle_params)})
                 if out is not None:
                     _write_csv(Path(out) / f"{name}.csv", rows)
     return rows
@@ -358,7 +358,8 @@ def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight
                      "x": trial_rows[0]["x"], "planner": label, "reward_function": sc.reward, "trials": n,
                      "steps": trial_rows[0]["steps"], "seed": seed, "mean_total_reward": float(tot.mean()),
                      "sem": float(tot.std() / math.sqrt(n)) if n > 1 else math.nan,
-                     "ms_per_step": trial_rows[0]["ms_per_step"], "logs": str(folder / tag)})
+                     "ms_per_step": trial_rows[0]["ms_per_step"], "logs": str(folder / tag),
+                     "oracle_params": bool(oracle_params)})
     if out is not None and rows:
         _write_csv(Path(out) / f"{name}.csv", rows)
     return rows

@@ -95,7 +95,9 @@ class DPWConfig:
         reward_at: ``"mean"`` (default, the paper: R(b, a) = R(mean(b), a)) or ``"sample"``: G rewards the
             state it draws from the belief, a one-sample estimate of E_b[R(s, a)] that charges the belief's
             spread, so the search can value what it will learn about the state too
-            (``BeliefMDP(reward_at=)``); eager only.
+            (``BeliefMDP(reward_at=)``); eager only. A diverged child is still valued with r_worst at the
+            parent's belief mean (below). ``torchbamdp.tuning`` tunes roll-out gains on the learning,
+            mean-reward G whatever these two fields say.
         descent: the kernel that runs a wave's descents: ``"numba"`` (one compiled CPU loop over all B
             trees and W descents), ``"torch"`` (tensor operations over B per level: any device, the
             reference), ``"auto"`` (default): numba for CPU tensors when numba imports, else torch. Both give

@@ -14,7 +14,7 @@ import math
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["CONFIG_CLASSES", "parse_planner_options", "load_planner_config", "planner_changes"]
+__all__ = ["CONFIG_CLASSES", "config_fields", "parse_planner_options", "load_planner_config", "planner_changes"]
 
 
 def _classes() -> dict[str, type]:
@@ -44,17 +44,25 @@ def _kinds(annotation: Any) -> set[str]:
 
 def _convert(name: str, text: Any, kinds: set[str]) -> Any:
     """``text`` (a string, or an already typed TOML value) as the field's type (``kinds``: :func:`_kinds`)."""
-    if not isinstance(text, str) or "str" in kinds and text.strip().lower() != "none":
-        if isinstance(text, str):
+    if not isinstance(text, str):  # a TOML value: typed already, checked against the field's kinds
+        if isinstance(text, bool):
+            if "bool" not in kinds:
+                raise ValueError(f"{name}: expected {_want(kinds)}, got {text!r}")
             return text
-        if "float" in kinds and isinstance(text, int) and not isinstance(text, bool) and "int" not in kinds:
-            return float(text)
-        if "tuple" in kinds and isinstance(text, list):
+        if isinstance(text, (int, float)):
+            if "float" in kinds and "int" not in kinds:
+                return float(text)
+            if kinds & {"int", "float"}:
+                return text
+        if isinstance(text, list) and "tuple" in kinds and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in text):
             return tuple(float(v) for v in text)
-        return text
+        raise ValueError(f"{name}: expected {_want(kinds)}, got {text!r}")
     t = text.strip()
     if t.lower() == "none" and "None" in kinds:
         return None
+    if "str" in kinds:
+        return text
     if "bool" in kinds:
         if t.lower() in _TRUE:
             return True
@@ -68,8 +76,31 @@ def _convert(name: str, text: Any, kinds: set[str]) -> Any:
             return int(t)
         return float(t)
     except ValueError:
-        want = "an integer" if "int" in kinds and "float" not in kinds else "a number"
-        raise ValueError(f"{name}: expected {want}{' or none' if 'None' in kinds else ''}, got {text!r}") from None
+        raise ValueError(f"{name}: expected {_want(kinds)}, got {text!r}") from None
+
+
+def _want(kinds: set[str]) -> str:
+    """The expected value of a field, in words."""
+    words = []
+    if "bool" in kinds:
+        words.append("true or false")
+    if "int" in kinds and "float" not in kinds:
+        words.append("an integer")
+    elif "float" in kinds:
+        words.append("a number")
+    if "tuple" in kinds:
+        words.append("numbers separated by commas")
+    if "str" in kinds:
+        words.append("a name")
+    if "None" in kinds:
+        words.append("none")
+    return " or ".join(words) or "a value"
+
+
+def config_fields(planner: str) -> tuple[str, ...]:
+    """The field names of ``planner``'s config class (empty for a planner without one)."""
+    cls = _classes().get(planner)
+    return tuple(f.name for f in dataclasses.fields(cls)) if cls is not None else ()
 
 
 def planner_changes(planner: str, options: Mapping[str, Any]) -> dict:
@@ -100,7 +131,7 @@ def planner_changes(planner: str, options: Mapping[str, Any]) -> dict:
     try:
         cls(**out)  # the config's own checks, each naming its field
     except (TypeError, ValueError) as e:
-        raise ValueError(str(e)) from None
+        raise ValueError(f"{cls.__name__}: {e}" if isinstance(e, TypeError) else str(e)) from None
     return out
 
 
