@@ -61,7 +61,8 @@ class LightDark1D(DoubleIntegrator1D):
             is built with; replacing the buffer later (noise fitting) changes R, not phi, so the information
             then is (sigma0 / sigma_R)^2 / sigma(p)^2.
         light_position: p_light (default 15.0: 5 m behind the start p = 10, off the path to the goal 0, as
-            Platt et al.'s light lies beyond the start: information must be gathered on purpose).
+            Platt et al.'s light lies beyond the start; under the L1 reward the detour does not pay here:
+            docs/results.md, "Value of information").
         light_slope: a (default 0.5, Platt et al.'s): sigma(p) = 3.5 at the start, 10.6 at the goal.
         light_floor: c (default 0.01): sigma(p_light) = 0.1, the process noise's std per step.
     """
