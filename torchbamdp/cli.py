@@ -160,8 +160,8 @@ def _out_root(out: str | None):
 def _demo_args(d: argparse.ArgumentParser) -> None:
     d.add_argument("--trials", type=_positive_int("--trials", 10000), default=4,
                    help="paired trials, each planner on the same masses and noise (default 4)")
-    d.add_argument("--steps", type=_positive_int("--steps", 100000), default=40,
-                   help="closed-loop steps per trial (default 40)")
+    d.add_argument("--steps", type=_positive_int("--steps", 100000), default=30,
+                   help="closed-loop steps per trial (default 30)")
     d.add_argument("--iterations", type=_positive_int("--iterations", 100000), default=400,
                    help="MCTS-DPW simulations per step (default 400; the paper's 2000 takes ~5x longer)")
     d.add_argument("--process-noise", type=_nonneg_float("--process-noise"), default=0.1,

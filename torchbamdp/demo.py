@@ -27,7 +27,7 @@ class DemoConfig:
 
     Attributes:
         trials: paired trials (B). Default 4.
-        steps: closed-loop steps per trial (T). Default 40 (4 s at dt = 0.1; the filter pins the mass
+        steps: closed-loop steps per trial (T). Default 30 (3 s at dt = 0.1; the filter pins the mass
             within ~10 steps).
         iterations: MCTS-DPW simulations per step (n). Default 400 (the paper: 2000); the simulations in
             flight follow the library's default (``experiments.default_in_flight``: 20 at n = 400).
@@ -36,7 +36,7 @@ class DemoConfig:
     """
 
     trials: int = 4
-    steps: int = 40
+    steps: int = 30
     iterations: int = 400
     process_noise: float = 0.1
     seed: int = 0
