@@ -606,8 +606,7 @@ def _add_planner_options(p: argparse.ArgumentParser) -> None:
 def _planner_options(args: argparse.Namespace, planners) -> dict:
     """{planner: {field: value}} from --planner-config and --planner-option for the planners named; each
     option goes to the planner whose config has the field; errors name the option (exit 2)."""
-    from .planners.options import (CONFIG_CLASSES, config_fields, load_planner_config, parse_planner_options,
-                                   planner_changes)
+    from .planners.options import config_fields, load_planner_config, parse_planner_options, planner_changes
 
     raw: dict = {}
     if getattr(args, "planner_config", None):
@@ -622,28 +621,25 @@ def _planner_options(args: argparse.Namespace, planners) -> dict:
     if not raw:
         return {}
     planners = list(dict.fromkeys(planners))
-    out: dict = {}
+    grouped: dict = {}  # planner -> {field: raw value}, each field to every planner whose config has it
     for name, value in raw.items():
-        owners = [pl for pl in planners if pl in CONFIG_CLASSES and name in config_fields(pl)]
+        owners = [pl for pl in planners if name in config_fields(pl)]
         if not owners:
-            why = None
+            why = f"no planner of this run ({', '.join(planners)}) takes it"
             if len(planners) == 1:  # the planner's own message: unknown field, or no settable options
                 try:
                     planner_changes(planners[0], {name: value})
                 except ValueError as e:
                     why = str(e)
-            why = why or f"no planner of this run ({', '.join(planners)}) takes it"
             raise UsageError(f"--planner-option {name}={value}: {why}")
         for pl in owners:
-            try:
-                out.setdefault(pl, {}).update(planner_changes(pl, {name: value}))
-            except ValueError as e:
-                raise UsageError(f"--planner-option {name}={value}: {e}") from None
-    for pl, changes in out.items():  # the fields together (a config may check one field against another)
+            grouped.setdefault(pl, {})[name] = value
+    out: dict = {}
+    for pl, fields in grouped.items():  # converted and checked together (one field may bound another)
         try:
-            planner_changes(pl, changes)
+            out[pl] = planner_changes(pl, fields)
         except ValueError as e:
-            raise UsageError(f"--planner-option: {e}") from None
+            raise UsageError(f"--planner-option {e}") from None
     return out
 
 

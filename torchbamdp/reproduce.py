@@ -186,8 +186,7 @@ def _voi() -> Experiment:
     for r in VOI_MEAS_STD:
         for um in VOI_U_MAX:
             for ms in VOI_MASS_STD:
-                sc = d1.replace(measurement_noise_std=r, model_options={**dict(d1.model_options), "u_max": um})
-                sc = sc.with_mass_std(ms)
+                sc = _cell_scenario(d1, {"measurement_noise_std": r, "u_max": um, "initial_mass_std": ms})
                 cases.append(Case(sc, "initial_mass_std", ms, label=f"r={r:g} u_max={um:g} mass std={ms:g}",
                                   extra={"measurement_noise_std": r, "u_max": um, "initial_mass_std": ms}))
     return Experiment(
@@ -225,6 +224,26 @@ INFORMATION_EXPERIMENTS = ("information-1d", "information-planar", "information-
 """``--only information`` runs these."""
 
 
+_CELL_KEYS = ("process_noise_std", "measurement_noise_std", "u_max", "initial_mass_std")
+"""The coordinates of a value-of-information cell."""
+
+
+def _cell_scenario(base, cell: Mapping[str, float]):
+    """``base`` at a cell's process noise, measurement noise, actuator limit and prior mass std (the
+    :data:`_CELL_KEYS` entries of ``cell`` that it has)."""
+    sc = base
+    if "process_noise_std" in cell:
+        sc = sc.replace(process_noise_std=cell["process_noise_std"])
+    sc = sc.replace(measurement_noise_std=cell["measurement_noise_std"],
+                    model_options={**dict(sc.model_options), "u_max": cell["u_max"]})
+    return sc.with_mass_std(cell["initial_mass_std"])
+
+
+def _cell_label(cell: Mapping[str, float]) -> str:
+    return (f"q={cell['process_noise_std']:.3g} r={cell['measurement_noise_std']:g} u_max={cell['u_max']:g} "
+            f"mass std={cell['initial_mass_std']:.3g}")
+
+
 def expand_names(only: Sequence[str | Experiment]) -> list:
     """``only`` with each group name (:data:`GROUPS`) replaced by its experiments, in order."""
     return [x for n in only for x in (GROUPS.get(n, (n,)) if isinstance(n, str) else (n,))]
@@ -235,14 +254,12 @@ def _information_map(name: str, base, levels: Mapping[str, Sequence[float]], mod
     against MPC that learns them, paired."""
     import itertools
 
-    keys = ("process_noise_std", "measurement_noise_std", "u_max", "initial_mass_std")
+    keys = _CELL_KEYS
     cases = []
     for combo in itertools.product(*(levels[k] for k in keys)):
-        q, r, um, ms = combo
-        sc = base.replace(process_noise_std=q, measurement_noise_std=r,
-                          model_options={**dict(base.model_options), "u_max": um}).with_mass_std(ms)
-        cases.append(Case(sc, "initial_mass_std", ms, label=f"q={q:.3g} r={r:g} u_max={um:g} mass std={ms:.3g}",
-                          extra=dict(zip(keys, combo))))
+        cell = dict(zip(keys, combo))
+        cases.append(Case(_cell_scenario(base, cell), "initial_mass_std", cell["initial_mass_std"],
+                          label=_cell_label(cell), extra=cell))
     return Experiment(
         name, "", f"Beyond the paper: the value of perfect information (VPI) of CE-MPC, {model_label}",
         tuple(cases), (_mpc(), _mpc("MPC oracle", oracle_params=True)), (("MPC oracle", "MPC"),),
@@ -260,15 +277,11 @@ def _information_planners() -> Experiment:
     largest VPI."""
     from .scenarios import default_scenario
 
-    keys = ("process_noise_std", "measurement_noise_std", "u_max", "initial_mass_std")
     ld = default_scenario("light-dark")
     cases = [Case(ld, "case", 0.0, label="light-dark", extra={"model": "light-dark"})]
     base = default_scenario()
     for k, cell in enumerate(INFO_PLANNER_CELLS_1D, start=1):
-        q, r, um, ms = (cell[key] for key in keys)
-        sc = base.replace(process_noise_std=q, measurement_noise_std=r,
-                          model_options={**dict(base.model_options), "u_max": um}).with_mass_std(ms)
-        cases.append(Case(sc, "case", float(k), label=f"1D q={q:.3g} r={r:g} u_max={um:g} mass std={ms:.3g}",
+        cases.append(Case(_cell_scenario(base, cell), "case", float(k), label="1D " + _cell_label(cell),
                           extra={"model": "double-integrator", **cell}))
     n = INFO_PLANNER_N
     mc = lambda label, **dpw: _mcts(n, f"MCTS n={n}{label}", paper=False, dpw=dpw)  # noqa: E731
