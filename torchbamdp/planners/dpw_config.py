@@ -5,9 +5,10 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, replace
 
-__all__ = ["DPWConfig", "ROOT_ACTION_RULES", "ACTION_PROPOSALS", "ROLLOUT_MODES", "DESCENT_KERNELS"]
+__all__ = ["DPWConfig", "ROOT_ACTION_RULES", "ROOT_PRIORS", "ACTION_PROPOSALS", "ROLLOUT_MODES", "DESCENT_KERNELS"]
 
-ROOT_ACTION_RULES = ("max_q", "most_visited")
+ROOT_ACTION_RULES = ("max_q", "most_visited", "prior_unless_better")
+ROOT_PRIORS = ("none", "policy", "mpc")
 ACTION_PROPOSALS = ("uniform", "policy_first", "policy_gaussian")
 ROLLOUT_MODES = ("belief", "state")
 DESCENT_KERNELS = ("auto", "numba", "torch")
@@ -31,8 +32,21 @@ class DPWConfig:
             at least one wave runs). ``None`` (default): no budget. With a budget the number of simulations
             depends on the machine and on B, so this is the one exception to "a row's result depends only on
             its belief, seed and row id".
-        root_action: ``"max_q"`` (MCTS.jl: the root action of largest Q among those visited) or
-            ``"most_visited"`` (largest N(b0, a); ties to the first unlocked).
+        root_action: ``"max_q"`` (MCTS.jl: the root action of largest Q among those visited),
+            ``"most_visited"`` (largest N(b0, a); ties to the first unlocked) or ``"prior_unless_better"``:
+            the prior's action (root slot 0: the ``root_prior``'s action, or the roll-out policy's under
+            ``"policy_first"`` / ``"policy_gaussian"`` proposals) unless another root action with at least two
+            completed returns beats it with confidence, Q(a) - root_confidence * se > Q(prior), se =
+            sqrt(var(a) / N(a) + var(prior) / N(prior)) from the returns' sample variances (Welch's
+            standard error; an edge with one return takes the variance pooled over the root's edges); among those, the one of largest lower bound Q(a) - root_confidence * se. A
+            search that finds nothing significant acts like its prior, so noisy Q estimates cannot make a good
+            prior worse by the arg-max over ~36 candidates (the winner's curse of ``"max_q"``).
+        root_confidence: z of ``"prior_unless_better"`` (2.0 by default: one-sided ~2.3% per candidate).
+        root_prior: the root's first candidate action: ``"none"`` (default: what ``action_proposal`` draws),
+            ``"policy"`` (the roll-out policy's action at the root belief, whatever the proposal rule) or
+            ``"mpc"`` (the certainty-equivalent MPC's action: one solve per tree and call, by the planner's
+            ``root_prior`` object or an :class:`~torchbamdp.planners.MPC` with ``fallback_gain`` =
+            ``rollout_kp``), so the search can only move away from it when its statistics say so.
         rollout_kp, rollout_kd: gains of the roll-out position controller
             u = clip(-K_p p_hat - K_d v_hat) per actuated axis (Table I: K_p = 4 in 1D, 8 planar; K_d = 0).
         rollout_depth: roll-out length. ``None`` (default, the paper and MCTS.jl in 2017): the remaining tree
@@ -124,6 +138,8 @@ class DPWConfig:
     discount: float = 0.99
     time_budget_s: float | None = None
     root_action: str = "max_q"
+    root_confidence: float = 2.0
+    root_prior: str = "none"
     rollout_kp: float | tuple[float, ...] = 4.0
     rollout_kd: float | tuple[float, ...] = 0.0
     rollout_depth: int | None = None
@@ -158,6 +174,15 @@ class DPWConfig:
             bad("time_budget_s", "None or a positive number of seconds")
         if self.root_action not in ROOT_ACTION_RULES:
             bad("root_action", f"one of {ROOT_ACTION_RULES}")
+        if isinstance(self.root_confidence, bool) or not isinstance(self.root_confidence, (int, float)) \
+                or not math.isfinite(self.root_confidence) or self.root_confidence < 0:
+            bad("root_confidence", "a finite number >= 0 (standard errors)")
+        if self.root_prior not in ROOT_PRIORS:
+            bad("root_prior", f"one of {ROOT_PRIORS}")
+        if self.root_action == "prior_unless_better" and self.root_prior == "none" \
+                and self.action_proposal == "uniform":
+            bad("root_action", "a prior for 'prior_unless_better' (root_prior 'policy' or 'mpc', or action_proposal "
+                "'policy_first' / 'policy_gaussian'); with uniform proposals and no root_prior it has none")
         if self.rollout_mode not in ROLLOUT_MODES:
             bad("rollout_mode", f"one of {ROLLOUT_MODES}")
         if self.action_proposal not in ACTION_PROPOSALS:

@@ -88,6 +88,7 @@ class SearchTree:
     nact: Tensor         # (B*N1,) float64 unlocked actions
     actions: Tensor      # (B*N1, Ka, U) candidate actions, drawn at creation
     qsum: Tensor         # (B*N1, Ka) sum of completed returns
+    rq2: Tensor          # (B, Ka) sum of squared completed returns of the root's edges (``prior_unless_better``)
     qmean: Tensor        # (B*N1, Ka) Q(b, a) = qsum / ndone (0 before any)
     ndone: Tensor        # (B*N1, Ka) float64 completed returns
     nsa: Tensor          # (B*N1, Ka) float64 N(b, a), in-flight visits included
@@ -111,7 +112,7 @@ class SearchTree:
             depth=torch.zeros(R, **i), parent=torch.full((R,), -1, **i), pslot=torch.full((R,), -1, **i),
             reward=torch.zeros(R, **f), terminal=torch.zeros(R, dtype=torch.bool, device=device),
             tval=torch.zeros(R, **f), vsum=torch.zeros(R, **f), vcnt=torch.zeros(R, **f), nact=torch.zeros(R, **f),
-            actions=torch.zeros(R, Ka, U, **f), qsum=torch.zeros(R, Ka, **f), qmean=torch.zeros(R, Ka, **f),
+            actions=torch.zeros(R, Ka, U, **f), qsum=torch.zeros(R, Ka, **f), rq2=torch.zeros(B, Ka, **f), qmean=torch.zeros(R, Ka, **f),
             ndone=torch.zeros(R, Ka, **f), nsa=torch.zeros(R, Ka, **f), nchild=torch.zeros(R, Ka, **i),
             nchild_done=torch.zeros(R, Ka, **i), edge_id=torch.full((R, Ka), -1, **i),
             child_tab=torch.zeros(R, Ks, **i), n_nodes=torch.ones(B, **i), n_edges=torch.zeros(B, **i),
@@ -121,7 +122,7 @@ class SearchTree:
         """Back to the state of :meth:`empty` in place (a planner reuses its working tree between calls: filling
         warm memory is several times cheaper than allocating ~170 MB of fresh zeroed pages at B = 30, n = 2000)."""
         for name in ("mean", "cov", "visits", "depth", "reward", "terminal", "tval", "vsum", "vcnt", "nact",
-                     "actions", "qsum", "qmean", "ndone", "nsa", "nchild", "nchild_done", "child_tab", "n_edges"):
+                     "actions", "qsum", "rq2", "qmean", "ndone", "nsa", "nchild", "nchild_done", "child_tab", "n_edges"):
             getattr(self, name).zero_()
         for name in ("parent", "pslot", "edge_id"):
             getattr(self, name).fill_(-1)
@@ -241,12 +242,19 @@ class MCTSDPW:
             and ``config_dict()`` (a tuned :class:`PositionController` or
             :class:`~torchbamdp.planners.BeliefFeedbackPolicy`); default: ``PositionController`` with the
             config's ``rollout_kp``/``rollout_kd``.
+        root_prior: the planner whose action is the root's first candidate when ``config.root_prior ==
+            "mpc"`` (anything with ``plan(belief) -> PlanResult`` and ``config_dict()``; default
+            ``MPC(model, MPCConfig(fallback_gain=rollout_kp))``, built at the first call).
     """
 
     def __init__(self, model: Model, config: DPWConfig | None = None, *, filter: EKF | None = None,
-                 rollout_policy=None) -> None:
+                 rollout_policy=None, root_prior=None) -> None:
         self.model = model
         self.config = config or DPWConfig()
+        if root_prior is not None and self.config.root_prior != "mpc":
+            raise ValueError(f"root_prior: a prior planner is used only with DPWConfig.root_prior='mpc', "
+                             f"got root_prior={self.config.root_prior!r}")
+        self._root_prior = root_prior
         self.mdp = BeliefMDP(model, filter, learn_params=self.config.learn_in_search,
                              reward_at=self.config.reward_at)
         self._custom_rollout = rollout_policy is not None
@@ -257,8 +265,35 @@ class MCTSDPW:
         out = {"class": type(self).__name__, **self.config.to_dict(), "filter": self.mdp.filter.config_dict()}
         if self._custom_rollout:
             out["rollout_policy"] = self.rollout_policy.config_dict()
+        if self.config.root_prior == "mpc":
+            out["root_prior_planner"] = self._prior_planner().config_dict()
         return out
 
+    def _prior_planner(self):
+        """The planner of ``root_prior="mpc"`` (the one given, else a CE-MPC built once)."""
+        if self._root_prior is None:
+            from .mpc import MPC, MPCConfig
+            kp = self.config.rollout_kp
+            self._root_prior = MPC(self.model, MPCConfig(fallback_gain=float(kp if isinstance(kp, (int, float))
+                                                                             else max(kp))))
+        return self._root_prior
+
+    def _root_candidates(self, belief: Belief, rng: RowRNG, Ka: int) -> tuple[Tensor, Tensor | None]:
+        """The root's Ka candidate actions (B, Ka, U): the proposal rule's, slot 0 replaced by the root prior's
+        action (``DPWConfig.root_prior``); and that prior action (B, U) (None without a root prior)."""
+        acts = self._propose(belief.mean, belief.cov, rng, (_TAG_ROOT_ACTIONS,), Ka)
+        kind = self.config.root_prior
+        if kind == "none":
+            return acts, None
+        if kind == "policy":
+            prior = self.rollout_policy.action(belief.mean, belief.cov)
+        else:
+            prior = self._prior_planner().plan(belief).action.to(dtype=belief.dtype, device=belief.device)
+        m = self.model
+        prior = torch.maximum(torch.minimum(prior, m.u_max), -m.u_max)
+        acts = acts.clone()
+        acts[:, 0] = prior
+        return acts, prior
     # ---------------------------------------------------------------------------------------------- helpers
     def _propose(self, mean: Tensor, cov: Tensor, rng: RowRNG, tag: tuple[int, ...], ka: int) -> Tensor:
         """Ka candidate actions (R, Ka, U) for nodes with beliefs ``mean`` (R, S), ``cov`` (R, S, S)."""
@@ -740,8 +775,20 @@ class MCTSDPW:
         if used <= 0:
             return
         q = pr[:B * w, :used].contiguous() @ self._backup_discounts(used, t.mean.dtype)  # (R, used)
+        self._root_squares(t, wave, q[:, 0])
         kernel.backup_scatter(q.numpy(), pf, wave.path_s.numpy(), used,
                               *(t.numpy_view(k) for k in ("qsum", "ndone", "qmean", "vsum", "vcnt")), in_flight)
+
+    def _root_squares(self, t: SearchTree, wave: Wave, q0: Tensor) -> None:
+        """Add the squares of the root-level returns q0 (B * w,) of the wave's descents to ``t.rq2`` (the
+        variance of the root's Q estimates, for ``root_action="prior_unless_better"``; skipped otherwise)."""
+        if self.config.root_action != "prior_unless_better":
+            return
+        B, w = wave.exp_level.shape
+        at_root = (wave.path_f[:, :, 0] == t.base.view(B, 1)).reshape(-1)  # void descents back up nothing
+        Ka = t.rq2.shape[1]
+        flat = (torch.arange(B, device=q0.device).view(B, 1) * Ka + wave.path_s[:, :, 0].clamp_min(0)).reshape(-1)
+        t.rq2.view(-1).index_put_((flat[at_root],), q0[at_root].square(), accumulate=True)
 
     def _backup_discounts(self, used: int, dt, device=None) -> Tensor:
         """(used, used) [k, l] = gamma^(k-l) for k >= l, else 0 (cached per size, dtype and device)."""
@@ -771,6 +818,7 @@ class MCTSDPW:
         lvl = el.clamp_min(0)
         pr[rows, lvl] = torch.where(hx, leaf_q.reshape(R), pr[rows, lvl])
         q = pr @ disc  # (R, used)
+        self._root_squares(t, wave, q[:, 0])
         pf = wave.path_f[:, :, :used].reshape(-1)
         ps = wave.path_s[:, :, :used].reshape(-1)
         qf = q.reshape(-1)
@@ -830,7 +878,7 @@ class MCTSDPW:
         base = tree.base
         tree.mean[base] = belief.mean
         tree.cov[base] = belief.cov
-        tree.actions[base] = self._propose(belief.mean, belief.cov, rng, (_TAG_ROOT_ACTIONS,), Ka)
+        tree.actions[base], prior_action = self._root_candidates(belief, rng, Ka)
         if in_flight:  # the root's own value estimate v0, the prior of its in-flight-only edges
             tree.vsum[base] = self._rollout(belief.mean, belief.cov, torch.full((B,), D if cfg.rollout_depth is None
                                             else cfg.rollout_depth, dtype=torch.int64, device=dev), rng,
@@ -855,6 +903,8 @@ class MCTSDPW:
             it += w
             wave_no += 1
         out = self._result(tree, belief, it, void, torch.stack(unreturned, 1), t_start, return_tree)
+        if prior_action is not None:
+            out.info["prior_action"] = prior_action
         if not return_tree:  # the result holds no view of the tree: keep it for the next call
             self.__dict__["_tree_cache"] = (tree_key, tree)
         return out
@@ -877,6 +927,25 @@ class MCTSDPW:
         n = 2000 in 1D), e.g. before planning with other shapes for a long time."""
         self.__dict__.pop("_tree_cache", None)
 
+    def _prior_unless_better(self, q: Tensor, n: Tensor, q2: Tensor, visited: Tensor) -> tuple[Tensor, Tensor]:
+        """The root slot of ``root_action="prior_unless_better"`` (B,) and the standard error of each root
+        action's difference to the prior (slot 0), (B, Ka): Q (B, Ka) means of n (B, Ka) completed returns whose
+        squares sum to q2 (B, Ka); candidates need n >= 2 (a sample variance); an edge with fewer returns
+        (the prior after one bad draw, say) takes the variance pooled over the root's edges."""
+        dof = (n - 1.0).clamp_min(0.0)
+        ss = (q2 - n * q.square()).clamp_min(0.0) * (n >= 2.0)  # sum of squared deviations
+        var = ss / dof.clamp_min(1.0)  # unbiased sample variance where n >= 2
+        pooled = ss.sum(1, keepdim=True) / dof.sum(1, keepdim=True).clamp_min(1.0)  # (B, 1) over the root's edges
+        var = torch.where(n >= 2.0, var, pooled)  # an edge with one return (the prior, say) takes the pooled one
+        vm = var / n.clamp_min(1.0)
+        se = (vm + vm[:, :1]).sqrt()
+        lcb = q - self.config.root_confidence * se
+        ok = visited & (n >= 2.0) & (lcb > q[:, :1])
+        ok[:, 0] = False
+        neg = torch.tensor(-math.inf, dtype=q.dtype, device=q.device)
+        pick = torch.argmax(torch.where(ok, lcb, neg), dim=1)
+        return torch.where(ok.any(1), pick, torch.zeros_like(pick)), se
+
     def _result(self, tree: SearchTree, belief: Belief, it: int, void: Tensor, unreturned: Tensor, t_start: float,
                 return_tree: bool) -> PlanResult:
         cfg, t = self.config, tree
@@ -889,8 +958,11 @@ class MCTSDPW:
         rn = t.ndone[r_f].long()
         unlocked = slots < t.nact[r_f].unsqueeze(1)
         visited = unlocked & (rn > 0)
-        score = rq if cfg.root_action == "max_q" else rn.to(dt)
-        best = torch.argmax(torch.where(visited, score, torch.tensor(-math.inf, dtype=dt, device=dev)), dim=1)
+        if cfg.root_action == "prior_unless_better":
+            best, se = self._prior_unless_better(rq, t.ndone[r_f], t.rq2, visited)
+        else:
+            score = rq if cfg.root_action == "max_q" else rn.to(dt)
+            best = torch.argmax(torch.where(visited, score, torch.tensor(-math.inf, dtype=dt, device=dev)), dim=1)
         act = t.actions[r_f].gather(1, best.view(B, 1, 1).expand(B, 1, U)).squeeze(1)
         value = rq.gather(1, best.unsqueeze(1)).squeeze(1)
         node_ok = torch.arange(N1, device=dev).unsqueeze(0) < t.n_nodes.unsqueeze(1)
@@ -906,6 +978,8 @@ class MCTSDPW:
             "root_unreturned": unreturned,
             "plan_time_s": time.perf_counter() - t_start,
         }
+        if cfg.root_action == "prior_unless_better":
+            info["root_se"] = torch.where(unlocked, se, torch.full_like(se, math.nan))
         if return_tree:
             keep = slice(0, N1 - 1)
 

@@ -1,0 +1,124 @@
+"""The root's prior and its keep-the-prior decision rule (``DPWConfig.root_prior``, ``root_action=
+"prior_unless_better"``): known answers, the return statistics against the tree, and the prior's action."""
+
+import math
+
+import pytest
+import torch
+
+import torchbamdp as tb
+from torchbamdp.planners import MPC, DPWConfig, MCTSDPW, PositionController, check_planner
+from torchbamdp.planners.mcts_dpw import numba_available
+
+f64 = torch.float64
+
+
+def _setup(B=3):
+    sc = tb.default_scenario()
+    return sc, sc.make_model(), sc.initial_belief(B)
+
+
+def test_keep_the_prior_rule_on_known_statistics():
+    _, model, _ = _setup()
+    pl = MCTSDPW(model, DPWConfig(n_iterations=10, root_prior="policy", root_action="prior_unless_better",
+                                  root_confidence=2.0))
+    # row 0: slot 2 beats the prior by 10 with se sqrt(4/4 + 4/4) = 1.41 -> chosen (lcb 8 + 10 - 2.83 > 8);
+    # row 1: slot 1 is better by 1 only (lcb below the prior) -> the prior; row 2: slot 1 has one return (no
+    # variance of its own: not a candidate) -> the prior, though its Q is larger.
+    q = torch.tensor([[-10.0, -12.0, 0.0], [-10.0, -9.0, -20.0], [-10.0, 50.0, -11.0]], dtype=f64)
+    n = torch.tensor([[4.0, 4.0, 4.0], [4.0, 4.0, 4.0], [4.0, 1.0, 4.0]], dtype=f64)
+    var = torch.full((3, 3), 4.0, dtype=f64)
+    q2 = (var * (n - 1) + n * q.square()) * (n >= 2) + q.square() * (n == 1)
+    visited = n > 0
+    pick, se = pl._prior_unless_better(q, n, q2, visited)
+    assert pick.tolist() == [2, 0, 0]
+    torch.testing.assert_close(se[0], torch.full((3,), math.sqrt(2.0), dtype=f64))
+    # a prior with one return takes the variance pooled over the root's edges: (3 * 4 + 3 * 4) / 6 = 4
+    n1 = torch.tensor([[1.0, 4.0, 4.0]], dtype=f64)
+    q1 = q[:1]
+    q21 = (var[:1] * (n1 - 1) + n1 * q1.square())
+    _, se1 = pl._prior_unless_better(q1, n1, q21, n1 > 0)
+    torch.testing.assert_close(se1[0, 1], torch.tensor(math.sqrt(4.0 / 4 + 4.0 / 1), dtype=f64))
+
+
+@pytest.mark.parametrize("descent", ["torch", "numba"])
+def test_root_return_variance_is_that_of_the_childrens_rewards(descent):
+    # Depth 1, a new child at every visit (k_state = 1, alpha_state = 1) and the reward at the drawn state: every
+    # return through a root edge is the reward of a child of its own, so the edge's returns are its children's
+    # rewards, known from the exported tree, and their sample variance gives the standard errors.
+    if descent == "numba" and not numba_available():
+        pytest.skip("numba not installed")
+    sc, model, b = _setup(2)
+    b = tb.Belief(b.mean, b.cov + torch.diag(torch.tensor([4.0, 4.0, 0.0], dtype=f64)))  # an uncertain state
+    cfg = DPWConfig.paper_1d(n_iterations=60, depth=1, simulations_in_flight=4, action_proposal="policy_gaussian",
+                             proposal_std=0.5, root_action="prior_unless_better", descent=descent, k_state=1.0,
+                             alpha_state=1.0, reward_at="sample")
+    res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(3), return_tree=True)
+    tr = res.info["tree"]
+    for row in range(2):
+        size = int(tr.size[row])
+        kids = (tr.parent[row, :size] == 0).nonzero().squeeze(1)
+        Ka = tr.q.shape[-1]
+        slot, r = tr.parent_slot[row, kids], tr.reward[row, kids]
+        n = torch.zeros(Ka, dtype=f64).index_add_(0, slot, torch.ones_like(r))
+        torch.testing.assert_close(n, tr.edge_visits[row, 0].to(f64))  # one child per return
+        mean = torch.zeros(Ka, dtype=f64).index_add_(0, slot, r) / n.clamp_min(1)
+        dev2 = torch.zeros(Ka, dtype=f64).index_add_(0, slot, (r - mean[slot]).square())
+        var = dev2 / (n - 1).clamp_min(1)
+        both = n >= 2
+        assert int(both.sum()) >= 3 and bool((var[both] > 0).all())
+        exp_se = torch.sqrt(var / n.clamp_min(1) + var[0] / n[0])
+        torch.testing.assert_close(res.info["root_se"][row][both], exp_se[both], rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("prior", ["policy", "mpc"])
+def test_infinite_confidence_acts_like_the_prior(prior):
+    sc, model, b = _setup(3)
+    b = tb.Belief(b.mean + torch.tensor([[0.0, 3.0, 0.0], [1.0, -2.0, 0.0], [0.0, 0.5, 0.0]], dtype=f64), b.cov)
+    cfg = DPWConfig.paper_1d(n_iterations=100, simulations_in_flight=5, root_prior=prior,
+                             root_action="prior_unless_better", root_confidence=1e12)
+    res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(0))
+    if prior == "policy":
+        expect = PositionController(model, 4.0).action(b.mean, b.cov)
+    else:
+        expect = MPC(model, tb.planners.MPCConfig(fallback_gain=4.0)).plan(b).action
+    torch.testing.assert_close(res.info["prior_action"], expect)
+    torch.testing.assert_close(res.info["root_actions"][:, 0], expect)
+    torch.testing.assert_close(res.action, expect)
+    assert (res.info["root_n"][:, 1:] > 0).any()  # the search did look elsewhere
+
+
+def test_zero_confidence_takes_the_best_candidate_with_a_variance():
+    sc, model, b = _setup(4)
+    cfg = DPWConfig.paper_1d(n_iterations=200, simulations_in_flight=10, action_proposal="policy_gaussian",
+                             proposal_std=0.3, root_action="prior_unless_better", root_confidence=0.0)
+    res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(1))
+    q, n = res.info["root_q"], res.info["root_n"]
+    for row in range(4):
+        cand = [(float(q[row, a]), a) for a in range(1, q.shape[1]) if n[row, a] >= 2 and q[row, a] > q[row, 0]]
+        slot = max(cand)[1] if cand else 0
+        torch.testing.assert_close(res.action[row], res.info["root_actions"][row, slot])
+
+
+def test_a_given_prior_planner_is_used_and_logged():
+    sc, model, b = _setup(2)
+    mpc = MPC(model, tb.planners.MPCConfig(horizon=5, fallback_gain=4.0))
+    pl = MCTSDPW(model, DPWConfig.paper_1d(n_iterations=40, simulations_in_flight=4, root_prior="mpc"), root_prior=mpc)
+    res = pl.plan(b, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(res.info["root_actions"][:, 0], mpc.plan(b).action)
+    assert pl.config_dict()["root_prior_planner"]["horizon"] == 5
+    check_planner(pl, b)
+
+
+@pytest.mark.parametrize("kw,field", [
+    (dict(root_confidence=-1.0), "root_confidence"), (dict(root_confidence=math.nan), "root_confidence"),
+    (dict(root_prior="lqr"), "root_prior"), (dict(root_action="prior_unless_better"), "root_action")])
+def test_bad_root_settings_name_the_field(kw, field):
+    with pytest.raises(ValueError, match=f"DPWConfig.{field}"):
+        DPWConfig(**kw)
+
+
+def test_a_prior_planner_without_root_prior_mpc_is_refused():
+    _, model, _ = _setup()
+    with pytest.raises(ValueError, match="root_prior"):
+        MCTSDPW(model, DPWConfig(n_iterations=10), root_prior=MPC(model))
