@@ -122,3 +122,32 @@ def test_a_prior_planner_without_root_prior_mpc_is_refused():
     _, model, _ = _setup()
     with pytest.raises(ValueError, match="root_prior"):
         MCTSDPW(model, DPWConfig(n_iterations=10), root_prior=MPC(model))
+
+
+@pytest.mark.parametrize("descent", ["torch", "numba"])
+def test_common_random_numbers_pair_the_root_actions(descent):
+    # Candidates within 1e-12 N of each other: with root_crn the k-th child of every root action meets the same
+    # draws, so the children (beliefs and roll-out values) agree; without it each child has its descent's draws.
+    if descent == "numba" and not numba_available():
+        pytest.skip("numba not installed")
+    sc, model, b = _setup(2)
+    cfg = DPWConfig.paper_1d(n_iterations=60, depth=3, simulations_in_flight=6, action_proposal="policy_gaussian",
+                             proposal_std=1e-14, descent=descent)
+    spread = {}
+    for crn in (False, True):
+        res = MCTSDPW(model, cfg.replace(root_crn=crn)).plan(b, generator=torch.Generator().manual_seed(2),
+                                                             return_tree=True)
+        tr = res.info["tree"]
+        first = (tr.parent[0, :int(tr.size[0])] == 0).nonzero().squeeze(1)
+        slots = tr.parent_slot[0, first]
+        _, pos = torch.unique(slots, return_inverse=True)
+        firsts = torch.stack([first[(pos == j).nonzero()[0, 0]] for j in range(int(pos.max()) + 1)])  # 1st child each
+        assert firsts.numel() >= 5
+        spread[crn] = float((tr.mean[0, firsts] - tr.mean[0, firsts[:1]]).abs().max())
+        if crn:
+            q = res.info["root_q"][0]
+            n = res.info["root_n"][0]
+            one = (n == 1).nonzero().squeeze(1)  # edges whose only return is their first child's
+            if one.numel() >= 2:
+                torch.testing.assert_close(q[one], q[one[:1]].expand(one.numel()), rtol=1e-9, atol=1e-6)
+    assert spread[True] < 1e-9 < 1e-3 < spread[False]

@@ -42,6 +42,11 @@ class DPWConfig:
             search that finds nothing significant acts like its prior, so noisy Q estimates cannot make a good
             prior worse by the arg-max over ~36 candidates (the winner's curse of ``"max_q"``).
         root_confidence: z of ``"prior_unless_better"`` (2.0 by default: one-sided ~2.3% per candidate).
+        root_crn: False (default). True: common random numbers at the root: the k-th child of every root
+            action is generated (G: the sampled state and parameters, process and measurement noise) and rolled
+            out on the same draws of its tree, whatever the descent or wave that creates it, so the root
+            actions' Q estimates are compared on paired futures (their difference has the variance of the
+            actions' effect, not of the noise). Deeper levels keep their descents' streams.
         root_prior: the root's first candidate action: ``"none"`` (default: what ``action_proposal`` draws),
             ``"policy"`` (the roll-out policy's action at the root belief, whatever the proposal rule) or
             ``"mpc"`` (the certainty-equivalent MPC's action: one solve per tree and call, by the planner's
@@ -140,6 +145,7 @@ class DPWConfig:
     root_action: str = "max_q"
     root_confidence: float = 2.0
     root_prior: str = "none"
+    root_crn: bool = False
     rollout_kp: float | tuple[float, ...] = 4.0
     rollout_kd: float | tuple[float, ...] = 0.0
     rollout_depth: int | None = None
@@ -177,6 +183,8 @@ class DPWConfig:
         if isinstance(self.root_confidence, bool) or not isinstance(self.root_confidence, (int, float)) \
                 or not math.isfinite(self.root_confidence) or self.root_confidence < 0:
             bad("root_confidence", "a finite number >= 0 (standard errors)")
+        if not isinstance(self.root_crn, bool):
+            bad("root_crn", "True or False")
         if self.root_prior not in ROOT_PRIORS:
             bad("root_prior", f"one of {ROOT_PRIORS}")
         if self.root_action == "prior_unless_better" and self.root_prior == "none" \

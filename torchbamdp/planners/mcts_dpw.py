@@ -30,7 +30,8 @@ from .tree import Tree
 __all__ = ["MCTSDPW", "SearchTree", "Wave", "numba_available"]
 
 _TAG_ROOT_ACTIONS, _TAG_CHILD, _TAG_EXPAND, _TAG_ACTIONS, _TAG_ROLLOUT, _TAG_ROOT_VALUE = 11, 12, 13, 14, 15, 16
-_CHILD_H0 = _tag_key((_TAG_CHILD,))  # the prefix key of the child-choice tags (_TAG_CHILD, iteration)
+_CHILD_H0 = _tag_key((_TAG_CHILD,))
+_GOLD_CRN, _CRN_WAVE = 0x2545F4914F6CDD1D, -1000  # the root's common-random-number streams and their wave tag  # the prefix key of the child-choice tags (_TAG_CHILD, iteration)
 
 
 @functools.lru_cache(maxsize=None)
@@ -617,7 +618,8 @@ class MCTSDPW:
         st = [torch.stack(x, dim=1) for x in zip(*recs)]
         return Wave(*st)
 
-    def _expand(self, tree: SearchTree, wave: Wave, rng_w: RowRNG, wave_no: int) -> Tensor:
+    def _expand(self, tree: SearchTree, wave: Wave, rng_w: RowRNG, wave_no: int, crn_keys: Tensor | None = None
+                ) -> Tensor:
         """Beliefs, rewards, candidate actions and values of the wave's new children: one batched G over the
         expanding rows, validity by :func:`valid_moments` (diverged children terminal, pessimistic value),
         one batched roll-out. Returns the leaf returns (B, w): r + gamma * V at the expanded level (0 where
@@ -633,11 +635,17 @@ class MCTSDPW:
         if g is None:
             return torch.zeros(B, w, dtype=t.mean.dtype, device=t.mean.device)
         idx, ef, es, nf, rng, u, pm, pc, steps = g
-        fused = self._expand_rollout_compiled(pm, pc, u, rng, wave_no, steps)
-        if fused is None:
-            m1, c1, r1, ok = self._generate_checked(pm, pc, u, rng, (_TAG_EXPAND, wave_no))
+        root = None
+        if crn_keys is not None:  # common random numbers for the root's children (DPWConfig.root_crn)
+            root = ef == t.base[idx // w]
+            if not bool(root.any()):
+                root = None
+        if root is None:
+            m1, c1, r1, ok, v = self._children(pm, pc, u, rng, (_TAG_EXPAND, wave_no), (_TAG_ROLLOUT, wave_no),
+                                               wave_no, steps)
         else:
-            m1, c1, r1, ok, v = fused
+            m1, c1, r1, ok, v = self._children_crn(t, root, idx // w, ef, es, nf, pm, pc, u, rng, wave_no, steps,
+                                                   crn_keys)
         if not self._kernel_proposes(t):  # else drawn by the descent kernel (the same numbers)
             t.actions[nf] = self._propose(m1, c1, rng, (_TAG_ACTIONS, wave_no), t.actions.shape[1])
         bad = ~ok
@@ -646,8 +654,6 @@ class MCTSDPW:
             pess = torch.where(bad, self._pessimistic(pm, steps), pess)
             t.terminal[nf] = bad
             t.tval[nf] = pess
-        if fused is None:
-            v = self._rollout(m1, c1, torch.where(ok, steps, torch.zeros_like(steps)), rng, wave_no)
         if kernel is not None:
             leaf = t.__dict__["_expand_bufs"][w][-1]
             kernel.expand_scatter(idx.shape[0], idx.numpy(), ef.numpy(), es.numpy(), nf.numpy(), m1.numpy(),
@@ -663,6 +669,42 @@ class MCTSDPW:
         leaf = torch.zeros(B * w, dtype=t.mean.dtype, device=t.mean.device)
         leaf[idx] = r1 + gamma * v
         return leaf.view(B, w)
+
+    def _children(self, pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, tag_g: tuple[int, ...],
+                  tag_r: tuple[int, ...], wave_no: int, steps: Tensor):
+        """G from parents (pm (R, S), pc (R, S, S)) under actions u (R, U) and the roll-out from each valid child
+        (``steps`` (R,) long): (mean, cov, reward, valid, roll-out return (R,)); fused into one compiled call
+        where it applies (:meth:`_expand_rollout_compiled`)."""
+        fused = self._expand_rollout_compiled(pm, pc, u, rng, wave_no, steps, tag_g=tag_g, tag_r=tag_r)
+        if fused is not None:
+            return fused
+        m1, c1, r1, ok = self._generate_checked(pm, pc, u, rng, tag_g)
+        v = self._rollout(m1, c1, torch.where(ok, steps, torch.zeros_like(steps)), rng, tag_r[1])
+        return m1, c1, r1, ok, v
+
+    def _children_crn(self, t: SearchTree, root: Tensor, tree_of: Tensor, ef: Tensor, es: Tensor, nf: Tensor,
+                      pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, wave_no: int, steps: Tensor, crn_keys: Tensor):
+        """:meth:`_children` with common random numbers at the root: the k-th child of every root action draws
+        its G and its roll-out from one stream of its tree, keyed by k alone (not by the descent or the wave),
+        so sibling root actions meet the same sampled state, parameters and noise and their returns are paired.
+        The other rows keep their descents' streams."""
+        ri = root.nonzero().squeeze(1)
+        oi = (~root).nonzero().squeeze(1)
+        tab = t.child_tab[tree_of[ri] * t.n1 + t.edge_id[ef[ri], es[ri]]]  # (r, Ks) the edges' children
+        k = (tab == nf[ri].unsqueeze(1)).to(torch.int64).argmax(1)  # which child of its edge each new one is
+        keys = _mix(crn_keys[tree_of[ri]] + (k + 1) * _GOLD_CRN)
+        out = self._children(pm[ri], pc[ri], u[ri], RowRNG(keys), (_TAG_EXPAND, _CRN_WAVE), (_TAG_ROLLOUT, _CRN_WAVE),
+                             _CRN_WAVE, steps[ri])
+        if oi.numel() == 0:
+            return out
+        rest = self._children(pm[oi], pc[oi], u[oi], rng[oi], (_TAG_EXPAND, wave_no), (_TAG_ROLLOUT, wave_no),
+                              wave_no, steps[oi])
+        merged = []
+        for a, b in zip(out, rest):
+            x = torch.empty((root.shape[0],) + a.shape[1:], dtype=a.dtype, device=a.device)
+            x[ri], x[oi] = a, b
+            merged.append(x)
+        return tuple(merged)
 
     def _expand_gather(self, t: SearchTree, wave: Wave, rng_w: RowRNG):
         """The expanding descents of a wave (torch, the reference of :meth:`_expand_gather_numba`): (flat index in
@@ -706,7 +748,9 @@ class MCTSDPW:
         return idx, ef, es, nf, RowRNG(keys), u, pm, pc, steps
 
     def _expand_rollout_compiled(self, pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, wave_no: int,
-                                 steps: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None:
+                                 steps: Tensor, *, tag_g: tuple[int, ...] | None = None,
+                                 tag_r: tuple[int, ...] | None = None
+                                 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None:
         """G and the belief roll-out from its result in one compiled call (``TORCHBAMDP_COMPILE=1``, the
         position controller as roll-out policy, belief roll-outs): (mean (R, S), cov, reward (R,), valid (R,),
         roll-out return (R,) for ``steps`` where valid, 0 elsewhere), what :meth:`_generate_checked` and
@@ -717,18 +761,19 @@ class MCTSDPW:
         comp = self._compiled_rollout()
         if comp is None or not comp.fused_expansion:
             return None
-        out = self._compiled_call(comp, "expand_rollout", pm, pc, u, rng.keys, (_TAG_EXPAND, wave_no), steps,
-                                  (_TAG_ROLLOUT, wave_no))
+        tag_g = (_TAG_EXPAND, wave_no) if tag_g is None else tag_g
+        tag_r = (_TAG_ROLLOUT, wave_no) if tag_r is None else tag_r
+        out = self._compiled_call(comp, "expand_rollout", pm, pc, u, rng.keys, tag_g, steps, tag_r)
         if out is None:
             return None
         m1, c1, r1, ok, v, redo = out
         if bool(redo.any()):  # one host read per wave; the rows that needed a fallback, eagerly (G, roll-out)
             i = redo.nonzero().squeeze(1)
             m1, c1, r1, ok, v = m1.clone(), c1.clone(), r1.clone(), ok.clone(), v.clone()
-            m1[i], c1[i], r1[i], ok[i] = self._generate_eager(pm[i], pc[i], u[i], rng[i], (_TAG_EXPAND, wave_no))
+            m1[i], c1[i], r1[i], ok[i] = self._generate_eager(pm[i], pc[i], u[i], rng[i], tag_g)
             si = torch.where(ok[i], steps[i], torch.zeros_like(steps[i]))
             hi = int(si.max())
-            v[i] = self._rollout_eager(m1[i], c1[i], si, rng[i], wave_no, hi) if hi > 0 else torch.zeros_like(v[i])
+            v[i] = self._rollout_eager(m1[i], c1[i], si, rng[i], tag_r[1], hi) if hi > 0 else torch.zeros_like(v[i])
         return m1, c1, r1, ok, v
 
     def _generate_checked(self, pm: Tensor, pc: Tensor, u: Tensor, rng: RowRNG, tag: tuple[int, ...]
@@ -896,7 +941,7 @@ class MCTSDPW:
                 w = min(w, max(1, int(cfg.wave_growth * it)))
             root_un = torch.zeros(B, Ka, dtype=dt, device=dev)
             wave = self._descend(tree, rng, it, w, tables, root_un, in_flight, rng_w, wave_no)
-            leaf_q = self._expand(tree, wave, rng_w, wave_no)
+            leaf_q = self._expand(tree, wave, rng_w, wave_no, rng.keys if cfg.root_crn else None)
             self._backup(tree, wave, leaf_q, in_flight)
             void += wave.void.sum(1)
             unreturned.append(root_un)
