@@ -753,8 +753,8 @@ def _sigterm(signum, frame):  # turn SIGTERM into the same clean stop as Ctrl-C
 
 
 # Long-running commands compile MCTS-DPW's expansion and roll-out steps unless TORCHBAMDP_COMPILE says otherwise:
-# a warm start costs ~10 s once per process and the 1D n = 2000 plan call runs ~2.4-3x faster (docs/benchmarks.md,
-# "Compiled steps"); the library itself stays eager by default.
+# a warm start costs 13-30 s once per process and a 1D n = 2000 plan call runs ~7.5-20x faster (docs/benchmarks.md,
+# "Planner: plan calls"); the library itself stays eager by default.
 COMPILE_BY_DEFAULT = ("run", "sweep", "reproduce")
 
 

@@ -3,7 +3,7 @@
 The compiled roll-out loop allocates and frees ~30 small buffers per step (inductor's C++ wrapper, one per
 intermediate of the step); with glibc's allocator that churn is ~a quarter of a 1D plan call at B = 1 (perf), and
 preloading tcmalloc or jemalloc (``LD_PRELOAD``, set before the process starts) made B = 1 plan calls 1.2-1.7x
-faster here, side by side (docs/benchmarks.md, "Session 7"). Benchmarks and run logs record :func:`malloc_library` so that
+faster here, side by side (docs/benchmarks.md, "Compiled planner: what each part buys"). Benchmarks and run logs record :func:`malloc_library` so that
 their timings say which allocator produced them.
 """
 

@@ -26,7 +26,7 @@ Inside, matrices are batch-last ((S, R), (S, S, R)) so that inductor vectorises 
 states and observations of at most :data:`~torchbamdp.filters.smallmat.UNROLL` entries (the 1D model) the belief
 step is written on entries instead (:mod:`._entries`, :meth:`CompiledRollout._make_entry_graphs`): every value a
 (R,) row tensor, so the step lowers to one vectorised loop over the rows (1.85x the batch-last form per B = 30
-tree-step, docs/benchmarks.md "Session 8").
+tree-step at bbac81b, docs/benchmarks.md "Compiled planner: what each part buys").
 No Python cache is read inside (Q, R, the noise factors and the bounds come in as tensors) and nothing
 branches on data: the two rare fallbacks of the eager code (the eigenvalue factor of a covariance that is
 not PD to working precision, the LU gain of an innovation covariance that is not PD) are OR-ed into one
@@ -43,7 +43,7 @@ differently there).
 
 Inductor's compiled code persists in its on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
 ``/tmp/torchinductor_$USER``), so only the first process on a machine pays the cold compile; every process
-still pays dynamo's tracing (5-11 s, docs/benchmarks.md "Compiled steps").
+still pays dynamo's tracing (13-30 s for the 1D graphs, docs/benchmarks.md "Compile times").
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ BELIEF_ROLLOUT_MAX_STATE = 4
 #: and the roll-out's ``while_loop`` marked cacheable in inductor's on-disk FX graph cache (torch 2.13 bypasses
 #: the cache for every higher-order op; the key hashes the loop's body graphs too: a changed body misses the
 #: cache, checked with a body constant changed between processes), so a warm process loads it instead of
-#: compiling it again (~30-60 s here). Measured: docs/benchmarks.md, "Session 5".
+#: compiling it again (~30-60 s here). Measured: docs/benchmarks.md, "Compiled planner: what each part buys".
 INDUCTOR_OPTIONS: dict = {
     "size_asserts": False,
     "alignment_asserts": False,
@@ -96,9 +96,9 @@ INDUCTOR_OPTIONS: dict = {
 #: off inductor's vectorisation of the loop), and values with several readers are stored only above 100
 #: operations (inductor's CPU default is 50: the reverse-mode Jacobians' batch-first (R, S) gradients then get
 #: stored with stride S, read non-contiguously, which also turns the vectorisation off). Measured on the 1D
-#: step: docs/benchmarks.md, "Session 8". Since session 9 also the graph pass :class:`._select_pushdown.SelectPushdown`
+#: step: docs/benchmarks.md, "Compiled planner: what each part buys". Also the graph pass :class:`._select_pushdown.SelectPushdown`
 #: (the step's entries read from where they are computed, not from the stacks the model's batch-first functions
-#: need: 3 loop nests per 1D step instead of 22; docs/benchmarks.md, "Session 9").
+#: need: 3 loop nests per 1D step instead of 22; the same table).
 ENTRYWISE_OPTIONS: dict = {"force_pointwise_cat": False, "realize_cpu_opcount_threshold": 100, **pass_options()}
 
 
@@ -106,7 +106,7 @@ ENTRYWISE_OPTIONS: dict = {"force_pointwise_cat": False, "realize_cpu_opcount_th
 #: (``cpp_wrapper``): there every small-matrix operation is unrolled (:data:`~torchbamdp.filters.smallmat.UNROLL`),
 #: so the step has no library call, and the roll-out's ``while_loop`` then runs in C++ rather than in a Python
 #: wrapper that allocates each step's ~30 buffers and calls its kernels one by one (measured side by side, 1D:
-#: B = 1 1.25-1.7x, B = 30 1.03-1.12x; docs/benchmarks.md, "Session 6"). Larger states (planar, S = 9: LAPACK factorisations inside the
+#: B = 1 1.25-1.7x, B = 30 1.03-1.12x; docs/benchmarks.md, "Compiled planner: what each part buys"). Larger states (planar, S = 9: LAPACK factorisations inside the
 #: graph) keep the Python wrapper. ``TORCHBAMDP_INDUCTOR_OPTIONS='{"cpp_wrapper": false}'`` turns it off.
 CPP_WRAPPER_MAX_STATE = UNROLL
 
@@ -165,7 +165,7 @@ def box_muller(u1: Tensor, u2: Tensor) -> Tensor:
     numbers bit for bit). Compiled, inductor fuses it with the integer hash into the step's kernel, and its
     vectorised log/cos (SLEEF) differ from ATen's (MKL's vector math) by an ulp in ~3% of the draws (measured:
     at most 4.5e-16 relative); an opaque ATen op kept the draws bit-identical but cost ~20-30 us per step (its
-    own dispatch, six unfused passes, and the kernel boundary around it: docs/benchmarks.md, "Session 6")."""
+    own dispatch, six unfused passes, and the kernel boundary around it: docs/benchmarks.md, "Compiled planner: what each part buys")."""
     return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)
 
 
@@ -506,7 +506,7 @@ class CompiledRollout:
         exactly symmetric, and roll-outs start from G's), the return, and the alive and fallback flags as 0.0 / 1.0.
         The step reads its rows (selects of the loop's input) and writes them with one stack: one carried buffer
         per iteration instead of 13 for the 1D model (inductor's C++ wrapper allocates every carried output and
-        copies a handle per operand each iteration; measured side by side: docs/benchmarks.md, "Session 10")."""
+        copies a handle per operand each iteration; measured side by side: docs/benchmarks.md, "Compiled planner: what each part buys")."""
         m = self.planner.model
         bounded, bound_mode, gamma = self.bounded, self.bound_mode, self.gamma
         S, Z, U = m.s_dim, m.z_dim, m.u_dim

@@ -6,7 +6,7 @@ constant matrix, e.g. the noise covariances, has 0-d entries, which broadcast). 
 expression in these entries, so the compiled graph holds only (R,)-shaped values and inductor can fuse the
 whole step into one loop over the rows: in the batch-last (n, m, R) form (``_compiled_rollout._mm`` etc.) each
 stack of entries and each product over k was its own loop nest over (n, m, R) with per-entry branches, ~25 loop
-nests and ~30 buffers per step (docs/benchmarks.md, "Session 8"). The operations are those of the batch-last
+nests and ~30 buffers per step (docs/benchmarks.md, "Compiled planner: what each part buys"). The operations are those of the batch-last
 form in the same order (a product sums k = 0, 1, ... left to right; the symmetric part is 0.5 (a_ij + a_ji)),
 so both give the same numbers up to the compiler's rounding.
 """

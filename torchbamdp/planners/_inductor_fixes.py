@@ -7,7 +7,7 @@ removed from the kernel (``Kernel.remove_kernel_local_buffers`` adds it to the *
 planning (``AllocateLine.plan``, ``FreeIfNotReusedLine.plan``) drops the lines of removed buffers by asking
 ``V.graph.removed_buffers`` - the *parent* graph's - so the allocation stays: measured in torch 2.13 on the 1D
 roll-out, 64 buffers allocated per loop iteration of which the kernel touches 18 (docs/benchmarks.md,
-"Session 9"). :func:`subgraph_buffers_fix` makes a body's removed buffers known to its parent after the body's
+"Compiled planner: what each part buys"). :func:`subgraph_buffers_fix` makes a body's removed buffers known to its parent after the body's
 code is generated (their names carry the body's prefix, so nothing else is affected); the generated code then
 allocates only what its kernels use. It changes no value, only which dead allocations are written.
 

@@ -7,7 +7,7 @@ k)`` for a model output, ``select(add(select_scatter(zeros, g0, 1, 0), select_sc
 k)`` for the reverse-mode Jacobians' gradients, ``sum(x, -1)`` over 2 or 3 entries in the reward. Inductor
 lowers each stack to a real concatenation (a buffer written by its own loop nest, with stride S when it is
 batch-first), and every value computed before such a barrier and read after it is stored in a buffer of its
-own: 22 loop nests per roll-out step in torch 2.13 (docs/benchmarks.md, "Session 9"; most of the 73 buffers
+own: 22 loop nests per roll-out step in torch 2.13 (docs/benchmarks.md, "Compiled planner: what each part buys"; most of the 73 buffers
 allocated per step were a separate wrapper bug, :mod:`._inductor_fixes`).
 
 :class:`SelectPushdown` rewrites the post-grad graph until no rule applies: a ``select`` of a stack, a
