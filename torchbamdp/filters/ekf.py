@@ -1,4 +1,9 @@
-"""The extended Kalman filter of Sec. II-C on the augmented state, batched and differentiable."""
+"""The extended Kalman filter of Sec. II-C on the augmented state, batched and differentiable.
+
+Jacobians by autograd or the model's closed form (:mod:`.jacobian`); one Cholesky of S per update gives the gain,
+the NIS and the log-likelihood (an S that is not PD to rounding takes the gain by LU); the covariance update is
+the Joseph form. An observation that picks states (H = I[sel]) takes :meth:`EKF._update_selected`, whose
+indexing is bit-identical to the products with H; a few rows take :mod:`._few_rows`' predict and Joseph update."""
 
 from __future__ import annotations
 

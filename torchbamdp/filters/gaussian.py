@@ -4,6 +4,15 @@
 protocol once (``predict``, ``update``, ``update_with_innovation``, ``step``, ``step_with_innovation``);
 an algorithm (EKF, iterated EKF, UKF) supplies only the unchecked ``_predict`` and ``_update`` on raw
 tensors, which the planners call directly.
+
+How the shared part is made cheap: the noise matrices and bounds are prepared once per call under one
+``model.cache_key()`` (:meth:`GaussianFilter._prepare`); the public input check is one fused validity pass
+(finiteness, symmetry, the jittered-Cholesky PSD test, the bounds) with one host sync, and the checks run one by
+one only to word an error (:meth:`GaussianFilter._explain`). At most ``_NUMPY_CHECK_MAX_ROWS`` CPU rows are checked
+on numpy views of the same memory (float64 in one :func:`._few_rows.values_ok` call), at most ``FEW_ROWS`` float64
+CPU rows without a graph run their arithmetic in :mod:`._few_rows`' loops (:meth:`GaussianFilter._few`); a
+constant observation Jacobian that picks states (H = I[sel], :meth:`GaussianFilter._selection`) turns its
+products into indexing.
 """
 
 from __future__ import annotations

@@ -1,4 +1,9 @@
-"""The unscented Kalman filter with Merwe's scaled sigma points, batched and differentiable."""
+"""The unscented Kalman filter with Merwe's scaled sigma points, batched and differentiable.
+
+The points are redrawn in each update; points and weighted moments are products with constant matrices. An
+observation that picks unclamped states takes the Kalman update (the points' moments are exact there). A few rows
+take :mod:`._few_rows`' points, moments and update, with the model evaluated at all points in one torch call
+(:meth:`UKF._at_points`)."""
 
 from __future__ import annotations
 
