@@ -4,7 +4,7 @@
     python scripts/bench_ekf.py --jacobian [--batches 1 16384]   # the dynamics Jacobian alone
 
 One step is predict + update. torchbamdp runs with one thread, through the public ``step`` (input checks
-on: what the issue's targets are about) and through the unchecked internals (the planner's path), for the
+on: what the speed targets are about) and through the unchecked internals (the planner's path), for the
 EKF, the iterated EKF and the UKF on the 1D model in its default form (1/m) and the mass form, and the
 planar model. filterpy loops over the same beliefs: ``ExtendedKalmanFilter`` with the analytic Jacobians
 (as filterpy users write them) next to the EKF and IEKF rows (the 1D observation is linear, so the IEKF

@@ -1,4 +1,5 @@
-"""Closed-loop proof of tuned roll-out policies (issue 10) and the planar filter check (issue 9 item 7).
+"""Closed-loop proof of tuned roll-out policies and the planar filter check (docs/results.md, "Tuned roll-out
+policies").
 
 Three subcommands; every one only calls the library:
 

@@ -353,7 +353,7 @@ def test_default_1d_filter_is_consistent_and_the_mass_ekf_is_not():
 
 def test_g_samples_observations_the_default_filter_expects():
     """NIS of the observations that the belief MDP G samples at the initial belief (dof 2): the paper's EKF
-    on m sees 7.4 on average (issue 9 measured 7.5), the default EKF on 1/m about 2."""
+    on m sees 7.4 on average (7.5 measured independently), the default EKF on 1/m about 2."""
     from torchbamdp.random import RowRNG
 
     nis = {}
@@ -372,7 +372,7 @@ def test_g_samples_observations_the_default_filter_expects():
 
 @pytest.mark.slow
 def test_default_1d_filter_meets_the_issue_targets_at_b20000():
-    """Issue 9's target: masses from the prior, B = 20000: share of |error| > 3 std <= 1% at t = 1, 10, 100."""
+    """The consistency target: masses from the prior, B = 20000: share of |error| > 3 std <= 1% at t = 1, 10, 100."""
     from torchbamdp.filters import consistency
 
     df = consistency(tb.default_scenario(), trials=20000, steps=100)

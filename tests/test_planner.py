@@ -206,7 +206,7 @@ def test_closed_loop_paired_and_reproducible():
 
 def _mcts_vs_rollout(n, W, trials):
     # the paper's setting (EKF on m), where these margins were measured; with the default EKF on 1/m the
-    # n = 200 margin over 4 trials is +412.6 +- 107.3 (docs/results.md, issue 9 item 7)
+    # n = 200 margin over 4 trials is +412.6 +- 107.3 (measured)
     sc = tb.Scenario().replace(process_noise_std=0.1)
     model = sc.make_model()
     kw = dict(trials=trials, steps=40, seed=11, record=False)  # a fresh generator per run: paired

@@ -34,10 +34,10 @@ IN_FLIGHT_DIVISOR = 20
 
 IN_FLIGHT_MAX = 20
 """The batched mode's largest default W. Measured at n = 2000 (1D, sigma 1, 10 paired trials x 100 steps,
-``scripts/paired_closed_loop.py``; docs/results.md, "Batched (default W) against exact (W = 1)"): against exact
-W = 1, W = 20 collected -109 +- 157 (within one standard error), W = 50 -218 +- 120 (1.8 SE), W = 100 (the
-previous default n // 20) -486 +- 216; waves growing to 100 (``DPWConfig.wave_growth`` 0.1-0.5) -341 to -554.
-Below n = 400 the default is n // 20 as before (n = 100: W = 5 was within one SE of W = 1)."""
+``scripts/paired_closed_loop.py``; docs/results.md, "Batched MCTS (default W) against exact (W = 1)"):
+against exact W = 1, W = 20 collected -109 +- 157 (within one standard error), W = 50 -218 +- 120 (1.8 SE),
+W = 100 (n // 20) -486 +- 216; waves growing to 100 (``DPWConfig.wave_growth`` 0.1-0.5) -341 to -554.
+Below n = 400 the default is n // 20 (n = 100: W = 5 was within one SE of W = 1)."""
 
 def default_in_flight(n_iterations: int) -> int:
     """The default number of MCTS simulations in flight per tree for n simulations (the batched mode).

@@ -312,7 +312,7 @@ class Scenario:
 
 
 def default_scenario(model: Any = "double-integrator") -> Scenario:
-    """The default scenario of a model (docs/scenarios.md): the 1D one of the core issue, the planar one, the
+    """The default scenario of a model (docs/scenarios.md): the paper's 1D one (filtered on 1/m), the planar one, the
     light-dark one (``LightDark1D.scenario_defaults``), or, for your own model (class, factory, instance or
     ``"package.module:Class"``), the prior and initial state its class declares in an optional
     ``scenario_defaults`` dict (``x0``, ``param_mean``, ``param_std`` and any other Scenario field)."""

@@ -96,7 +96,8 @@ INDUCTOR_OPTIONS: dict = {
 #: off inductor's vectorisation of the loop), and values with several readers are stored only above 100
 #: operations (inductor's CPU default is 50: the reverse-mode Jacobians' batch-first (R, S) gradients then get
 #: stored with stride S, read non-contiguously, which also turns the vectorisation off). Measured on the 1D
-#: step: docs/benchmarks.md, "Compiled planner: what each part buys". Also the graph pass :class:`._select_pushdown.SelectPushdown`
+#: step: docs/benchmarks.md, "Compiled planner: what each part buys". Also the graph pass
+#: :class:`._select_pushdown.SelectPushdown`
 #: (the step's entries read from where they are computed, not from the stacks the model's batch-first functions
 #: need: 3 loop nests per 1D step instead of 22; the same table).
 ENTRYWISE_OPTIONS: dict = {"force_pointwise_cat": False, "realize_cpu_opcount_threshold": 100, **pass_options()}
