@@ -116,3 +116,12 @@ def test_sweep_through_an_executor_takes_mpc_options(tmp_path):
     table = load_runs(tmp_path)
     assert set(table["planner.fallback_gain"]) == {2.0} and set(table["oracle_params"]) == {True}
     assert rows[0]["oracle_params"] is True
+
+
+def test_reproduce_takes_planner_options_and_refuses_bad_ones(tmp_path, capsys):
+    for opt, needle in (("no_such=1", "--planner-option no_such=1"), ("root_confidence=-1", "root_confidence")):
+        assert main(["reproduce", "--quick", "--only", "1d-process-noise", "--out", str(tmp_path / "r"),
+                     "--no-figures", "--no-progress", "--planner-option", opt]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "r").exists()  # refused before any work

@@ -336,3 +336,27 @@ def test_sweep_through_an_executor_gives_the_rows_of_the_plain_loop(tmp_path):
 
     table = load_runs(tmp_path / "ex_ukf")
     assert set(table["filter.class"]) == {"UKF"}
+
+
+def test_planner_options_reach_every_variant_of_their_kind_and_are_kept_in_the_manifest(tmp_path):
+    from torchbamdp.reproduce import with_planner_options
+
+    exp = _tiny_experiment((1.0,), mpc=True)
+    ablation = PlannerSpec("no-learn", "mcts", iterations=4, in_flight=2, dpw={"learn_in_search": False})
+    exp = Experiment(exp.name, exp.figure, exp.title, exp.cases, exp.planners + (ablation,), exp.comparisons)
+    got = with_planner_options(exp, {"mcts": {"exploration": 30.0, "learn_in_search": True}, "mpc": {"horizon": 5}})
+    specs = {s.label: s for s in got.planners}
+    assert dict(specs["MCTS n=4"].dpw) == {"exploration": 30.0, "learn_in_search": True}
+    assert dict(specs["no-learn"].dpw) == {"exploration": 30.0, "learn_in_search": False}  # the variant's own wins
+    assert dict(specs["MPC"].mpc) == {"horizon": 5} and specs["rollout"] == exp.planners[1]
+    with pytest.raises(ValueError, match="planner_options: planner 'rollout'"):
+        with_planner_options(exp, {"rollout": {"kp": 1.0}})
+    small = _tiny_experiment((1.0,), mpc=False)
+    a = reproduce(tmp_path / "a", only=[small], trials=2, steps=2, figures=False,
+                  planner_options={"mcts": {"exploration": 30.0}})
+    logs = sorted((tmp_path / "a" / "logs").rglob("*.mcap"))
+    cfgs = [tb.recording.read_run(p).config["planner"] for p in logs]
+    assert {c.get("exploration") for c in cfgs if c.get("class") == "MCTSDPW"} == {30.0}
+    assert a["ran"] == 2
+    with pytest.raises(ValueError, match="planner_options"):  # the folder was started with other options
+        reproduce(tmp_path / "a", only=[small], trials=2, steps=2, figures=False)

@@ -445,12 +445,14 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=_seed(), default=0, help="environment seed shared by every planner (default 0)")
     p.add_argument("--no-figures", action="store_true", help="do not draw the figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_planner_options(p)
 
 
 def _reproduce(args: argparse.Namespace) -> int:
     from .executors import make_executor
     from .reproduce import reproduce
 
+    popts = _planner_options(args, ["mcts", "mpc"])  # each option to the planner kinds whose config has it
     out = _out_root(args.out)
     if args.executor == "local" and (args.address is not None or args.num_cpus is not None):
         raise UsageError("--address and --num-cpus need --executor ray")
@@ -468,7 +470,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     res = reproduce(out, trials=args.trials, steps=args.steps, quick_mode=args.quick, only=args.only,
                     ablations=args.ablations, executor=ex, seed=args.seed, chunk=args.chunk,
                     figures=not args.no_figures, command="torchbamdp " + " ".join(sys.argv[1:]),
-                    progress=_message, on_task=on_task)
+                    progress=_message, on_task=on_task, planner_options=popts)
     _close_bars()
     print(f"report: {res['report']} ({res['ran']} tasks run, {res['skipped']} already complete, "
           f"{res['seconds']:.1f} s)")

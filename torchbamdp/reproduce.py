@@ -32,7 +32,7 @@ from .plots import format_p as _p
 from .executors import PARTIAL, Executor, LocalExecutor, PlannerSpec, Task, done_rows
 
 __all__ = ["Experiment", "EXPERIMENTS", "PAPER_EXPERIMENTS", "ABLATIONS", "VOI", "INFORMATION", "GROUPS", "experiment",
-           "build_tasks", "reproduce", "write_outputs", "render_report", "summarize_rows", "paired_rows"]
+           "build_tasks", "reproduce", "with_planner_options", "write_outputs", "render_report", "summarize_rows", "paired_rows"]
 
 PAPER_EXPERIMENTS = ("1d-process-noise", "1d-mass-uncertainty", "1d-l1-vs-l2", "pm-process-noise",
                      "pm-mass-uncertainty")
@@ -575,13 +575,42 @@ def write_outputs(out: Path, exp: Experiment, rows: Sequence[dict], *, seed: int
 
 # ----- the runner ------------------------------------------------------------------------------------------
 
+def with_planner_options(exp: Experiment, options: Mapping[str, Mapping[str, Any]]) -> Experiment:
+    """``exp`` with config fields set on every planner variant of the kinds named in ``options``
+    (``{"mcts": {"root_action": "prior_unless_better"}, "mpc": {...}}``). A field the variant sets itself (the
+    information ablation's ``learn_in_search``, say) keeps the variant's value, so the experiment's
+    comparisons stay what they are.
+
+    Raises:
+        ValueError: a planner kind that takes no config fields (``"rollout"``) or that no variant has.
+    """
+    if not options:
+        return exp
+    kinds = {s.planner for s in exp.planners}
+    specs = []
+    for s in exp.planners:
+        extra = options.get(s.planner)
+        if not extra:
+            specs.append(s)
+        elif s.planner == "mpc":
+            specs.append(replace(s, mpc={**dict(extra), **dict(s.mpc)}))
+        elif s.planner == "rollout":
+            raise ValueError(f"planner_options: planner 'rollout' takes no config fields, got {sorted(extra)}")
+        else:
+            specs.append(replace(s, dpw={**dict(extra), **dict(s.dpw)}))
+    unused = sorted(set(options) - kinds - {"mcts", "mpc"})
+    if unused:
+        raise ValueError(f"planner_options: expected planner kinds of the experiments (mcts, mpc), got {unused}")
+    return replace(exp, planners=tuple(specs))
+
+
 def _check_manifest(out: Path, settings: dict) -> None:
     f = out / "manifest.json"
-    keys = ("trials", "steps", "seed", "quick", "chunk")
+    keys = ("trials", "steps", "seed", "quick", "chunk", "planner_options")
     if f.is_file():
         old = json.loads(f.read_text())
         for k in keys:
-            if k in old and old[k] != settings[k]:
+            if old.get(k, {} if k == "planner_options" else settings[k]) != settings[k]:
                 raise ValueError(f"{k}: {out} was started with {k} = {old[k]!r}, this run asks for "
                                  f"{settings[k]!r}; rerun with the same value to resume, or use another --out")
     out.mkdir(parents=True, exist_ok=True)
@@ -594,7 +623,8 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
               only: Sequence[str | Experiment] | None = None, ablations: bool = False, executor: Executor | None = None,
               seed: int = 0, chunk: int | None = None, figures: bool = True, command: str = "",
               progress: Callable[[str], None] | None = None,
-              on_task: Callable[[int, int, Task, float], None] | None = None) -> dict:
+              on_task: Callable[[int, int, Task, float], None] | None = None,
+              planner_options: Mapping[str, Mapping[str, Any]] | None = None) -> dict:
     """Run the selected experiments into ``out`` (resumable) and write the CSVs, figures and ``report.md``.
 
     Args:
@@ -614,6 +644,10 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
         command: the command line, written into the report.
         progress: called with one-line messages (resumption, each finished task).
         on_task: called as ``on_task(done, total, task, seconds)`` after each task (progress bars).
+        planner_options: ``{planner: {field: value}}`` config fields for every variant of that planner kind
+            (``"mcts"``: :class:`~torchbamdp.planners.DPWConfig`, ``"mpc"``: ``MPCConfig``;
+            :func:`with_planner_options`), recorded in the manifest: a folder started with other options is
+            refused, not mixed.
 
     Returns: ``{"report": path, "ran": tasks run now, "skipped": tasks found complete, "seconds": wall time,
     "experiments": {name: {"summary", "paired", "figures", "seconds"}}}``.
@@ -638,10 +672,11 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
             raise ValueError(f"only: expected experiment names from {list(EXPERIMENTS) + list(GROUPS)}, got {n!r}")
     names = [n.name if isinstance(n, Experiment) else n for n in chosen]
     executor = executor or LocalExecutor()
+    popts = {k: dict(v) for k, v in (planner_options or {}).items() if v}
     settings = {"trials": trials, "steps": steps, "seed": seed, "quick": quick_mode, "chunk": chunk,
-                "executor": executor.name, "experiments": names, "command": command}
+                "executor": executor.name, "experiments": names, "command": command, "planner_options": popts}
+    exps = [with_planner_options(n if isinstance(n, Experiment) else experiment(n), popts) for n in chosen]
     _check_manifest(out, settings)
-    exps = [n if isinstance(n, Experiment) else experiment(n) for n in chosen]
     if quick_mode:
         exps = [quick(e) for e in exps]
     all_tasks = {e.name: build_tasks(e, trials=trials, steps=steps, seed=seed, chunk=chunk) for e in exps}
