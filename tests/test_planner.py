@@ -136,7 +136,9 @@ def test_rows_independent_of_batch_and_seed_deterministic():
 
 @pytest.mark.parametrize("W,extra", [(1, {}), (7, {}), (7, dict(action_proposal="policy_gaussian",
                                                                  rollout_mode="state", descent="torch")),
-                                     (7, dict(learn_in_search=False, reward_at="sample"))])
+                                     (7, dict(learn_in_search=False, reward_at="sample")),
+                                     (7, dict(root_prior="policy", root_action="prior_unless_better", root_crn=True,
+                                              root_search="sequential_halving", root_candidates=4))])
 def test_check_planner_on_mcts_and_rollout(W, extra):
     sc = tb.default_scenario("planar-manipulation")
     model = sc.make_model()
@@ -257,6 +259,9 @@ def test_w1_builds_the_tree_of_a_line_by_line_port_of_mcts_jl(name, cfg):
     ("double-integrator", DPWConfig.paper_1d(n_iterations=240, depth=6, simulations_in_flight=12)),
     ("planar-manipulation", DPWConfig.paper_planar(100, depth=4, simulations_in_flight=5)),
     ("diverging", DPWConfig.paper_1d(n_iterations=120, depth=5, simulations_in_flight=10)),
+    ("double-integrator", DPWConfig.paper_1d(n_iterations=150, depth=4, simulations_in_flight=12, root_crn=True,
+                                             action_proposal="policy_gaussian", root_search="sequential_halving",
+                                             root_candidates=6, root_action="prior_unless_better")),
 ])
 def test_numba_descents_give_bit_identical_plans_to_the_torch_reference(name, cfg):
     # The numba kernels (descents, with the child-choice draws made inside, the expansion's gathers and writes,

@@ -151,3 +151,35 @@ def test_common_random_numbers_pair_the_root_actions(descent):
             if one.numel() >= 2:
                 torch.testing.assert_close(q[one], q[one[:1]].expand(one.numel()), rtol=1e-9, atol=1e-6)
     assert spread[True] < 1e-9 < 1e-3 < spread[False]
+
+
+def test_sequential_halving_schedule():
+    from torchbamdp.planners.mcts_dpw import _halving_schedule
+
+    assert _halving_schedule(500, 16) == [(7, 16), (15, 8), (31, 4), (72, 2)]  # 112 + 120 + 124 + 144 = 500
+    for n, m in ((100, 16), (37, 5), (2000, 36), (10, 10), (3, 2)):
+        ph = _halving_schedule(n, m)
+        assert [r for _, r in ph] == [math.ceil(m / 2 ** p) for p in range(len(ph))]
+        used = sum(k * r for k, r in ph)
+        assert n - ph[-1][1] < used <= n
+
+
+def test_sequential_halving_gives_the_schedules_visits_and_keeps_the_best():
+    from torchbamdp.planners.mcts_dpw import _halving_schedule
+
+    sc, model, b = _setup(3)
+    n, m = 120, 8
+    cfg = DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=1, action_proposal="policy_gaussian",
+                             proposal_std=0.3, root_search="sequential_halving", root_candidates=m)
+    res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(4))
+    ph = _halving_schedule(n, m)
+    cum = [sum(k for k, _ in ph[:p + 1]) for p in range(len(ph))]
+    # a candidate dropped after phase p has cum[p] visits; the last two have cum[-1]
+    expect = sorted([cum[p] for p in range(len(ph)) for _ in range(ph[p][1] - (ph[p + 1][1] if p + 1 < len(ph)
+                                                                                else 0))])
+    for row in range(3):
+        nr = res.info["root_n"][row]
+        assert sorted(nr[:m].tolist()) == expect and int(nr[m:].sum()) == 0
+        last = (nr == cum[-1]).nonzero().squeeze(1)
+        best = last[res.info["root_q"][row, last].argmax()]
+        torch.testing.assert_close(res.action[row], res.info["root_actions"][row, best])

@@ -44,7 +44,7 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
                  terminal, reward, tval, parent, pslot, depth, n_nodes, n_edges,
                  keys, child_h0, it0, w, depth_max, widen_a, widen_s, log_n, n1, ka, ks, c, gamma, in_flight_rule,
                  path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, void, root_unreturned,
-                 propose, keys_w, w_full, act_h, actions, u_max):
+                 propose, keys_w, w_full, act_h, actions, u_max, root_force, root_fixed):
     """Run the w descents of a wave in each of the B trees, one after another within a tree.
 
     Tree arrays (flat over B * N1 nodes, mutated): visits, nact, vsum, vcnt, reward, tval (B*N1,) float64;
@@ -61,6 +61,9 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
     actions (B*N1, Ka, U) float64 of the new child = (2 u - 1) u_max (u_max (U,)), u =
     ``RowRNG(keys_w[b * w_full + j]).uniform(TAG_ACTIONS, wave), Ka, U)`` with act_h its tag key: the numbers of
     ``MCTSDPW._propose`` on descent j's stream (keys_w (B * w_full,) int64).
+    root_force (B, w) int64: the root action slot descent j must take (sequential halving), -1 for the UCB
+    choice; a forced slot that is not selectable (locked, or blocked by the in-flight rule) falls back to UCB.
+    root_fixed: the root's unlocked actions are fixed (no action widening at the root).
     """
     B = keys.shape[0]
     D = depth_max
@@ -89,7 +92,7 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
                     break
                 nb = visits[f]
                 na = nact[f]
-                if na < ka and na <= widen_a[int(nb)]:
+                if na < ka and na <= widen_a[int(nb)] and not (lv == 0 and root_fixed):
                     na = na + 1.0
                     nact[f] = na
                 ltn = log_n[int(nb)]
@@ -97,7 +100,15 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
                 a = -1
                 if in_flight_rule:
                     vhat = vsum[f] / max(vcnt[f], 1.0)
-                for s in range(int(na)):
+                if lv == 0 and root_force[b, j] >= 0:
+                    s = root_force[b, j]
+                    if s < int(na):
+                        a = s
+                        if in_flight_rule:
+                            nc = nchild[f, s]
+                            if nc > 0 and nchild_done[f, s] == 0 and not (nc < ks and nc <= widen_s[int(nsa[f, s])]):
+                                a = -1
+                for s in range(int(na) if a < 0 else 0):
                     nr = nsa[f, s]
                     q = qmean[f, s]
                     if in_flight_rule:
@@ -182,7 +193,7 @@ def warm_up() -> None:
                  np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.int64),
                  np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.int64),
                  np.zeros((1, 1), dtype=np.bool_), np.zeros((1, 1)), True, np.zeros(1, dtype=np.int64), 1, 0,
-                 np.zeros((2, 1, 1)), np.ones(1))
+                 np.zeros((2, 1, 1)), np.ones(1), np.full((1, 1), -1, dtype=np.int64), False)
     pf, pr = np.ones((1, 1, 1), dtype=np.int64), np.zeros((1, 1))
     used = backup_levels(pf, np.zeros((1, 1, 1)), np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1)), 3, pr)
     backup_scatter(pr, pf, np.zeros((1, 1, 1), dtype=np.int64), used, np.zeros((2, 1)), np.zeros((2, 1)),

@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, replace
 
-__all__ = ["DPWConfig", "ROOT_ACTION_RULES", "ROOT_PRIORS", "ACTION_PROPOSALS", "ROLLOUT_MODES", "DESCENT_KERNELS"]
+__all__ = ["DPWConfig", "ROOT_ACTION_RULES", "ROOT_PRIORS", "ROOT_SEARCHES", "ACTION_PROPOSALS", "ROLLOUT_MODES", "DESCENT_KERNELS"]
 
 ROOT_ACTION_RULES = ("max_q", "most_visited", "prior_unless_better")
 ROOT_PRIORS = ("none", "policy", "mpc")
+ROOT_SEARCHES = ("ucb", "sequential_halving")
 ACTION_PROPOSALS = ("uniform", "policy_first", "policy_gaussian")
 ROLLOUT_MODES = ("belief", "state")
 DESCENT_KERNELS = ("auto", "numba", "torch")
@@ -42,6 +43,16 @@ class DPWConfig:
             search that finds nothing significant acts like its prior, so noisy Q estimates cannot make a good
             prior worse by the arg-max over ~36 candidates (the winner's curse of ``"max_q"``).
         root_confidence: z of ``"prior_unless_better"`` (2.0 by default: one-sided ~2.3% per candidate).
+        root_search: ``"ucb"`` (default: the root chooses like every node, by UCB with action widening) or
+            ``"sequential_halving"``: the root's first ``root_candidates`` actions (the proposal rule's draws,
+            slot 0 the prior's) are all unlocked at once and raced by sequential halving (Karnin, Koren, Somekh,
+            ICML 2013, the root search of Danihelka, Guez, Schrittwieser, Silver, ICLR 2022, "Policy improvement
+            by planning with Gumbel"; with candidates sampled from the prior their Gumbel scores are all equal,
+            so the race is decided by Q): ceil(log2 m) phases, each giving every remaining candidate the same
+            number of simulations (the budget split evenly over the phases), then keeping the better half by
+            Q. The survivor is the action (with ``"prior_unless_better"``: the survivor only when it beats the
+            prior with confidence). Below the root the search is DPW as usual.
+        root_candidates: m of ``"sequential_halving"`` (default 16, at most ``action_slots``).
         root_crn: False (default). True: common random numbers at the root: the k-th child of every root
             action is generated (G: the sampled state and parameters, process and measurement noise) and rolled
             out on the same draws of its tree, whatever the descent or wave that creates it, so the root
@@ -146,6 +157,8 @@ class DPWConfig:
     root_confidence: float = 2.0
     root_prior: str = "none"
     root_crn: bool = False
+    root_search: str = "ucb"
+    root_candidates: int = 16
     rollout_kp: float | tuple[float, ...] = 4.0
     rollout_kd: float | tuple[float, ...] = 0.0
     rollout_depth: int | None = None
@@ -183,6 +196,11 @@ class DPWConfig:
         if isinstance(self.root_confidence, bool) or not isinstance(self.root_confidence, (int, float)) \
                 or not math.isfinite(self.root_confidence) or self.root_confidence < 0:
             bad("root_confidence", "a finite number >= 0 (standard errors)")
+        if self.root_search not in ROOT_SEARCHES:
+            bad("root_search", f"one of {ROOT_SEARCHES}")
+        if isinstance(self.root_candidates, bool) or not isinstance(self.root_candidates, int) \
+                or self.root_candidates < 2:
+            bad("root_candidates", "an integer >= 2")
         if not isinstance(self.root_crn, bool):
             bad("root_crn", "True or False")
         if self.root_prior not in ROOT_PRIORS:

@@ -67,6 +67,27 @@ def _uniform_tags(rng: RowRNG, tags: list[tuple[int, ...]], n: int, dtype) -> Te
     return _srl(_mix(base.unsqueeze(2) + idx), 11).to(dtype) * (2.0 ** -53)
 
 
+def _halving_schedule(n: int, m: int) -> list[tuple[int, int]]:
+    """Sequential halving of n simulations over m root candidates (Karnin et al., ICML 2013; the root search
+    of Danihelka et al., ICLR 2022): ceil(log2 m) phases of (visits per candidate k_p, candidates r_p), r_0 = m
+    halved (rounded up) each phase, k_p = max(1, floor(n / (phases r_p))); the last phase takes what is left of
+    n (so at most r_last - 1 simulations go unused). Identical for every row."""
+    P = max(1, math.ceil(math.log2(m))) if m > 1 else 1
+    out, r, used = [], m, 0
+    for p in range(P):
+        k = max(1, n // (P * r))
+        if p == P - 1:
+            k = max(1, (n - used) // r)
+        if used + k * r > n:
+            k = (n - used) // r
+            if k <= 0:
+                break
+        out.append((k, r))
+        used += k * r
+        r = max(1, math.ceil(r / 2))
+    return out
+
+
 @dataclass
 class SearchTree:
     """Working storage of B search trees, flat over B * N1 nodes (N1 = n + 2; the last node of each tree is a
@@ -473,25 +494,33 @@ class MCTSDPW:
 
     # ---------------------------------------------------------------------------------------------- search
     def _descend(self, tree: SearchTree, rng: RowRNG, it: int, w: int, tables: tuple[Tensor, Tensor, Tensor],
-                 root_unreturned: Tensor, in_flight: bool, rng_w: RowRNG, wave_no: int) -> Wave:
+                 root_unreturned: Tensor, in_flight: bool, rng_w: RowRNG, wave_no: int,
+                 root_force: Tensor | None = None) -> Wave:
         """Selection and widening of one wave: w descents per tree, one after another, new children allocated
         (their beliefs are computed by :meth:`_expand`). Descent j draws its child choices from ``rng`` at the tag
         ``(_TAG_CHILD, it + j)`` (uniform (B, D), one per level). The numba kernel also draws the new children's
         uniform candidate actions (:meth:`_kernel_proposes`; descent j's stream of ``rng_w``, the tag
-        ``(_TAG_ACTIONS, wave_no)``: the numbers :meth:`_propose` draws in :meth:`_expand` otherwise)."""
+        ``(_TAG_ACTIONS, wave_no)``: the numbers :meth:`_propose` draws in :meth:`_expand` otherwise).
+        ``root_force`` (B, w) int64: the root slot each descent must take (sequential halving; -1: UCB)."""
         kernel = self._kernel(tree.mean.device)
         if kernel is not None:
             return self._descend_numba(kernel, tree, rng, it, w, tables, root_unreturned, in_flight, rng_w,
-                                       wave_no)
+                                       wave_no, root_force)
         pick = _uniform_tags(rng, [(_TAG_CHILD, it + j) for j in range(w)], self.config.depth,
                              tree.mean.dtype)  # (B, w, D)
-        return self._descend_torch(tree, pick, tables, root_unreturned, in_flight)
+        return self._descend_torch(tree, pick, tables, root_unreturned, in_flight, root_force)
 
     def _descend_numba(self, kernel, tree: SearchTree, rng: RowRNG, it: int, w: int, tables,
-                       root_unreturned: Tensor, in_flight: bool, rng_w: RowRNG, wave_no: int) -> Wave:
+                       root_unreturned: Tensor, in_flight: bool, rng_w: RowRNG, wave_no: int,
+                       root_force: Tensor | None = None) -> Wave:
         cfg = self.config
         t = tree
         B, D = t.n_nodes.shape[0], cfg.depth
+        if root_force is None:
+            free = t.__dict__.setdefault("_root_free", {})
+            root_force = free.get(w)
+            if root_force is None:
+                root_force = free[w] = torch.full((B, w), -1, dtype=torch.int64)
         out = t.wave_buffers(w, D)
         Ka, Ks = t.nsa.shape[1], t.child_tab.shape[1]
         tab = t.numpy_tables(tables)
@@ -499,7 +528,8 @@ class MCTSDPW:
         kernel.descend_wave(*t.numpy_views(), rng.keys.numpy(), _CHILD_H0, it, w, D, *tab, t.n1, Ka, Ks,
                             float(cfg.exploration), float(cfg.discount), in_flight, *out[1], root_unreturned.numpy(),
                             self._kernel_proposes(t), kw.numpy(), kw.shape[0] // B,
-                            _tag_key((_TAG_ACTIONS, wave_no)), t.numpy_view("actions"), t.u_max_np(self.model.u_max))
+                            _tag_key((_TAG_ACTIONS, wave_no)), t.numpy_view("actions"), t.u_max_np(self.model.u_max),
+                            root_force.numpy(), cfg.root_search == "sequential_halving")
         # (uniform proposals of a float64 tree: ``_kernel_proposes``; otherwise the kernel only allocates)
         return out[0]
 
@@ -511,7 +541,7 @@ class MCTSDPW:
             and self.model.u_max.dtype == torch.float64 and self._kernel(tree.mean.device) is not None))
 
     def _descend_torch(self, tree: SearchTree, pick: Tensor, tables, root_unreturned: Tensor,
-                       in_flight: bool) -> Wave:
+                       in_flight: bool, root_force: Tensor | None = None) -> Wave:
         """The reference: the same descents as tensor operations over the B trees, one level at a time."""
         cfg = self.config
         t = tree
@@ -545,7 +575,8 @@ class MCTSDPW:
                 nb = t.visits[f]
                 nbi = nb.long()
                 na = t.nact[f]
-                na = na + (active & (na < Ka) & (na <= widen_a[nbi]))
+                fixed = level == 0 and cfg.root_search == "sequential_halving"  # no widening at the root
+                na = na + (active & (na < Ka) & (na <= widen_a[nbi]) & (not fixed))
                 t.nact[f] = na
                 qrow = t.qmean[f]
                 nrow = t.nsa[f]
@@ -561,6 +592,10 @@ class MCTSDPW:
                 ucb = torch.where(plain, qrow, qrow + c * torch.sqrt(ltn / nrow))
                 ucb = torch.where(usable, ucb, neg_inf)
                 a = torch.argmax(ucb, dim=1)
+                if level == 0 and root_force is not None:  # a forced slot that is selectable, else UCB
+                    fs = root_force[:, j]
+                    okf = (fs >= 0) & usable.gather(1, fs.clamp_min(0).unsqueeze(1)).squeeze(1)
+                    a = torch.where(okf, fs, a)
                 if in_flight:
                     stuck = active & ~usable.any(1)
                     dead = dead | stuck
@@ -930,6 +965,12 @@ class MCTSDPW:
                                             -1 - _TAG_ROOT_VALUE)
             tree.vcnt[base] = 1.0
 
+        halving = cfg.root_search == "sequential_halving"
+        if halving:  # all m candidates unlocked at once; the schedule says which one each descent takes
+            m = min(cfg.root_candidates, Ka, n_iter)
+            tree.nact[base] = float(m)
+            alive = torch.arange(m, dtype=torch.int64, device=dev).repeat(B, 1)  # (B, r) slots still in the race
+            phases, ph, ph_left = _halving_schedule(n_iter, m), 0, None
         it = wave_no = 0
         void = torch.zeros(B, dtype=torch.int64, device=dev)
         unreturned = []
@@ -939,15 +980,36 @@ class MCTSDPW:
             w = min(W, n_iter - it)
             if cfg.wave_growth is not None:  # waves that grow with the completed simulations (DPWConfig)
                 w = min(w, max(1, int(cfg.wave_growth * it)))
+            force = None
+            if halving:
+                if ph_left is None:  # a phase starts: k_p visits for each of the r_p candidates, round-robin
+                    if ph == len(phases):
+                        break
+                    ph_left, ph_pos = phases[ph][0] * phases[ph][1], 0
+                r = alive.shape[1]
+                w = min(w, ph_left)
+                force = alive[:, (ph_pos + torch.arange(w, device=dev)) % r]  # (B, w)
+                ph_pos += w
+                ph_left -= w
             root_un = torch.zeros(B, Ka, dtype=dt, device=dev)
-            wave = self._descend(tree, rng, it, w, tables, root_un, in_flight, rng_w, wave_no)
+            wave = self._descend(tree, rng, it, w, tables, root_un, in_flight, rng_w, wave_no, force)
             leaf_q = self._expand(tree, wave, rng_w, wave_no, rng.keys if cfg.root_crn else None)
             self._backup(tree, wave, leaf_q, in_flight)
             void += wave.void.sum(1)
             unreturned.append(root_un)
             it += w
             wave_no += 1
-        out = self._result(tree, belief, it, void, torch.stack(unreturned, 1), t_start, return_tree)
+            if halving and ph_left == 0:  # the phase is complete: keep the better half by Q
+                keep = phases[ph + 1][1] if ph + 1 < len(phases) else 1
+                q = tree.qmean[base].gather(1, alive)
+                order = torch.sort(-q, dim=1, stable=True).indices[:, :keep]
+                alive = alive.gather(1, order)
+                ph, ph_left = ph + 1, None
+        survivor = None
+        if halving:  # the best remaining candidate (one after the last phase; more if stopped early)
+            q = tree.qmean[base].gather(1, alive)
+            survivor = alive.gather(1, q.argmax(1, keepdim=True)).squeeze(1)
+        out = self._result(tree, belief, it, void, torch.stack(unreturned, 1), t_start, return_tree, survivor)
         if prior_action is not None:
             out.info["prior_action"] = prior_action
         if not return_tree:  # the result holds no view of the tree: keep it for the next call
@@ -992,7 +1054,7 @@ class MCTSDPW:
         return torch.where(ok.any(1), pick, torch.zeros_like(pick)), se
 
     def _result(self, tree: SearchTree, belief: Belief, it: int, void: Tensor, unreturned: Tensor, t_start: float,
-                return_tree: bool) -> PlanResult:
+                return_tree: bool, survivor: Tensor | None = None) -> PlanResult:
         cfg, t = self.config, tree
         B, U = belief.batch_size, self.model.u_dim
         dt, dev = belief.dtype, belief.device
@@ -1003,7 +1065,12 @@ class MCTSDPW:
         rn = t.ndone[r_f].long()
         unlocked = slots < t.nact[r_f].unsqueeze(1)
         visited = unlocked & (rn > 0)
-        if cfg.root_action == "prior_unless_better":
+        if survivor is not None:  # sequential halving: its survivor (against the prior, under the keep rule)
+            best = survivor
+            if cfg.root_action == "prior_unless_better":
+                only = slots.unsqueeze(0) == survivor.unsqueeze(1)
+                best, se = self._prior_unless_better(rq, t.ndone[r_f], t.rq2, visited & (only | (slots == 0)))
+        elif cfg.root_action == "prior_unless_better":
             best, se = self._prior_unless_better(rq, t.ndone[r_f], t.rq2, visited)
         else:
             score = rq if cfg.root_action == "max_q" else rn.to(dt)
