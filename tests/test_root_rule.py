@@ -183,3 +183,28 @@ def test_sequential_halving_gives_the_schedules_visits_and_keeps_the_best():
         last = (nr == cum[-1]).nonzero().squeeze(1)
         best = last[res.info["root_q"][row, last].argmax()]
         torch.testing.assert_close(res.action[row], res.info["root_actions"][row, best])
+
+
+def test_presets_are_named_by_the_model_not_guessed_from_its_shapes():
+    from torchbamdp.experiments import make_planner
+    from torchbamdp.models import LinearGaussianModel, PlanarManipulation
+    from torchbamdp.planners.presets import preset_for
+
+    one = tb.default_scenario().make_model()
+    planar = tb.default_scenario("planar-manipulation").make_model()
+    assert preset_for(one).dpw == DPWConfig.paper_1d() and preset_for(planar).dpw == DPWConfig.paper_planar()
+    assert make_planner("mpc", planar).config.fallback_gain == 8.0 and make_planner("rollout", one).kp.tolist() == [4.0]
+
+    class TwoActuators(PlanarManipulation):  # a user's two-actuator model that names no preset
+        table_i_preset = None
+
+    user = TwoActuators()
+    with pytest.warns(UserWarning, match="TwoActuators names no Table I preset"):
+        pl = make_planner("mcts", user, iterations=10)
+    assert pl.config.exploration == DPWConfig.paper_1d().exploration  # the generic preset, not the planar one
+
+    class Bad(PlanarManipulation):
+        table_i_preset = "3d"
+
+    with pytest.raises(ValueError, match="Bad.table_i_preset: expected one of"):
+        make_planner("mcts", Bad(), iterations=10)

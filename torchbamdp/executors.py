@@ -62,12 +62,13 @@ class PlannerSpec:
         """The planner for ``scenario`` (built on the scenario's model, or on the planner model's options)."""
         from .experiments import make_planner
         from .planners.mpc import MPC, MPCConfig
+        from .planners.presets import preset_for
 
         sc = scenario if self.planner_model_options is None else \
             scenario.replace(model_options={**dict(scenario.model_options), **dict(self.planner_model_options)})
         model = sc.make_model()
         if self.planner == "mpc":
-            return MPC(model, MPCConfig(**{"fallback_gain": 8.0 if model.u_dim > 1 else 4.0, **dict(self.mpc)}))
+            return MPC(model, MPCConfig(**{"fallback_gain": preset_for(model).gain, **dict(self.mpc)}))
         return make_planner(self.planner, model, iterations=self.iterations, in_flight=self.in_flight,
                             filter=sc.make_filter(model), **dict(self.dpw))
 

@@ -17,6 +17,7 @@ from .models.base import Model
 from .planners.dpw_config import DPWConfig
 from .planners.mcts_dpw import MCTSDPW
 from .planners.mpc import MPC, MPCConfig
+from .planners.presets import preset_for
 from .planners.rollout import PositionController
 from .paper import PAPER_X
 from .scenarios import Scenario, default_scenario
@@ -51,7 +52,9 @@ def default_in_flight(n_iterations: int) -> int:
 def make_planner(name: str, model: Model, *, iterations: int | None = None, in_flight: int | None = None,
                  filter: Any = None, rollout_policy=None,
                  **changes) -> Any:
-    """A planner by name for ``model``, with the paper's preset for the model (Table I).
+    """A planner by name for ``model``, with the paper's preset for the model (Table I): the one its class names
+    (``Model.table_i_preset``, :func:`~torchbamdp.planners.presets.preset_for`; none: the generic preset and a
+    warning).
 
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
     ``in_flight`` sets ``simulations_in_flight`` (default: :func:`default_in_flight`, the batched mode; 1 is exact).
@@ -64,22 +67,24 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     :class:`MPCConfig` fields for ``mpc`` (``planners.options.planner_changes`` converts them from text);
     the roll-out controller takes none.
     """
-    planar = model.u_dim > 1
     for opt, v in (("iterations", iterations), ("in_flight", in_flight)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise ValueError(f"{opt}: expected an integer >= 1 or None (the preset), got {v!r}")
+    if name not in PLANNERS:
+        raise ValueError(f"planner: expected one of {PLANNERS}, got {name!r}")
+    preset = preset_for(model)
     if name == "mcts":
-        cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
+        cfg = preset.dpw
         n = cfg.n_iterations if iterations is None else iterations
         w = in_flight if in_flight is not None else default_in_flight(n)
         return MCTSDPW(model, cfg.replace(n_iterations=n, simulations_in_flight=w, **changes), filter=filter,
                        rollout_policy=rollout_policy)
     if name == "mpc":
-        return MPC(model, MPCConfig(**{"fallback_gain": 8.0 if planar else 4.0, **changes}))
+        return MPC(model, MPCConfig(**{"fallback_gain": preset.gain, **changes}))
     if name == "rollout":
         if changes:
             raise ValueError(f"planner 'rollout' takes no config fields, got {', '.join(sorted(changes))}")
-        return rollout_policy if rollout_policy is not None else PositionController(model, 8.0 if planar else 4.0)
+        return rollout_policy if rollout_policy is not None else PositionController(model, preset.gain)
     raise ValueError(f"planner: expected one of {PLANNERS}, got {name!r}")
 
 
@@ -331,11 +336,11 @@ def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight
     tasks, meta = [], []
     for ci, case in enumerate(sweep.cases):
         sc = _case_scenario(case, filter, param_form)
-        planar = sc.make_model().u_dim > 1
+        preset = preset_for(sc.make_model())
         for pname in sweep.planners:
             for n in (sweep.iterations if pname == "mcts" else (None,)):
                 if pname == "mcts":
-                    n_eff = n or (DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()).n_iterations
+                    n_eff = n or preset.dpw.n_iterations
                     label = f"mcts n={n_eff}"
                 else:
                     n_eff, label = None, pname

@@ -31,6 +31,7 @@ class Pendulum(Model):
     """
 
     state_names = ("theta", "omega")
+    table_i_preset = "1d"  # plan with Table I's 1D settings (planners.presets); None would warn
     param_names = ("length",)
     action_names = ("torque",)
     observation_names = ("theta",)

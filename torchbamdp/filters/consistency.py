@@ -91,7 +91,9 @@ def consistency(scenario, filter: GaussianFilter | str | None = None, *, trials:
         filt = filter
         model = filt.model
     if policy is None:
-        policy = PositionController(model, 8.0 if model.u_dim > 1 else 4.0)
+        from ..planners.presets import preset_for
+
+        policy = PositionController(model, preset_for(model).gain)
     B = int(trials)
     T = scenario.steps if steps is None else int(steps)
     if B < 1 or T < 1:

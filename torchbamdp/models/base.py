@@ -60,6 +60,9 @@ class Model(nn.Module, abc.ABC):
     * ``constant_observation_jacobian = True`` declares that ``observe`` is affine in s with a constant
       matrix; the EKF then takes that Jacobian once from autograd and caches it (and, when it picks states,
       as the 1D H = [I, 0] does, the filters index instead of multiplying).
+    * ``table_i_preset`` names the planner settings of Table I the model plans with (``"1d"`` or ``"planar"``:
+      :func:`torchbamdp.planners.presets.preset_for`); ``None`` (a user's model that names none) gets the
+      generic preset with a warning.
     * Optional: ``dynamics_and_jacobian(s, u)`` may return ``(dynamics(s, u) (B, S), d dynamics / ds (B, S, S))``
       computed in closed form; the default returns ``None`` and the EKF and IEKF take the Jacobian from
       autograd. A model writes it only where autograd's per-call overhead matters (the 1D double
@@ -75,6 +78,7 @@ class Model(nn.Module, abc.ABC):
     action_names: ClassVar[tuple[str, ...]] = ()
     observation_names: ClassVar[tuple[str, ...]] = ()
     constant_observation_jacobian: ClassVar[bool] = False
+    table_i_preset: ClassVar[str | None] = None
     param_form: str = "direct"
 
     # buffers (declared for type checkers)

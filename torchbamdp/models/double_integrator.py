@@ -43,6 +43,7 @@ class DoubleIntegrator1D(InverseParams, Model):
     """
 
     state_names = ("v", "p")
+    table_i_preset = "1d"
     param_names = ("m",)
     action_names = ("f",)
     observation_names = ("v", "p")

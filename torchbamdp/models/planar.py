@@ -51,6 +51,7 @@ class PlanarManipulation(InverseParams, Model):
     """
 
     state_names = ("p_x", "p_y", "theta", "v_x", "v_y", "omega")
+    table_i_preset = "planar"
     param_names = ("m", "mu_v", "J", "r_x", "r_y")
     action_names = ("F_x", "F_y", "T")
     observation_names = ("p_x", "p_y", "theta", "v_x", "v_y", "omega", "a_x", "a_y", "alpha")

@@ -22,7 +22,9 @@ def make_policy(name: str, model: Model, **params):
     if name not in POLICIES:
         raise ValueError(f"policy: expected one of {sorted(POLICIES)}, got {name!r}")
     if name == "position" and "kp" not in params:
-        params["kp"] = 8.0 if model.u_dim > 1 else 4.0
+        from ..planners.presets import preset_for
+
+        params["kp"] = preset_for(model).gain
     return POLICIES[name](model, **params)
 
 
