@@ -1,16 +1,19 @@
 """Does the search improve on its prior policy? Paired closed loops of a prior policy alone, CE-MPC and MCTS-DPW
-variants that use that policy (1D, ``default_scenario``: the EKF on 1/m), every planner on the same trials.
+variants that use that policy (``default_scenario(--model)``), every planner on the same trials.
 
     python scripts/policy_improvement.py --sigma 1.0 --iterations 500 --trials 30 --steps 100 \
         --gains docs/gains/1d_tuned-belief-feedback_sigma1.json --save docs/data/policy_improvement/sigma1_n500.json
 
-Variants (``--variants``; every MCTS variant: ``DPWConfig.paper_1d`` at n = ``--iterations``, the default W,
+Variants (``--variants``; every MCTS variant: the model's Table I preset at n = ``--iterations``, the default W,
 the prior policy as roll-out policy):
 
 - ``mpc``: the certainty-equivalent MPC (``make_planner("mpc")``); ``policy``: the prior policy alone;
 - ``pg``: policy-centred proposals (``policy_gaussian``), the arg-max Q root rule (the paper's);
 - ``pg-keep``: the same search, ``root_action="prior_unless_better"`` (z = ``--z``);
-- ``pg-mpc-keep``: as ``pg-keep`` with CE-MPC's action as the root's first candidate (``root_prior="mpc"``).
+- ``pg-mpc-keep``: as ``pg-keep`` with CE-MPC's action as the root's first candidate (``root_prior="mpc"``);
+- ``pg-crn-keep``: ``pg-keep`` with common random numbers at the root (``root_crn``);
+- ``pg-sh``: sequential halving over 16 root candidates (``root_search="sequential_halving"``) with root CRN;
+- ``pg-sh-keep``: ``pg-sh`` under the keep-the-prior rule.
 
 ``--save FILE`` writes every variant's per-trial totals after each variant (a stopped run keeps what it
 finished); ``--load FILE`` adds the variants of an earlier run with the same settings. Prints each variant's
@@ -33,7 +36,7 @@ from torchbamdp.analysis import paired_difference
 from torchbamdp.experiments import make_planner
 from torchbamdp.tuning import load_policy
 
-VARIANTS = ("mpc", "policy", "pg", "pg-keep", "pg-mpc-keep")
+VARIANTS = ("mpc", "policy", "pg", "pg-keep", "pg-mpc-keep", "pg-crn-keep", "pg-sh", "pg-sh-keep")
 
 
 def make(variant: str, model, policy, n: int, z: float):
@@ -42,16 +45,21 @@ def make(variant: str, model, policy, n: int, z: float):
     if variant == "policy":
         return policy
     changes = {"action_proposal": "policy_gaussian"}
-    if variant in ("pg-keep", "pg-mpc-keep"):
+    if variant.endswith("-keep"):
         changes.update(root_action="prior_unless_better", root_confidence=z)
     if variant == "pg-mpc-keep":
         changes["root_prior"] = "mpc"
+    if "crn" in variant or "sh" in variant:
+        changes["root_crn"] = True
+    if "sh" in variant:
+        changes.update(root_search="sequential_halving", root_candidates=16)
     return make_planner("mcts", model, iterations=n, rollout_policy=policy, **changes)
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--variants", nargs="*", default=["mpc", "policy", "pg", "pg-keep", "pg-sh-keep"], choices=VARIANTS)
+    ap.add_argument("--model", default="double-integrator", help="a built-in model name")
     ap.add_argument("--sigma", type=float, default=1.0, help="process noise std")
     ap.add_argument("--iterations", type=int, default=500)
     ap.add_argument("--trials", type=int, default=30)
@@ -63,8 +71,10 @@ def main(argv=None) -> None:
     ap.add_argument("--load", nargs="*", default=[])
     a = ap.parse_args(argv)
     settings = {k: getattr(a, k) for k in ("sigma", "iterations", "trials", "steps", "seed", "z", "gains")}
+    if a.model != "double-integrator":
+        settings["model"] = a.model
     torch.set_num_threads(1)
-    sc = tb.default_scenario().replace(process_noise_std=a.sigma)
+    sc = tb.default_scenario(a.model).replace(process_noise_std=a.sigma)
     model = sc.make_model()
     policy = load_policy(a.gains, model)
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
@@ -87,7 +97,7 @@ def main(argv=None) -> None:
             Path(a.save).parent.mkdir(parents=True, exist_ok=True)
             Path(a.save).write_text(json.dumps(out, indent=1))
     tot = {v: r["totals"] for v, r in out["variants"].items()}
-    print(f"\n1D sigma {a.sigma}, n = {a.iterations}, {a.trials} paired trials x {a.steps} steps, seed {a.seed}")
+    print(f"\n{a.model} sigma {a.sigma}, n = {a.iterations}, {a.trials} paired trials x {a.steps} steps, seed {a.seed}")
     for ref in ("policy", "mpc"):
         if ref not in tot:
             continue
