@@ -262,6 +262,8 @@ def test_w1_builds_the_tree_of_a_line_by_line_port_of_mcts_jl(name, cfg):
     ("double-integrator", DPWConfig.paper_1d(n_iterations=150, depth=4, simulations_in_flight=12, root_crn=True,
                                              action_proposal="policy_gaussian", root_search="sequential_halving",
                                              root_candidates=6, root_action="prior_unless_better")),
+    ("double-integrator", DPWConfig.paper_1d(n_iterations=150, depth=4, simulations_in_flight=8, exploration=1.0,
+                                             q_normalization="min_max")),
 ])
 def test_numba_descents_give_bit_identical_plans_to_the_torch_reference(name, cfg):
     # The numba kernels (descents, with the child-choice draws made inside, the expansion's gathers and writes,

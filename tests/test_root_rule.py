@@ -208,3 +208,25 @@ def test_presets_are_named_by_the_model_not_guessed_from_its_shapes():
 
     with pytest.raises(ValueError, match="Bad.table_i_preset: expected one of"):
         make_planner("mcts", Bad(), iterations=10)
+
+
+def test_normalised_q_makes_the_search_invariant_to_the_reward_scale():
+    # Rewards x 4 (exact in binary floating point): with Q normalised by its min and max at each node the trees
+    # are the same bit for bit; with raw Q and the same c they are not.
+    from torchbamdp.models import DoubleIntegrator1D
+
+    class Scaled(DoubleIntegrator1D):
+        def reward(self, s, u):
+            return 4.0 * super().reward(s, u)
+
+    sc, model, b = _setup(2)
+    scaled = sc.replace(model=Scaled).make_model()
+    out = {}
+    for norm, c in (("min_max", 1.0), ("none", 300.0)):
+        cfg = DPWConfig.paper_1d(n_iterations=150, simulations_in_flight=5, q_normalization=norm, exploration=c)
+        for name, m in (("plain", model), ("scaled", scaled)):
+            out[norm, name] = MCTSDPW(m, cfg).plan(b, generator=torch.Generator().manual_seed(7))
+    a, s = out["min_max", "plain"], out["min_max", "scaled"]
+    assert torch.equal(a.info["root_n"], s.info["root_n"]) and torch.equal(a.action, s.action)
+    torch.testing.assert_close(4.0 * a.value, s.value, rtol=1e-12, atol=0)
+    assert not torch.equal(out["none", "plain"].info["root_n"], out["none", "scaled"].info["root_n"])

@@ -44,7 +44,7 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
                  terminal, reward, tval, parent, pslot, depth, n_nodes, n_edges,
                  keys, child_h0, it0, w, depth_max, widen_a, widen_s, log_n, n1, ka, ks, c, gamma, in_flight_rule,
                  path_f, path_s, path_r, exp_level, exp_f, exp_slot, new_f, void, root_unreturned,
-                 propose, keys_w, w_full, act_h, actions, u_max, root_force, root_fixed):
+                 propose, keys_w, w_full, act_h, actions, u_max, root_force, root_fixed, q_minmax):
     """Run the w descents of a wave in each of the B trees, one after another within a tree.
 
     Tree arrays (flat over B * N1 nodes, mutated): visits, nact, vsum, vcnt, reward, tval (B*N1,) float64;
@@ -64,6 +64,8 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
     root_force (B, w) int64: the root action slot descent j must take (sequential halving), -1 for the UCB
     choice; a forced slot that is not selectable (locked, or blocked by the in-flight rule) falls back to UCB.
     root_fixed: the root's unlocked actions are fixed (no action widening at the root).
+    q_minmax: UCB on Q normalised to [0, 1] by the min and max over the node's selectable actions with a value
+    (``DPWConfig.q_normalization="min_max"``; 0 when they are all equal, 1 for an action without one).
     """
     B = keys.shape[0]
     D = depth_max
@@ -108,6 +110,21 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
                             nc = nchild[f, s]
                             if nc > 0 and nchild_done[f, s] == 0 and not (nc < ks and nc <= widen_s[int(nsa[f, s])]):
                                 a = -1
+                lo = math.inf
+                hi = -math.inf
+                if q_minmax and a < 0:  # the range of the values the UCB below sees
+                    for s in range(int(na)):
+                        nr = nsa[f, s]
+                        q = qmean[f, s]
+                        if in_flight_rule:
+                            nc = nchild[f, s]
+                            if nc > 0 and nchild_done[f, s] == 0 and not (nc < ks and nc <= widen_s[int(nr)]):
+                                continue
+                            if ndone[f, s] == 0.0 and nr > 0.0:
+                                q = vhat
+                        if ndone[f, s] > 0.0 or nr > 0.0:
+                            lo = min(lo, q)
+                            hi = max(hi, q)
                 for s in range(int(na) if a < 0 else 0):
                     nr = nsa[f, s]
                     q = qmean[f, s]
@@ -117,6 +134,13 @@ def descend_wave(visits, nact, qmean, nsa, ndone, vsum, vcnt, nchild, nchild_don
                             continue  # may not widen and every child is in flight: not selectable
                         if ndone[f, s] == 0.0 and nr > 0.0:
                             q = vhat
+                    if q_minmax:
+                        if ndone[f, s] == 0.0 and nr == 0.0:
+                            q = 1.0
+                        elif hi > lo:
+                            q = (q - lo) / (hi - lo)
+                        else:
+                            q = 0.0
                     if c > 0 and not (nr == 0.0 and ltn <= 0.0):
                         u = q + c * math.sqrt(ltn / nr)
                     else:
@@ -193,7 +217,7 @@ def warm_up() -> None:
                  np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.int64),
                  np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.int64),
                  np.zeros((1, 1), dtype=np.bool_), np.zeros((1, 1)), True, np.zeros(1, dtype=np.int64), 1, 0,
-                 np.zeros((2, 1, 1)), np.ones(1), np.full((1, 1), -1, dtype=np.int64), False)
+                 np.zeros((2, 1, 1)), np.ones(1), np.full((1, 1), -1, dtype=np.int64), False, False)
     pf, pr = np.ones((1, 1, 1), dtype=np.int64), np.zeros((1, 1))
     used = backup_levels(pf, np.zeros((1, 1, 1)), np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1)), 3, pr)
     backup_scatter(pr, pf, np.zeros((1, 1, 1), dtype=np.int64), used, np.zeros((2, 1)), np.zeros((2, 1)),

@@ -5,11 +5,12 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, replace
 
-__all__ = ["DPWConfig", "ROOT_ACTION_RULES", "ROOT_PRIORS", "ROOT_SEARCHES", "ACTION_PROPOSALS", "ROLLOUT_MODES", "DESCENT_KERNELS"]
+__all__ = ["DPWConfig", "ROOT_ACTION_RULES", "ROOT_PRIORS", "ROOT_SEARCHES", "Q_NORMALIZATIONS", "ACTION_PROPOSALS", "ROLLOUT_MODES", "DESCENT_KERNELS"]
 
 ROOT_ACTION_RULES = ("max_q", "most_visited", "prior_unless_better")
 ROOT_PRIORS = ("none", "policy", "mpc")
 ROOT_SEARCHES = ("ucb", "sequential_halving")
+Q_NORMALIZATIONS = ("none", "min_max")
 ACTION_PROPOSALS = ("uniform", "policy_first", "policy_gaussian")
 ROLLOUT_MODES = ("belief", "state")
 DESCENT_KERNELS = ("auto", "numba", "torch")
@@ -23,6 +24,12 @@ class DPWConfig:
         n_iterations: simulations per tree and planning call (n). Default 2000 (Table I, 1D).
         depth: maximum tree depth (d of MCTS.jl; at depth 0 a simulation returns 0). Default 20.
         exploration: UCB constant c in Q + c sqrt(log N(b) / N(b, a)). Default 300 (1D).
+        q_normalization: ``"none"`` (default, the paper: c is in reward units, so the 1D and planar presets and
+            the L1 and L2 rewards each need their own c) or ``"min_max"``: the UCB uses Q normalised to [0, 1]
+            by the smallest and largest Q among the node's selectable actions with a value (mctx's
+            ``qtransform_by_min_max`` with the siblings' range; 0 when they are all equal; an action without a
+            value counts as 1, the top of the range, as Q = 0 is for the paper's negative rewards), so c is
+            unitless (~1, UCT's sqrt(2) for returns in [0, 1]) and one value serves every reward scale.
         k_action, alpha_action: action widening: a new action is drawn at a belief node when
             #actions <= k_action * N(b)^alpha_action. Default 8, 0.2.
         k_state, alpha_state: state widening: a new child belief is generated for (b, a) when it has none
@@ -147,6 +154,7 @@ class DPWConfig:
     n_iterations: int = 2000
     depth: int = 20
     exploration: float = 300.0
+    q_normalization: str = "none"
     k_action: float = 8.0
     alpha_action: float = 0.2
     k_state: float = 8.0
@@ -196,6 +204,8 @@ class DPWConfig:
         if isinstance(self.root_confidence, bool) or not isinstance(self.root_confidence, (int, float)) \
                 or not math.isfinite(self.root_confidence) or self.root_confidence < 0:
             bad("root_confidence", "a finite number >= 0 (standard errors)")
+        if self.q_normalization not in Q_NORMALIZATIONS:
+            bad("q_normalization", f"one of {Q_NORMALIZATIONS}")
         if self.root_search not in ROOT_SEARCHES:
             bad("root_search", f"one of {ROOT_SEARCHES}")
         if isinstance(self.root_candidates, bool) or not isinstance(self.root_candidates, int) \

@@ -529,7 +529,8 @@ class MCTSDPW:
                             float(cfg.exploration), float(cfg.discount), in_flight, *out[1], root_unreturned.numpy(),
                             self._kernel_proposes(t), kw.numpy(), kw.shape[0] // B,
                             _tag_key((_TAG_ACTIONS, wave_no)), t.numpy_view("actions"), t.u_max_np(self.model.u_max),
-                            root_force.numpy(), cfg.root_search == "sequential_halving")
+                            root_force.numpy(), cfg.root_search == "sequential_halving",
+                            cfg.q_normalization == "min_max")
         # (uniform proposals of a float64 tree: ``_kernel_proposes``; otherwise the kernel only allocates)
         return out[0]
 
@@ -587,6 +588,13 @@ class MCTSDPW:
                     usable = usable & ~blocked
                     vhat = t.vsum[f] / t.vcnt[f].clamp_min(1.0)
                     qrow = torch.where((t.ndone[f] == 0) & (nrow > 0), vhat.unsqueeze(1), qrow)
+                if cfg.q_normalization == "min_max":  # Q on [0, 1] over the node's actions with a value
+                    has = usable & ((t.ndone[f] > 0) | (nrow > 0))
+                    inf = torch.tensor(math.inf, dtype=dt, device=dev)
+                    lo = torch.where(has, qrow, inf).amin(1, keepdim=True)
+                    hi = torch.where(has, qrow, -inf).amax(1, keepdim=True)
+                    qn = torch.where(hi > lo, (qrow - lo) / (hi - lo), torch.zeros((), dtype=dt, device=dev))
+                    qrow = torch.where((t.ndone[f] == 0) & (nrow == 0), torch.ones((), dtype=dt, device=dev), qn)
                 ltn = log_n[nbi].unsqueeze(1)
                 plain = ((nrow == 0) & (ltn <= 0)) if c > 0 else torch.ones_like(nrow, dtype=torch.bool)
                 ucb = torch.where(plain, qrow, qrow + c * torch.sqrt(ltn / nrow))
