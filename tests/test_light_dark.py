@@ -81,8 +81,9 @@ def test_bad_sensor_settings_name_the_field():
                      ({"light_floor": math.inf}, "light_floor"), ({"light_position": math.nan}, "light_position")):
         with pytest.raises(ValueError, match=name):
             LightDark1D(**kw)
-    with pytest.raises(ValueError, match="measurement_noise_std"):  # the Scenario's default R = 0
-        tb.Scenario(model="light-dark")
+    with pytest.raises(ValueError, match="measurement_noise_std"):  # R = 0 given over the model's default
+        tb.Scenario(model="light-dark", measurement_noise_std=0.0)
+    assert tb.Scenario(model="light-dark") == tb.default_scenario("light-dark")  # its scenario_defaults
 
 
 # ----- Scenario.x0_std ----------------------------------------------------------------------------------

@@ -234,7 +234,8 @@ def _run_args(r: argparse.ArgumentParser) -> None:
                    help="mcts: MCTS-DPW with the paper's preset; mpc: certainty-equivalent MPC; rollout: the "
                         "roll-out position controller alone (default mcts)")
     r.add_argument("--trials", type=_positive_int("--trials"), default=10, help="paired trials (default 10)")
-    r.add_argument("--steps", type=_positive_int("--steps"), default=100, help="steps per trial (default 100)")
+    r.add_argument("--steps", type=_positive_int("--steps"), default=None,
+                   help="steps per trial (default: the scenario's, 100; your model's scenario_defaults)")
     r.add_argument("--iterations", type=_positive_int("--iterations"), default=None,
                    help="MCTS iterations per step (default: Table I, 2000 in 1D, 100 planar)")
     r.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
@@ -269,6 +270,8 @@ def _run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     sc = _scenario_from_args(args)
+    args.steps = sc.steps if args.steps is None else args.steps
+    sc = sc.replace(steps=args.steps, trials=args.trials)  # the logged scenario is what runs
     model = sc.make_model()
     flt = sc.make_filter(model)
     if args.rollout_gains is not None and args.planner == "mpc":
@@ -311,9 +314,15 @@ def _run(args: argparse.Namespace) -> int:
     summary = {"mean_total_reward": tr.mean_total_reward,
                "sem": None if math.isnan(tr.sem_total_reward) else tr.sem_total_reward,
                "ms_per_step": tr.ms_per_step}
+    failed = [(i, st) for i, st in enumerate(tr.status) if st != "complete"]
+    for i, st in failed:  # the trial stopped there; its log keeps the steps before
+        _message(f"torchbamdp: warning: trial {i} {st} (its log keeps the steps before it)")
+    if failed:
+        _message(f"torchbamdp: warning: {len(failed)} of {args.trials} trials failed; the mean is over the "
+                 f"{args.trials - len(failed)} complete ones")
     if args.json:
         print(json.dumps({"config": tr.config, "total_rewards": tr.total_reward.tolist(), "summary": summary,
-                          "files": files}))
+                          "files": files, "status": tr.status}))
     else:
         sem = "nan" if summary["sem"] is None else f"{summary['sem']:.1f}"
         name = sc.model_label
@@ -323,7 +332,7 @@ def _run(args: argparse.Namespace) -> int:
               f"{tr.ms_per_step:>13.2f}")
         if files:
             print(f"logs: {os.path.dirname(files[0])}")
-    return 0
+    return 1 if failed else 0
 
 
 # ----- sweep ------------------------------------------------------------------------------------------------

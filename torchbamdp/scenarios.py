@@ -17,7 +17,7 @@ from .models.light_dark import LightDark1D
 from .models.planar import PlanarManipulation
 from .random import RowRNG
 
-__all__ = ["Scenario", "MODELS", "default_scenario", "resolve_model"]
+__all__ = ["Scenario", "MODELS", "SCENARIO_DEFAULTS", "default_scenario", "model_defaults", "resolve_model"]
 
 MODELS = {"double-integrator": DoubleIntegrator1D, "planar-manipulation": PlanarManipulation,
           "light-dark": LightDark1D}
@@ -26,6 +26,61 @@ MODELS = {"double-integrator": DoubleIntegrator1D, "planar-manipulation": Planar
 _MODEL_OWNED = ("process_noise_std", "measurement_noise_std", "param_drift_std", "reward", "model_options")
 _NOISE_MAX = 1e8  # largest accepted noise / prior std (its square, times horizons, must stay finite)
 _TAG_PARAMS, _TAG_X0 = 7, 8  # the environment stream's tags of the true parameters and the true initial state
+
+
+class _Unset:
+    """The default of a Scenario field not given: filled from the model's ``scenario_defaults``, else from
+    :data:`SCENARIO_DEFAULTS`."""
+
+    _instance = None
+
+    def __new__(cls):
+        if cls._instance is None:
+            cls._instance = super().__new__(cls)
+        return cls._instance
+
+    def __repr__(self) -> str:
+        return "<the model's scenario_defaults, else SCENARIO_DEFAULTS>"
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+UNSET: Any = _Unset()
+
+#: the value of each Scenario field that neither the caller nor the model's ``scenario_defaults`` sets
+SCENARIO_DEFAULTS: dict[str, Any] = {
+    "process_noise_std": 0.1, "param_mean": (5.0,), "param_std": (math.sqrt(10.0),), "x0": (0.0, 10.0),
+    "reward": "l1", "steps": 100, "trials": 30, "param_drift_std": 1e-3, "measurement_noise_std": 0.0,
+    "model_options": {}, "filter": "ekf", "x0_std": None}
+
+
+def model_defaults(model: Any) -> dict:
+    """The ``scenario_defaults`` dict a model (name, ``"module:Class"``, class, factory or instance) declares,
+    checked against the Scenario's fields ({} when it declares none)."""
+    obj = resolve_model(model) if isinstance(model, str) else type(model) if isinstance(model, Model) else model
+    d = getattr(obj, "scenario_defaults", None)
+    if d is None:
+        return {}
+    name = getattr(obj, "__name__", type(obj).__name__)
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{name}.scenario_defaults: expected a dict of Scenario fields, got {type(d).__name__}")
+    unknown = sorted(set(d) - set(SCENARIO_DEFAULTS))
+    if unknown:
+        raise ValueError(f"{name}.scenario_defaults: unknown Scenario fields {unknown} (expected names from "
+                         f"{sorted(SCENARIO_DEFAULTS)})")
+    return dict(d)
+
+
+def _keywords(factory: Any) -> set[str] | None:
+    """The keyword names ``factory`` accepts, or None when it takes ``**kwargs`` or has no signature."""
+    try:
+        params = inspect.signature(factory).parameters.values()
+    except (TypeError, ValueError):
+        return None
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return None
+    return {p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name != "self"}
 
 
 def resolve_model(spec: str) -> Any:
@@ -40,7 +95,7 @@ def resolve_model(spec: str) -> Any:
             obj = importlib.import_module(module)
             for part in attr.split("."):
                 obj = getattr(obj, part)
-        except (ImportError, AttributeError, ValueError) as e:
+        except Exception as e:  # any error while importing the user's module (not only ImportError)
             raise ValueError(f"model: cannot import {spec!r} ({type(e).__name__}: {e})") from None
         if not callable(obj):
             raise ValueError(f"model: {spec!r} is not a Model class or factory")
@@ -101,6 +156,11 @@ def _floats(name: str, v: Any) -> tuple[float, ...]:
 class Scenario:
     """One closed-loop experiment setting (the paper is silent on most of these; see docs/scenarios.md).
 
+    A field not given takes the value the model's class (or factory) declares in an optional
+    ``scenario_defaults`` dict (``LightDark1D``, the ``Pendulum`` example), else the value below
+    (:data:`SCENARIO_DEFAULTS`). A class or factory that does not take a noise keyword (or ``reward``) runs at
+    its own value, which the field then holds; giving another value is a ValueError.
+
     Attributes:
         model: the system: a name (``"double-integrator"``, ``"planar-manipulation"``, ``"light-dark"``), a
             ``"package.module:Class"`` string, a :class:`~torchbamdp.models.Model` subclass or factory
@@ -134,22 +194,23 @@ class Scenario:
     """
 
     model: Any = "double-integrator"
-    process_noise_std: float = 0.1
-    param_mean: tuple[float, ...] = (5.0,)
-    param_std: tuple[float, ...] = (math.sqrt(10.0),)
-    x0: tuple[float, ...] = (0.0, 10.0)
-    reward: str = "l1"
-    steps: int = 100
-    trials: int = 30
-    param_drift_std: float = 1e-3
-    measurement_noise_std: float = 0.0
-    model_options: Mapping[str, Any] = field(default_factory=dict)
-    filter: str = "ekf"
-    x0_std: tuple[float, ...] | None = None
+    process_noise_std: float = UNSET  # type: ignore[assignment]  # 0.1
+    param_mean: tuple[float, ...] = UNSET  # type: ignore[assignment]  # (5.0,)
+    param_std: tuple[float, ...] = UNSET  # type: ignore[assignment]  # (sqrt(10),)
+    x0: tuple[float, ...] = UNSET  # type: ignore[assignment]  # (0.0, 10.0)
+    reward: str = UNSET  # type: ignore[assignment]  # "l1"
+    steps: int = UNSET  # type: ignore[assignment]  # 100
+    trials: int = UNSET  # type: ignore[assignment]  # 30
+    param_drift_std: float = UNSET  # type: ignore[assignment]  # 1e-3
+    measurement_noise_std: float = UNSET  # type: ignore[assignment]  # 0.0
+    model_options: Mapping[str, Any] = UNSET  # type: ignore[assignment]  # {}
+    filter: str = UNSET  # type: ignore[assignment]  # "ekf"
+    x0_std: tuple[float, ...] | None = UNSET  # type: ignore[assignment]  # None
 
     def __post_init__(self) -> None:
         from .filters import FILTERS
 
+        given = self._fill_defaults()
         if self.filter not in FILTERS:
             raise ValueError(f"scenario.filter: expected one of {tuple(FILTERS)}, got {self.filter!r}")
         m = self.model
@@ -195,6 +256,39 @@ class Scenario:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"scenario.{name}: expected an integer >= 1, got {v!r}")
+        if not isinstance(m, Model):
+            self._own_keywords(given)
+
+    def _fill_defaults(self) -> set[str]:
+        """Fields left unset take the model's ``scenario_defaults`` (then :data:`SCENARIO_DEFAULTS`); returns
+        the names the caller gave."""
+        given = {f.name for f in fields(self) if getattr(self, f.name) is not UNSET}
+        declared = model_defaults(self.model)
+        for f in fields(self):
+            if f.name != "model" and f.name not in given:
+                object.__setattr__(self, f.name, copy.deepcopy(declared.get(f.name, SCENARIO_DEFAULTS[f.name])))
+        return given
+
+    def _own_keywords(self, given: set[str]) -> None:
+        """A class or factory that does not take a noise keyword (or ``reward``) runs at its own value: the
+        field becomes that value (what the logs and ``inspect`` show), and a different value the caller gave is
+        an error (it would be a silent no-op)."""
+        m = self.model
+        factory = resolve_model(m) if isinstance(m, str) else m
+        accepted = _keywords(factory)
+        if accepted is None:
+            return
+        ref = self.reference_model()
+        for name in ("process_noise_std", "measurement_noise_std", "param_drift_std", "reward"):
+            if name in accepted:
+                continue
+            own = ref.reward_kind if name == "reward" else float(getattr(ref, name).max())
+            if name in given and getattr(self, name) != own:
+                raise ValueError(f"scenario.{name}: {self.model_label} does not take the keyword {name} (its "
+                                 f"keywords: {sorted(accepted)}), so it runs at its own {name} = {own!r}; got "
+                                 f"{getattr(self, name)!r} (leave the field unset, or add the keyword to the "
+                                 f"model)")
+            object.__setattr__(self, name, own)
 
     # ----- the model ------------------------------------------------------------------------------------
     @property
@@ -324,6 +418,4 @@ def default_scenario(model: Any = "double-integrator") -> Scenario:
         return Scenario(model="planar-manipulation", param_mean=(5.0, 2.0, 2.0, 0.5, 0.5),
                         param_std=(math.sqrt(10.0), math.sqrt(10.0), math.sqrt(10.0), 0.5, 0.5),
                         x0=(10.0, 10.0, 1.0, 0.0, 0.0, 0.0))
-    obj = resolve_model(model) if isinstance(model, str) else model
-    defaults = copy.deepcopy(dict(getattr(obj, "scenario_defaults", None) or {}))  # nested dicts not shared
-    return Scenario(model=model, **defaults)
+    return Scenario(model=model)  # the fields come from the model's scenario_defaults (Scenario._fill_defaults)

@@ -41,6 +41,9 @@ class Trajectory:
         planner_info: per-step planner ``info`` dicts (length T)
         config: the settings of the run (scenario, model, planner, filter, order)
         log_paths: the MCAP files written (one per trial; empty when not recording)
+        status: per trial ``"complete"``, or ``"failed: ..."`` where the true system returned a non-finite
+            state, observation or reward (the step and the model's method named; that trial stopped there:
+            its rewards from that step on are NaN and its log keeps the steps before)
         update_ok: Tensor     # (B, T) False where the filter's update gave a non-finite or non-PSD belief (the
             trial then continues from the predicted belief instead of crashing the run) or where its
             innovation was far outside its covariance (NIS above the chi-square 99.9% point; the update is
@@ -59,21 +62,35 @@ class Trajectory:
     config: dict = field(default_factory=dict)
     log_paths: list = field(default_factory=list)
     update_ok: Tensor | None = None  # (B, T) False: update failed (predicted belief kept) or NIS outlier
+    status: list = field(default_factory=list)
 
     @property
     def total_reward(self) -> Tensor:
-        """(B,) sum of the true-state rewards of each trial."""
+        """(B,) sum of the true-state rewards of each trial (NaN for a failed trial)."""
         return self.rewards.sum(1)
 
     @property
+    def failed(self) -> Tensor:
+        """(B,) True for the trials that stopped on a non-finite value (``status``)."""
+        return torch.tensor([not st.startswith("complete") for st in self.status] if self.status else
+                            [False] * self.rewards.shape[0], dtype=torch.bool)
+
+    def _complete_totals(self) -> Tensor:
+        tot = self.total_reward
+        return tot[~self.failed] if self.status and bool(self.failed.any()) else tot
+
+    @property
     def mean_total_reward(self) -> float:
-        return float(self.total_reward.mean())
+        """Mean total reward of the complete trials (NaN when every trial failed)."""
+        tot = self._complete_totals()
+        return float(tot.mean()) if tot.numel() else math.nan
 
     @property
     def sem_total_reward(self) -> float:
-        """Standard error of the mean total reward (NaN for one trial)."""
-        n = self.total_reward.numel()
-        return float(self.total_reward.std() / math.sqrt(n)) if n > 1 else math.nan
+        """Standard error of the mean total reward of the complete trials (NaN for one trial)."""
+        tot = self._complete_totals()
+        n = tot.numel()
+        return float(tot.std() / math.sqrt(n)) if n > 1 else math.nan
 
     @property
     def ms_per_step(self) -> float:
@@ -170,6 +187,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                          "initial state: Scenario(model=your_model, x0=(...), param_mean=(...), param_std=(...))")
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario: expected a torchbamdp.Scenario, got {type(scenario).__name__}")
+    if not (callable(getattr(planner, "plan", None)) and callable(getattr(planner, "config_dict", None))):
+        raise ValueError(f"planner: expected a Planner (plan(belief, *, generator, row_ids) and config_dict()), "
+                         f"got {type(planner).__name__}")
     if order not in ORDERS:
         raise ValueError(f"order: expected one of {ORDERS}, got {order!r}")
     B = scenario.trials if trials is None else trials
@@ -207,9 +227,11 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
         raise ValueError(f"oracle_params: expected True or False, got {oracle_params!r}")
     s = scenario.sample_true_state(B, generator=env, model=model)
     b = scenario.initial_belief(B)
+    _check_models(model, planner, b)
     if oracle_params:
         b = _oracle_belief(b.mean, b.cov, s, model.x_dim)
     X = model.x_dim
+    dead, failures = None, {}  # trials stopped on a non-finite true value: (B,) mask, row -> (step, method)
     lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
     rstd = truth.measurement_noise_std
     states, means, covs = [s], [b.mean], [b.cov]
@@ -258,10 +280,27 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                 o = truth.observe(s, u)
             if bool((rstd > 0).any()):
                 o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
+            bad = ~(torch.isfinite(rews[-1]) & torch.isfinite(s).all(1) & torch.isfinite(o).all(1))
+            if dead is not None or bool(bad.any()):  # stop those trials: hold them, never feed NaN on
+                new = bad if dead is None else bad & ~dead
+                dead = bad if dead is None else dead | bad
+                for i in new.nonzero().flatten().tolist():
+                    meth = "reward" if not bool(torch.isfinite(rews[-1][i])) else \
+                        "dynamics" if not bool(torch.isfinite(s[i]).all()) else "observe"
+                    failures[i] = (t, meth)
+                    if recorder is not None:
+                        recorder.fail_trial(i, _failure(truth, t, meth), failed_step=t, failed_method=meth)
+                s = torch.where(dead[:, None], states[-1], s)
+                o = torch.where(dead[:, None], torch.zeros_like(o), o)
+                rews[-1] = torch.where(dead, torch.full_like(rews[-1], math.nan), rews[-1])
+                brews[-1] = torch.where(dead, torch.full_like(brews[-1], math.nan), brews[-1])
             # a failed update (non-finite or not PSD) continues from the predicted belief, never hands the
             # planner a broken one; update_ok also flags an innovation far outside its covariance
             nm, nc, valid, nis = closed_loop_filter_step(ekf, b.mean, b.cov, u, o)
             ok = valid & (nis <= nis_max)
+            if dead is not None:
+                nm, nc = torch.where(dead[:, None], b.mean, nm), torch.where(dead[:, None, None], b.cov, nc)
+                ok = ok & ~dead
             b = _oracle_belief(nm, nc, s, X) if oracle_params else Belief(nm, nc)
             update_ok.append(ok)
             states.append(s)
@@ -295,4 +334,23 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     return Trajectory(torch.stack(states, 1), torch.stack(means, 1), torch.stack(covs, 1), torch.stack(acts, 1),
                       torch.stack(obs, 1), torch.stack(rews, 1), torch.stack(brews, 1),
                       torch.tensor(times, dtype=torch.float64), infos, cfg,
-                      recorder.paths if recorder is not None else [], torch.stack(update_ok, 1))
+                      recorder.paths if recorder is not None else [], torch.stack(update_ok, 1),
+                      [_failure(truth, *failures[i]) if i in failures else "complete" for i in range(B)])
+
+
+def _failure(model, t: int, meth: str) -> str:
+    return f"failed: {type(model).__name__}.{meth} returned a non-finite value at step {t}"
+
+
+def _check_models(model, planner, b: Belief) -> None:
+    """The run-start check (:func:`~torchbamdp.models.check.check_run_model`) of the scenario's model and the
+    planner's, near the start belief b (B, S), and that the planner was built for this model."""
+    from .models.base import Model
+    from .models.check import check_planner_model, check_run_model
+
+    m0, sd0 = b.mean[0], torch.diagonal(b.cov[0]).clamp_min(0).sqrt()
+    check_run_model(model, mean0=m0, std0=sd0, dtype=b.mean.dtype)
+    pm = getattr(planner, "model", None)
+    if isinstance(pm, Model) and pm is not model:
+        check_planner_model(pm, model)
+        check_run_model(pm, role="planner's model", mean0=m0, std0=sd0, dtype=b.mean.dtype)

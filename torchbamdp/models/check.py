@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+import weakref
 
 import torch
 
 from ..filters.jacobian import value_and_jacobian
 from .base import REWARDS, Model
 
-__all__ = ["check_model"]
+__all__ = ["check_model", "check_run_model", "check_planner_model", "ModelError"]
 
 
 def _fail(model: Model, what: str) -> None:
@@ -122,3 +123,102 @@ def check_model(model: Model, *, batch: int = 5, seed: int = 0) -> None:
             _fail(model, "with non-positive weights the reward must be <= 0")
     if not math.isfinite(model.dt) or model.dt <= 0:
         _fail(model, "dt must be positive")
+
+
+# ----- the quick check at the start of every run -----------------------------------------------------------------
+
+class ModelError(ValueError):
+    """A model (or the planner's model) breaks the contract where a run starts or during a run: the message
+    names the model's method and what it returned."""
+
+
+_CHECKED: "weakref.WeakKeyDictionary[Model, tuple]" = weakref.WeakKeyDictionary()  # model -> cache_key checked
+
+
+def _describe(out) -> str:
+    if isinstance(out, torch.Tensor):
+        return f"a {out.dtype} tensor of shape {tuple(out.shape)}"
+    return type(out).__name__
+
+
+def _probe_rows(model: Model, mean0: torch.Tensor | None, std0: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Three rows (s (3, S), u (3, U)): the start belief's mean and +-0.5 std (parameters held in the bounds;
+    without a belief: zeros and the parameters at 1 past the lower bound), actions 0 and +-u_max / 2."""
+    dtype, dev = model.dtype, model.device
+    c = torch.tensor([0.0, 0.5, -0.5], dtype=dtype, device=dev)
+    if mean0 is None:
+        lb = torch.where(torch.isfinite(model.param_lower), model.param_lower, torch.zeros_like(model.param_lower))
+        mean0 = torch.cat([torch.zeros(model.x_dim, dtype=dtype, device=dev), lb + 1.0])
+        std0 = torch.zeros_like(mean0)
+    s = mean0.to(dtype=dtype, device=dev) + c[:, None] * std0.to(dtype=dtype, device=dev)
+    X = model.x_dim
+    p = torch.maximum(torch.minimum(s[:, X:], model.param_upper), model.param_lower)
+    s = torch.cat([s[:, :X], p], 1)
+    u = c[:, None] * model.u_max
+    return s, u
+
+
+def check_run_model(model: Model, *, role: str = "model", mean0: torch.Tensor | None = None,
+                    std0: torch.Tensor | None = None, dtype: torch.dtype | None = None) -> None:
+    """The fast contract check made where a run starts (:func:`~torchbamdp.simulate`): on three rows near the
+    start belief (``mean0`` (S,), ``std0`` (S,)), ``dynamics`` and ``observe`` return tensors of shape (3, S) and
+    (3, Z) in the model's dtype, finite, the parameter block carried unchanged; ``reward`` returns (3,) finite
+    values. ``dtype``: the dtype the run computes in (the model's must equal it). Cached per model instance
+    (until a buffer changes): a sweep checks each model once. The full check is :func:`check_model`.
+
+    Raises:
+        ModelError: naming ``role``, the model's class and method, and what it returned.
+    """
+    if not isinstance(model, Model):
+        raise ModelError(f"{role}: expected a torchbamdp.models.Model, got {type(model).__name__}")
+    key = model.cache_key()
+    if key is not None and _CHECKED.get(model) == key:
+        return
+    name = type(model).__name__
+    if dtype is not None and model.dtype != dtype:
+        raise ModelError(f"{role}: {name} holds {model.dtype} buffers, the run computes in {dtype} (a model class "
+                         f"must pass the dtype keyword it is given on to Model.__init__)")
+    S, Z = model.s_dim, model.z_dim
+    s, u = _probe_rows(model, mean0, std0)
+    X = model.x_dim
+    where = f"at s = {s[0].tolist()}, u = {u[0].tolist()} (and +-0.5 std, +-u_max / 2)"
+    with torch.no_grad():
+        outs = {}
+        for meth in ("dynamics", "observe", "reward"):
+            try:
+                outs[meth] = getattr(model, meth)(s, u)
+            except Exception as e:
+                raise ModelError(f"{role}: {name}.{meth}(s (3, {S}), u (3, {model.u_dim})) raised "
+                                 f"{type(e).__name__}: {e}") from e
+    for meth, shape in (("dynamics", (3, S)), ("observe", (3, Z)), ("reward", (3,))):
+        out = outs[meth]
+        if not isinstance(out, torch.Tensor) or tuple(out.shape) != shape:
+            raise ModelError(f"{role}: {name}.{meth}(s (3, {S}), u (3, {model.u_dim})) returned {_describe(out)}, "
+                             f"expected shape {shape}")
+        if out.dtype != model.dtype:
+            raise ModelError(f"{role}: {name}.{meth} returned {out.dtype}, expected the model's dtype {model.dtype}")
+        if not bool(torch.isfinite(out).all()):
+            raise ModelError(f"{role}: {name}.{meth} returned non-finite values {out.tolist()} {where}")
+    if not torch.equal(outs["dynamics"][:, X:], s[:, X:]):
+        raise ModelError(f"{role}: {name}.dynamics changed the parameter block {model.param_names}: "
+                         f"{s[:, X:].tolist()} -> {outs['dynamics'][:, X:].tolist()} (it must carry them unchanged; "
+                         f"parameters drift only through the filter's process noise)")
+    if key is not None:
+        _CHECKED[model] = key
+
+
+def check_planner_model(planner_model: Model, model: Model) -> None:
+    """The planner was built for ``model``: same class, state / parameter / action dimensions and dtype.
+
+    Raises:
+        ModelError: naming what differs.
+    """
+    if planner_model is model:
+        return
+    got = (type(planner_model).__name__, planner_model.x_dim, planner_model.p_dim, planner_model.u_dim,
+           planner_model.dtype)
+    want = (type(model).__name__, model.x_dim, model.p_dim, model.u_dim, model.dtype)
+    if got != want:
+        raise ModelError(f"planner: built for {got[0]} (X={got[1]}, P={got[2]}, U={got[3]}, {got[4]}), the scenario's "
+                         f"model is {want[0]} (X={want[1]}, P={want[2]}, U={want[3]}, {want[4]}); build it with "
+                         f"make_planner(name, scenario.make_model())")

@@ -223,9 +223,9 @@ class TrialWriter:
         self._add("/tf", t_ns, {"timestamp": ts, "parent_frame_id": "world", "child_frame_id": "box",
                                 "translation": {"x": s[0], "y": s[1], "z": 0.0}, "rotation": quat(s[2])})
 
-    def close(self, *, status: str, total_reward: float | None = None, sync: bool = False) -> None:
-        """Write the outcome (metadata ``outcome``, last) and the summary, then close the file (``sync``:
-        fsync it first, for atomic replacement)."""
+    def close(self, *, status: str, total_reward: float | None = None, sync: bool = False, **extra) -> None:
+        """Write the outcome (metadata ``outcome``, last; ``extra`` entries too) and the summary, then close
+        the file (``sync``: fsync it first, for atomic replacement)."""
         if self._closed:
             return
         self._closed = True
@@ -233,7 +233,8 @@ class TrialWriter:
             self._w.add_metadata("outcome", {"status": status, "steps": str(self.steps),
                                              "update_failures": str(self.update_failures),
                                              "total_reward": to_json(self.cumulative if total_reward is None
-                                                                     else total_reward).decode()})
+                                                                     else total_reward).decode(),
+                                             **{k: to_json(v).decode() for k, v in extra.items()}})
             self._w.finish()
             if sync:
                 self._fh.flush()
@@ -312,6 +313,8 @@ class RunRecorder:
         timing = {"plan_s": rec["plan_time_s"], "plan_s_per_trial": rec["plan_time_s"] / B,
                   "step_wall_s": rec.get("step_wall_s", rec["plan_time_s"])}
         for i, w in enumerate(self.writers):
+            if w._closed:  # a trial stopped early (fail_trial)
+                continue
             try:
                 w.write_step(t, {"state": states[i], "mean": means[i], "cov": covs[i], "action": acts[i],
                                  "observation": obs[i], "reward": rew[i], "belief_reward": brew[i],
@@ -319,6 +322,11 @@ class RunRecorder:
             except OSError as e:  # a full disk, a quota, a vanished folder: name the file, keep what is on disk
                 raise RecordingError(f"{w.path}: cannot write step {t} ({e.strerror or e}); the steps before it "
                                      f"are on disk (`torchbamdp recover {w.path}` rewrites them)") from e
+
+    def fail_trial(self, row: int, status: str, **extra) -> None:
+        """Close trial ``row``'s file now with ``status`` (and ``extra`` outcome entries: the failed step and
+        method); its earlier steps stay, later steps are not written."""
+        self.writers[row].close(status=status, **extra)
 
     def close(self, status: str) -> None:
         """Close every trial file with ``status``, even if closing one of them fails (that error is raised
