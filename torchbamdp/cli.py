@@ -550,10 +550,15 @@ def _plot(args: argparse.Namespace) -> int:
     import warnings
     from pathlib import Path
 
+    from .atomic import check_writable
     from .plots import plot_profiles, plot_sweep
     from .recording import LogError, find_logs, load_runs, read_run
 
     out = Path(args.out)
+    try:  # before reading any log
+        check_writable(out, what="--out", folder=True)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     written = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -785,13 +790,20 @@ def main(argv: list[str] | None = None) -> int:
         _close_bars()
         sys.stderr.write("torchbamdp: interrupted (every completed step is kept in the logs)\n")
         return 130
-    except BrokenPipeError:  # `torchbamdp inspect ... | head`: the reader left; stop quietly
-        try:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, sys.stdout.fileno())
-        except OSError:  # pragma: no cover
-            pass
-        return 141
+    except OSError as e:  # an output the package writes (atomic.OutputError names the path), a full disk
+        if isinstance(e, BrokenPipeError):  # `torchbamdp inspect ... | head`: the reader left; stop quietly
+            try:
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, sys.stdout.fileno())
+            except OSError:  # pragma: no cover
+                pass
+            return 141
+        _close_bars()
+        if debug:
+            raise
+        where = f" ({e.filename})" if getattr(e, "filename", None) and str(e.filename) not in str(e) else ""
+        sys.stderr.write(f"torchbamdp: error: {e}{where}\n")
+        return 2
     except ValueError as e:  # bad values that only the library could check (a scenario field, a sweep file)
         _close_bars()
         if debug:

@@ -10,7 +10,6 @@ that the whole demo runs eagerly (no compilation) in well under a minute on two 
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -221,7 +220,6 @@ def _figure(trajs: dict, folder: Path, *, true_mass: float) -> Path:
     fig.suptitle(f"trial 0: MPC and MCTS-DPW, true mass {true_mass:.3f}", fontsize=9)
     fig.tight_layout()
     path = folder / "trial0.png"
-    tmp = folder / f".trial0.{os.getpid()}.partial.png"
-    fig.savefig(tmp)
-    os.replace(tmp, path)
-    return path
+    from .atomic import atomic_savefig
+
+    return atomic_savefig(fig, path)

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
+from .atomic import atomic_write
+
 __all__ = ["PlannerSpec", "Task", "run_task", "Executor", "LocalExecutor", "RayExecutor", "make_executor",
            "EXECUTORS", "PARTIAL"]
 
@@ -174,7 +176,7 @@ def run_task(task: Task, out: str | Path, *, on_step: Callable[[int, dict], None
                      "belief_total_reward": float(btotals[i]), "update_failures": int(fails[i]),
                      "mpc_fallbacks": int(fallbacks[i]), "ms_per_step": ms, "task_s": wall,
                      "log": f"{task.key}/trial_{int(tid):03d}.mcap"})
-    (tmp / ROWS).write_text(json.dumps(rows, allow_nan=True))
+    atomic_write(tmp / ROWS, json.dumps(rows, allow_nan=True))
     try:
         os.rename(tmp, final)
     except OSError:  # another attempt finished first: keep its folder, drop ours

@@ -185,13 +185,10 @@ def save_figure(fig, out_dir: str | Path, stem: str) -> list[Path]:
     figure made through pyplot is closed after (the figures of this module are plain ``Figure`` objects)."""
     import sys
 
+    from .atomic import atomic_savefig
+
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for ext in ("png", "pdf"):
-        p = out_dir / f"{stem}.{ext}"
-        fig.savefig(p)
-        paths.append(p)
+    paths = [atomic_savefig(fig, out_dir / f"{stem}.{ext}") for ext in ("png", "pdf")]
     if "matplotlib.pyplot" in sys.modules:  # figures made through pyplot (callers elsewhere) are released
         sys.modules["matplotlib.pyplot"].close(fig)
     return paths

@@ -18,8 +18,10 @@ meet the same true mass and the same noise: differences are paired.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import os
 import math
 import platform
 import time
@@ -27,6 +29,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from .atomic import OutputError, atomic_open, atomic_write
 from .paper import PAPER_X
 from .plots import format_p as _p
 from .executors import PARTIAL, Executor, LocalExecutor, PlannerSpec, Task, done_rows
@@ -469,16 +472,13 @@ def paired_rows(exp: Experiment, rows: Sequence[dict], *, seed: int = 0, n_boot:
 def _write_csv(path: Path, rows: Sequence[dict]) -> None:
     if not rows:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
     cols: list[str] = []
     for r in rows:
         cols += [k for k in r if k not in cols]
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as fh:
+    with atomic_open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols)
         w.writeheader()
         w.writerows(rows)
-    tmp.replace(path)
 
 
 def _fmt(v: float, digits: int = 1) -> str:
@@ -575,6 +575,58 @@ def write_outputs(out: Path, exp: Experiment, rows: Sequence[dict], *, seed: int
 
 # ----- the runner ------------------------------------------------------------------------------------------
 
+# ----- one reproduction per output folder ------------------------------------------------------------------
+
+LOCK = "reproduce.lock"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    except OSError:  # pragma: no cover
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def out_lock(out: Path):
+    """Hold ``<out>/reproduce.lock`` (the holder's pid) while a reproduction writes into ``out``: a second
+    reproduction into the same folder is refused with a ValueError naming the lock file; the lock of a
+    process that no longer runs (killed) is taken over."""
+    f = Path(out) / LOCK
+    for _ in range(3):
+        try:
+            fd = os.open(f, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(f.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid > 0 and pid != os.getpid() and _pid_alive(pid):
+                raise ValueError(f"out folder {out}: another reproduction (pid {pid}) is writing into this folder (lock "
+                                 f"file {f}); wait for it to end, or use another --out") from None
+            with contextlib.suppress(FileNotFoundError):  # stale (a killed run) or unreadable: take it over
+                f.unlink()
+            continue
+        except OSError as e:
+            raise OutputError(e.errno, f"{f}: cannot create the lock file ({e.strerror or e})") from None
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"{os.getpid()}\n")
+        break
+    else:  # pragma: no cover - a race lost three times
+        raise ValueError(f"out folder {out}: could not take the lock file {f}")
+    try:
+        yield f
+    finally:
+        with contextlib.suppress(OSError):
+            if f.read_text().strip() == str(os.getpid()):
+                f.unlink()
+
+
 def _check_manifest(out: Path, settings: dict) -> None:
     f = out / "manifest.json"
     keys = ("trials", "steps", "seed", "quick", "chunk")
@@ -584,10 +636,7 @@ def _check_manifest(out: Path, settings: dict) -> None:
             if k in old and old[k] != settings[k]:
                 raise ValueError(f"{k}: {out} was started with {k} = {old[k]!r}, this run asks for "
                                  f"{settings[k]!r}; rerun with the same value to resume, or use another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = f.with_name("manifest.json.tmp")
-    tmp.write_text(json.dumps({k: settings[k] for k in keys}, indent=1))
-    tmp.replace(f)
+    atomic_write(f, json.dumps({k: settings[k] for k in keys}, indent=1))
 
 
 def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None = None, quick_mode: bool = False,
@@ -640,49 +689,54 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
     executor = executor or LocalExecutor()
     settings = {"trials": trials, "steps": steps, "seed": seed, "quick": quick_mode, "chunk": chunk,
                 "executor": executor.name, "experiments": names, "command": command}
-    _check_manifest(out, settings)
-    exps = [n if isinstance(n, Experiment) else experiment(n) for n in chosen]
-    if quick_mode:
-        exps = [quick(e) for e in exps]
-    all_tasks = {e.name: build_tasks(e, trials=trials, steps=steps, seed=seed, chunk=chunk) for e in exps}
-    # stale partial folders of a killed run (the executor's tasks also remove their own)
-    logs = out / "logs"
-    if logs.is_dir():
-        for p in list(logs.rglob(f"*{PARTIAL}*")):
-            if p.is_dir() and PARTIAL in p.name:
-                import shutil
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(e.errno, f"{out}: cannot create the output folder ({e.strerror or e})") from None
+    with out_lock(out):
+        _check_manifest(out, settings)
+        exps = [n if isinstance(n, Experiment) else experiment(n) for n in chosen]
+        if quick_mode:
+            exps = [quick(e) for e in exps]
+        all_tasks = {e.name: build_tasks(e, trials=trials, steps=steps, seed=seed, chunk=chunk) for e in exps}
+        # stale partial folders of a killed run (the executor's tasks also remove their own)
+        logs = out / "logs"
+        if logs.is_dir():
+            for p in list(logs.rglob(f"*{PARTIAL}*")):
+                if p.is_dir() and PARTIAL in p.name:
+                    import shutil
 
-                shutil.rmtree(p, ignore_errors=True)
-    todo = [t for ts in all_tasks.values() for t in ts if done_rows(out, t) is None]
-    skipped = sum(len(ts) for ts in all_tasks.values()) - len(todo)
-    if progress and skipped:
-        progress(f"resuming: {skipped} tasks already complete, {len(todo)} to run")
+                    shutil.rmtree(p, ignore_errors=True)
+        todo = [t for ts in all_tasks.values() for t in ts if done_rows(out, t) is None]
+        skipped = sum(len(ts) for ts in all_tasks.values()) - len(todo)
+        if progress and skipped:
+            progress(f"resuming: {skipped} tasks already complete, {len(todo)} to run")
 
-    def prog(i: int, n: int, task: Task, sec: float) -> None:
-        if on_task:
-            on_task(i, n, task, sec)
-        elif progress:
-            progress(f"[{i}/{n}] {task.key} ({len(task.trial_ids)} trials, {sec:.1f} s)")
+        def prog(i: int, n: int, task: Task, sec: float) -> None:
+            if on_task:
+                on_task(i, n, task, sec)
+            elif progress:
+                progress(f"[{i}/{n}] {task.key} ({len(task.trial_ids)} trials, {sec:.1f} s)")
 
-    executor.run(todo, out, progress=prog)
-    result: dict[str, Any] = {"ran": len(todo), "skipped": skipped, "experiments": {}}
-    sections, times = [], {}
-    for e in exps:
-        rows = []
-        for t in all_tasks[e.name]:
-            r = done_rows(out, t)
-            if r is None:
-                raise RuntimeError(f"task {t.key} did not complete")  # pragma: no cover - executor contract
-            rows += r
-        summary, paired, figs = write_outputs(out, e, rows, seed=seed, figures=figures)
-        secs = sum({t.key: done_rows(out, t)[0]["task_s"] for t in all_tasks[e.name]}.values())
-        times[e.name] = secs
-        fig = next((str(p.relative_to(out)) for p in figs if p.suffix == ".png"), None)
-        sections.append(render_section(e, summary, paired, seconds=secs, tasks=len(all_tasks[e.name]), figure=fig))
-        result["experiments"][e.name] = {"summary": summary, "paired": paired, "figures": figs, "seconds": secs}
-    wall = time.perf_counter() - t_start
-    report = render_report(sections, settings=settings, wall_s=wall, times=times, revision=revision)
-    (out / "report.md").write_text(report)
-    result["report"] = out / "report.md"
-    result["seconds"] = wall
-    return result
+        executor.run(todo, out, progress=prog)
+        result: dict[str, Any] = {"ran": len(todo), "skipped": skipped, "experiments": {}}
+        sections, times = [], {}
+        for e in exps:
+            rows = []
+            for t in all_tasks[e.name]:
+                r = done_rows(out, t)
+                if r is None:
+                    raise RuntimeError(f"task {t.key} did not complete")  # pragma: no cover - executor contract
+                rows += r
+            summary, paired, figs = write_outputs(out, e, rows, seed=seed, figures=figures)
+            secs = sum({t.key: done_rows(out, t)[0]["task_s"] for t in all_tasks[e.name]}.values())
+            times[e.name] = secs
+            fig = next((str(p.relative_to(out)) for p in figs if p.suffix == ".png"), None)
+            sections.append(render_section(e, summary, paired, seconds=secs, tasks=len(all_tasks[e.name]), figure=fig))
+            result["experiments"][e.name] = {"summary": summary, "paired": paired, "figures": figs, "seconds": secs}
+        wall = time.perf_counter() - t_start
+        report = render_report(sections, settings=settings, wall_s=wall, times=times, revision=revision)
+        atomic_write(out / "report.md", report)
+        result["report"] = out / "report.md"
+        result["seconds"] = wall
+        return result

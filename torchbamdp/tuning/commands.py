@@ -14,13 +14,20 @@ def tune_command(args: argparse.Namespace) -> int:
     """Tune a roll-out policy and write its gains.json."""
     import torch
 
+    from ..atomic import check_writable
     from ..cli import UsageError, _scenario_from_args
     from .data import beliefs_from_logs
     from .objective import Objective, ObjectiveConfig
     from .policies import make_policy, save_policy
-    from .tune import tune
+    from .tune import TuningInterrupted, tune
 
     torch.set_num_threads(1)
+    try:  # before any work: the gains file and the log folder can be written
+        check_writable(args.out, what="--out")
+        if args.runs_out and not args.no_record:
+            check_writable(args.runs_out, what="--runs-out", folder=True)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     sc = _scenario_from_args(args)
     obj = Objective.for_scenario(sc, ObjectiveConfig(mode=args.mode, horizon=args.horizon, discount=args.discount))
     pool = None
@@ -42,13 +49,25 @@ def tune_command(args: argparse.Namespace) -> int:
         from pathlib import Path
 
         log = Path(args.runs_out) / run_folder_name(f"tuning-{args.model}", args.policy, seed=args.seed) / "tuning.mcap"
-    res = tune(policy, obj, steps=args.steps, lr=args.lr, batch=args.batch, seed=args.seed, beliefs=pool,
-               optimizer=args.optimizer, log=log, progress=not args.no_progress)
-    path = save_policy(res.policy, args.out, extra={
-        "tuned": {"mode": args.mode, "horizon": args.horizon, "discount": args.discount, "steps": args.steps,
-                  "batch": args.batch, "lr": args.lr, "seed": args.seed, "from_logs": args.from_logs,
-                  "scenario": sc.to_dict(), "best_step": res.best_step, "best_return": res.best_return,
-                  "initial_return": res.initial_return, "log": str(res.log_path) if res.log_path else None}})
+    def save(res):
+        return save_policy(res.policy, args.out, extra={
+            "tuned": {"mode": args.mode, "horizon": args.horizon, "discount": args.discount, "steps": args.steps,
+                      "batch": args.batch, "lr": args.lr, "seed": args.seed, "from_logs": args.from_logs,
+                      "scenario": sc.to_dict(), "best_step": res.best_step, "best_return": res.best_return,
+                      "initial_return": res.initial_return, "log": str(res.log_path) if res.log_path else None,
+                      "status": "interrupted" if res.interrupted else "complete",
+                      "interrupted": res.interrupted, "steps_done": len(res.history)}})
+
+    try:
+        res = tune(policy, obj, steps=args.steps, lr=args.lr, batch=args.batch, seed=args.seed, beliefs=pool,
+                   optimizer=args.optimizer, log=log, progress=not args.no_progress)
+    except TuningInterrupted as e:  # keep the best validated gains so far, marked interrupted
+        path = save(e.result)
+        sys.stderr.write(f"torchbamdp: tuning interrupted after {len(e.result.history)} of {args.steps} steps; "
+                         f"the best validated gains so far (step {e.result.best_step}) are in {path} "
+                         f"(marked interrupted)\n")
+        raise
+    path = save(res)
     if args.json:
         print(json.dumps({"gains": res.params, "best_return": res.best_return, "initial_return": res.initial_return,
                           "best_step": res.best_step, "out": str(path),
@@ -82,6 +101,10 @@ def fit_noise_command(args: argparse.Namespace) -> int:
         fit = fit_noise(args.logs, params=tuple(args.params), skip_steps=args.skip_steps)
     except LogError as e:
         raise UsageError(str(e)) from None
+    except ValueError as e:  # the library names its argument; the command line names the option
+        msg = str(e)
+        raise UsageError("--skip-steps " + msg.removeprefix("skip_steps: ") if msg.startswith("skip_steps:")
+                         else msg) from None
     d = fit.to_dict()
     if args.json:
         print(json.dumps(d, allow_nan=False))

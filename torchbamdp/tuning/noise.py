@@ -105,9 +105,21 @@ def fit_noise(logs, model: Model | None = None, params: tuple[str, ...] = ("proc
         raise ValueError("params: expected at least one field to fit")
     if method not in ("lbfgs", "adam"):
         raise ValueError(f"method: expected 'lbfgs' or 'adam', got {method!r}")
+    if isinstance(skip_steps, bool) or not isinstance(skip_steps, int) or skip_steps < 0:
+        raise ValueError(f"skip_steps: expected an integer >= 0, got {skip_steps!r}")
     data = logs if isinstance(logs, LoggedTrajectories) else trajectories_from_logs(logs)
+    T = data.actions.shape[1]
+    if skip_steps >= T:
+        raise ValueError(f"skip_steps: {skip_steps} leaves no innovation to fit (the longest of these logs has {T} "
+                         f"steps); expected an integer in [0, {T - 1}]")
     if model is None:
         model = scenario_from_log(data.config).make_model()
+    logged = data.config.get("model", {}).get("class", "?")
+    for what, got, want in (("state", data.mean0.shape[1], model.s_dim), ("action", data.actions.shape[2], model.u_dim),
+                            ("observation", data.observations.shape[2], model.z_dim)):
+        if got != want:
+            raise ValueError(f"model: {type(model).__name__} has {want} {what} dimensions, the logs ({logged}) "
+                             f"{got}; pass the model the logs were recorded with, or leave model unset")
     model = copy.deepcopy(model)
     dtype = model.dtype
     init = dict(init or {})

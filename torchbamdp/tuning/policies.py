@@ -39,12 +39,11 @@ def policy_from_dict(data: dict, model: Model):
 
 def save_policy(policy, path: str | Path, *, extra: dict | None = None) -> Path:
     """Write ``{"format", "class", "params", "model", ...extra}`` to ``path`` (JSON) and return it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    from ..atomic import atomic_write
+
     data = {"format": FORMAT, "class": type(policy).__name__, "params": policy.gains(),
             "model": type(policy.model).__name__, **(extra or {})}
-    path.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
-    return path
+    return atomic_write(Path(path), json.dumps(data, indent=1, allow_nan=False) + "\n")
 
 
 def load_policy(path: str | Path, model: Model):

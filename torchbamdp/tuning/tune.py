@@ -15,7 +15,7 @@ from ..belief import Belief
 from ..random import RowRNG
 from .objective import Objective
 
-__all__ = ["tune", "TuningResult", "OPTIMIZERS", "sample_beliefs", "policy_params"]
+__all__ = ["tune", "TuningResult", "TuningInterrupted", "OPTIMIZERS", "sample_beliefs", "policy_params"]
 
 OPTIMIZERS = ("adam", "sgd", "lbfgs")
 _VALIDATION_SEED_OFFSET = 1_000_003  # validation draws never coincide with a training step's draws
@@ -44,6 +44,16 @@ class TuningResult:
     history: object
     log_path: Path | None = None
     config: dict = field(default_factory=dict)
+    interrupted: bool = False
+
+
+class TuningInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM turned into it) during :func:`tune`: ``result`` holds the best validated
+    parameters found so far (``result.interrupted`` is True), so they can still be saved."""
+
+    def __init__(self, result: TuningResult) -> None:
+        super().__init__("tuning interrupted")
+        self.result = result
 
 
 def policy_params(policy) -> dict[str, list[float]]:
@@ -102,6 +112,10 @@ def tune(policy, objective: Objective, *, steps: int = 200, lr: float = 0.05, ba
         eval_every: validation interval (default ``max(1, steps // 10)``). eval_batch: validation beliefs
             (default ``batch``).
         progress: show a tqdm progress bar on stderr.
+
+    Raises:
+        TuningInterrupted: (a KeyboardInterrupt) on Ctrl-C, with the best validated parameters so far in
+            ``.result``; the policy holds them too.
     """
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"optimizer: expected one of {OPTIMIZERS}, got {optimizer!r}")
@@ -119,6 +133,9 @@ def tune(policy, objective: Objective, *, steps: int = 200, lr: float = 0.05, ba
     params = [p for p in policy.parameters() if p.requires_grad]
     if not params:
         raise ValueError(f"policy: {type(policy).__name__} has no trainable parameters")
+    for name, v in (("eval_every", eval_every), ("eval_batch", eval_batch)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ValueError(f"{name}: expected None or an integer >= 1, got {v!r}")
     eval_every = max(1, steps // 10) if eval_every is None else int(eval_every)
     eval_batch = batch if eval_batch is None else int(eval_batch)
     if optimizer == "adam":
@@ -160,6 +177,7 @@ def tune(policy, objective: Objective, *, steps: int = 200, lr: float = 0.05, ba
     t0 = time.perf_counter()
     transitions = 0
     status = "complete"
+    interrupted = False
     try:
         for step in range(1, steps + 1):
             rng = RowRNG.from_generator(gen, batch)
@@ -210,7 +228,7 @@ def tune(policy, objective: Objective, *, steps: int = 200, lr: float = 0.05, ba
                 bar.update(1)
     except KeyboardInterrupt:
         status = "interrupted"
-        raise
+        interrupted = True
     except BaseException as e:
         status = f"error: {type(e).__name__}"
         raise
@@ -227,6 +245,10 @@ def tune(policy, objective: Objective, *, steps: int = 200, lr: float = 0.05, ba
                 p.copy_(best[2][n])
     best_policy = copy.deepcopy(policy)
     gains = best_policy.gains() if hasattr(best_policy, "gains") else policy_params(best_policy)
-    return TuningResult(policy=best_policy, params=gains, best_step=best[1], best_return=best[0],
-                        initial_return=initial_return, history=pd.DataFrame(rows), log_path=log_path, config=cfg)
+    result = TuningResult(policy=best_policy, params=gains, best_step=best[1], best_return=best[0],
+                          initial_return=initial_return, history=pd.DataFrame(rows), log_path=log_path, config=cfg,
+                          interrupted=interrupted)
+    if interrupted:  # the best validated parameters so far travel with the interrupt
+        raise TuningInterrupted(result)
+    return result
 
