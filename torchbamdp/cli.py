@@ -594,8 +594,9 @@ def _recover(args: argparse.Namespace) -> int:
         dst = recover(args.file, args.out, force=args.force)
     except LogError as e:
         raise UsageError(str(e)) from None
-    print(f"{dst}: {before.steps} complete steps kept "
-          f"({'was complete' if before.complete else 'source was unfinished'})")
+    kept = f"{len(before.tuning)} /tuning messages" if before.tuning and not before.steps else \
+        f"{before.steps} complete steps"
+    print(f"{dst}: {kept} kept ({'was complete' if before.complete else 'source was unfinished'})")
     return 0
 
 

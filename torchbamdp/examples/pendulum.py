@@ -35,9 +35,13 @@ class Pendulum(Model):
     action_names = ("torque",)
     observation_names = ("theta",)
     constant_observation_jacobian = True
-    #: the prior and initial state used by ``default_scenario(Pendulum)`` (any Scenario field may be given)
+    #: what ``Scenario(model=Pendulum)`` (and ``default_scenario``, the CLI's ``--model``) takes for the fields
+    #: not given: the prior, initial state, noise, horizon and the filter. The UKF: the length enters as g / l
+    #: and 1 / l^2, and the EKF's linearisation is overconfident there (2000 trials of 40 steps under the
+    #: position controller: 13-30% of length errors beyond 3 std from step 5 on, mean NEES up to 236; the UKF
+    #: 0.15-1.3%, mean NEES 0.88-1.12: ``torchbamdp.filters.consistency``, tests/test_bad_input.py)
     scenario_defaults = {"x0": (1.0, 0.0), "param_mean": (1.0,), "param_std": (0.3,),
-                         "process_noise_std": 0.01, "measurement_noise_std": 0.01, "steps": 40}
+                         "process_noise_std": 0.01, "measurement_noise_std": 0.01, "steps": 40, "filter": "ukf"}
 
     def __init__(self, *, process_noise_std=0.01, measurement_noise_std=0.01, param_drift_std=1e-3,
                  reward: str = "l1", dt: float = 0.05, mass: float = 1.0, g: float = 9.81, damping: float = 0.1,

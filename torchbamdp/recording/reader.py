@@ -364,10 +364,25 @@ def inspect_log(path: str | Path) -> dict:
             "outcome": meta.get("outcome", {"status": "unfinished"})}
 
 
+def _recover_tuning(log: RunLog, tmp: Path, src: Path) -> None:
+    """The ``/tuning`` messages of ``log`` rewritten into ``tmp`` (outcome: ``recovered``, or the old one)."""
+    from ..tuning.log import TuningWriter
+
+    run = {k: v for k, v in log.run.items() if k not in ("format_version", "versions", "git_revision", "created")}
+    w = TuningWriter(tmp, config=log.config, run_info={**run, "recovered_from": str(src)})
+    try:
+        for m in log.tuning:
+            w.write_step({k: v for k, v in m.items() if k != "time_s"})
+    finally:
+        old = {k: v for k, v in log.outcome.items() if k not in ("status", "steps")} if log.complete else {}
+        w.close(status="recovered" if not log.complete else log.outcome.get("status", "complete"), sync=True, **old)
+
+
 def recover(path: str | Path, out: str | Path | None = None, *, force: bool = False) -> Path:
     """Rewrite every complete step of a (possibly unfinished) log into a valid, finished file.
 
-    The outcome is ``recovered`` with the number of steps kept. Returns the new file's path
+    The outcome is ``recovered`` with the number of steps kept (a tuning log: every complete ``/tuning``
+    message, :class:`~torchbamdp.tuning.TuningWriter`). Returns the new file's path
     (default: ``<name>.recovered.mcap`` beside the input). Atomic: the file is written beside its
     destination under a temporary name that scans ignore (``.<name>.<pid>.partial``), fsynced, then
     renamed with ``os.replace``; on any failure (a full disk) the temporary file is removed and nothing is
@@ -395,6 +410,10 @@ def recover(path: str | Path, out: str | Path | None = None, *, force: bool = Fa
     scene = model.get("class") == "PlanarManipulation" or \
         log.config.get("scenario", {}).get("model") == "planar-manipulation"
     try:
+        if log.tuning and not log.steps:  # a tuning log: every complete /tuning message
+            _recover_tuning(log, tmp, src)
+            os.replace(tmp, dst)
+            return dst
         w = TrialWriter(tmp, config=log.config, run_info={**log.run, "recovered_from": str(src)}, names=names,
                         dt=float(model.get("dt", 1.0)), scene=scene)
         try:

@@ -10,13 +10,13 @@
 """
 
 from .data import LoggedTrajectories, beliefs_from_logs, trajectories_from_logs
-from .log import TUNING_TOPIC, read_tuning
+from .log import TUNING_TOPIC, TuningWriter, read_tuning
 from .noise import NOISE_FIELDS, NoiseFit, fit_noise, innovation_log_likelihood
 from .objective import MODES, Objective, ObjectiveConfig
 from .policies import POLICIES, load_policy, make_policy, save_policy
-from .tune import OPTIMIZERS, TuningResult, tune
+from .tune import OPTIMIZERS, TuningInterrupted, TuningResult, tune
 
-__all__ = ["Objective", "ObjectiveConfig", "MODES", "tune", "TuningResult", "OPTIMIZERS", "beliefs_from_logs",
+__all__ = ["Objective", "ObjectiveConfig", "MODES", "tune", "TuningResult", "TuningInterrupted", "TuningWriter", "OPTIMIZERS", "beliefs_from_logs",
            "trajectories_from_logs", "LoggedTrajectories", "fit_noise", "NoiseFit", "NOISE_FIELDS",
            "innovation_log_likelihood", "make_policy", "save_policy", "load_policy", "POLICIES", "read_tuning",
            "TUNING_TOPIC"]

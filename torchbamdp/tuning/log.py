@@ -56,7 +56,8 @@ class TuningWriter:
         self._w.flush()
         self._fh.flush()
 
-    def close(self, *, status: str, **outcome) -> None:
+    def close(self, *, status: str, sync: bool = False, **outcome) -> None:
+        """Write the outcome (metadata ``outcome``, last) and the summary; ``sync``: fsync the file first."""
         if self._closed:
             return
         self._closed = True
@@ -64,6 +65,11 @@ class TuningWriter:
             self._w.add_metadata("outcome", {"status": status, "steps": str(self.steps),
                                              **{k: self._json(v).decode() for k, v in outcome.items()}})
             self._w.finish()
+            if sync:
+                import os
+
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
         finally:
             self._fh.close()
 
