@@ -113,7 +113,8 @@ def fit_noise_command(args: argparse.Namespace) -> int:
     for k in args.params:
         se = d["stderr"][k]
         note = "at the filter's R floor: not identifiable (no measurement noise detected)" if d["at_floor"][k] else ""
-        print(f"{k:<24} {d[k]:>12.5g} {'-' if se is None else format(se, '.3g'):>12}  {note}")
+        v = "-" if d[k] is None else format(d[k], ".5g")  # None: not finite (the warning below)
+        print(f"{k:<24} {v:>12} {'-' if se is None else format(se, '.3g'):>12}  {note}")
     print(f"{fit.innovations} innovations, log-likelihood {fit.log_likelihood:.2f}")
     if any(not math.isfinite(v) for v in fit.values.values()):
         sys.stderr.write("torchbamdp: warning: a fitted value is not finite\n")
