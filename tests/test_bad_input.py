@@ -10,6 +10,7 @@ import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -225,6 +226,20 @@ API_CASES = [
     ("gains-onto-a-folder", lambda c: _save_policy(c.tmp), OutputError, "cannot write"),
     ("reproduce-busy", _reproduce_busy, ValueError, "busy/reproduce.lock"),
     ("recover-a-folder", lambda c: tb.recording.recover(c.tmp), LogError, "is a folder"),
+    ("scenario-steps-0", lambda c: tb.Scenario(model=Pendulum, steps=0), ValueError, "scenario.steps"),
+    ("trial-ids-shape", lambda c: tb.simulate(tb.default_scenario(), PositionController(DoubleIntegrator1D()),
+                                              trials=2, steps=1, trial_ids=[0], record=False), ValueError,
+     "trial_ids: expected shape (2,)"),
+    ("factory-returns-str", lambda c: tb.Scenario(model="os:getcwd"), ValueError,
+     "the factory 'getcwd' returned str, expected a torchbamdp.models.Model"),
+    ("tune-lr-0", lambda c: _tune(lr=0.0), ValueError, "lr: expected a positive number"),
+    ("gains-not-json", lambda c: __import__("torchbamdp.tuning", fromlist=["load_policy"]).load_policy(
+        _gains(c), DoubleIntegrator1D()), ValueError, "gains file"),
+    ("reproduce-trials-0", lambda c: __import__("torchbamdp.reproduce", fromlist=["reproduce"]).reproduce(
+        c.tmp / "r", trials=0), ValueError, "trials: expected an integer >= 1"),
+    ("record-under-a-file", lambda c: tb.simulate(tb.default_scenario(), PositionController(DoubleIntegrator1D()),
+                                                  trials=1, steps=1, record=c.under_a_file()), ValueError,
+     "cannot create the record folder"),
 ]
 
 
@@ -283,6 +298,12 @@ CLI_CASES = [
     ("sweep-out-under-a-file", lambda c: ["sweep", "1d-l1-vs-l2", "--out", c.under_a_file()], "--out"),
     ("recover-a-folder", lambda c: ["recover", str(c.tmp)], "is a folder"),
     ("inspect-not-mcap", lambda c: ["inspect", _gains(c)], "not an MCAP file"),
+    ("factory-returns-str", lambda c: ["run", "--model", "os:getcwd", "--no-record"], "returned str"),
+    ("dynamics-raises", lambda c: ["run", *_model("Raises")], "Raises.dynamics(s (3, 3), u (3, 1)) raised IndexError"),
+    ("observe-shape", lambda c: ["run", *_model("WrongObs")], "WrongObs.observe(s (3, 3), u (3, 1)) returned"),
+    ("demo-out-under-a-file", lambda c: ["demo", "--out", c.under_a_file()], "--out"),
+    ("recover-out-under-a-file", lambda c: ["recover", str(next(Path(c.logs()).glob("*.mcap"))), "--out",
+                                            c.under_a_file("x.mcap")], "could not write the recovered file"),
 ]
 
 
@@ -436,8 +457,6 @@ def test_reproduce_on_a_full_disk_names_the_file(tmp_path, monkeypatch, capsys):
 def test_every_output_goes_through_the_atomic_helper():
     """No module writes a file but torchbamdp/atomic.py; the MCAP logs stream through their writers (flushed
     every step, `recover` rewrites a cut one atomically)."""
-    from pathlib import Path
-
     root = Path(tb.__file__).parent
     pat = re.compile(r"\.write_text\(|\.write_bytes\(|\.to_csv\(|\.savefig\((?!fh)|(?<!\w)open\([^)]*[\"']w[b]?[\"']")
     hits = [str(p.relative_to(root)) for p in root.rglob("*.py") if p.name != "atomic.py"

@@ -298,12 +298,13 @@ def _run(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/trial-step", refresh=False)
             bar.update(1)
 
-    from .simulation import _check_memory
+    from .simulation import _check_memory, _check_models
 
     try:
         _check_memory(args.trials, args.steps, model.s_dim)
     except ValueError as e:
         raise UsageError(f"--trials {args.trials} --steps {args.steps}: {e}") from None
+    _check_models(model, planner, sc.initial_belief(1))  # before any bar or folder (simulate finds it cached)
     root = None if args.no_record else _out_root(args.out)
     bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
     tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label, filter=flt,

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
-from .atomic import atomic_write
+from .atomic import OutputError, atomic_write
 
 __all__ = ["PlannerSpec", "Task", "run_task", "Executor", "LocalExecutor", "RayExecutor", "make_executor",
            "EXECUTORS", "PARTIAL"]
@@ -147,7 +147,10 @@ def run_task(task: Task, out: str | Path, *, on_step: Callable[[int, dict], None
     remove_partials(out, task)
     final = _final_dir(out, task)
     tmp = final.with_name(final.name + PARTIAL + uuid.uuid4().hex[:8])
-    tmp.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a full disk, a vanished folder: name it
+        raise OutputError(e.errno, f"{tmp.parent}: cannot create the task's folder ({e.strerror or e})") from None
     planner = task.spec.make(task.scenario)
     t0 = time.perf_counter()
     tr = simulate(task.scenario, planner, trials=len(task.trial_ids), steps=task.steps,
