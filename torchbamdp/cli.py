@@ -234,7 +234,8 @@ def _run_args(r: argparse.ArgumentParser) -> None:
                    help="mcts: MCTS-DPW with the paper's preset; mpc: certainty-equivalent MPC; rollout: the "
                         "roll-out position controller alone (default mcts)")
     r.add_argument("--trials", type=_positive_int("--trials"), default=10, help="paired trials (default 10)")
-    r.add_argument("--steps", type=_positive_int("--steps"), default=100, help="steps per trial (default 100)")
+    r.add_argument("--steps", type=_positive_int("--steps"), default=None,
+                   help="steps per trial (default: the scenario's, 100; your model's scenario_defaults)")
     r.add_argument("--iterations", type=_positive_int("--iterations"), default=None,
                    help="MCTS iterations per step (default: Table I, 2000 in 1D, 100 planar)")
     r.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
@@ -269,6 +270,8 @@ def _run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     sc = _scenario_from_args(args)
+    args.steps = sc.steps if args.steps is None else args.steps
+    sc = sc.replace(steps=args.steps, trials=args.trials)  # the logged scenario is what runs
     model = sc.make_model()
     flt = sc.make_filter(model)
     if args.rollout_gains is not None and args.planner == "mpc":
@@ -295,12 +298,13 @@ def _run(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"{rec['plan_time_s'] * 1e3 / args.trials:.1f} ms/trial-step", refresh=False)
             bar.update(1)
 
-    from .simulation import _check_memory
+    from .simulation import _check_memory, _check_models
 
     try:
         _check_memory(args.trials, args.steps, model.s_dim)
     except ValueError as e:
         raise UsageError(f"--trials {args.trials} --steps {args.steps}: {e}") from None
+    _check_models(model, planner, sc.initial_belief(1))  # before any bar or folder (simulate finds it cached)
     root = None if args.no_record else _out_root(args.out)
     bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
     tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label, filter=flt,
@@ -311,9 +315,15 @@ def _run(args: argparse.Namespace) -> int:
     summary = {"mean_total_reward": tr.mean_total_reward,
                "sem": None if math.isnan(tr.sem_total_reward) else tr.sem_total_reward,
                "ms_per_step": tr.ms_per_step}
+    failed = [(i, st) for i, st in enumerate(tr.status) if st != "complete"]
+    for i, st in failed:  # the trial stopped there; its log keeps the steps before
+        _message(f"torchbamdp: warning: trial {i} {st} (its log keeps the steps before it)")
+    if failed:
+        _message(f"torchbamdp: warning: {len(failed)} of {args.trials} trials failed; the mean is over the "
+                 f"{args.trials - len(failed)} complete ones")
     if args.json:
         print(json.dumps({"config": tr.config, "total_rewards": tr.total_reward.tolist(), "summary": summary,
-                          "files": files}))
+                          "files": files, "status": tr.status}))
     else:
         sem = "nan" if summary["sem"] is None else f"{summary['sem']:.1f}"
         name = sc.model_label
@@ -323,7 +333,7 @@ def _run(args: argparse.Namespace) -> int:
               f"{tr.ms_per_step:>13.2f}")
         if files:
             print(f"logs: {os.path.dirname(files[0])}")
-    return 0
+    return 1 if failed else 0
 
 
 # ----- sweep ------------------------------------------------------------------------------------------------
@@ -543,10 +553,15 @@ def _plot(args: argparse.Namespace) -> int:
     import warnings
     from pathlib import Path
 
+    from .atomic import check_writable
     from .plots import plot_profiles, plot_sweep
     from .recording import LogError, find_logs, load_runs, read_run
 
     out = Path(args.out)
+    try:  # before reading any log
+        check_writable(out, what="--out", folder=True)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     written = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -582,8 +597,9 @@ def _recover(args: argparse.Namespace) -> int:
         dst = recover(args.file, args.out, force=args.force)
     except LogError as e:
         raise UsageError(str(e)) from None
-    print(f"{dst}: {before.steps} complete steps kept "
-          f"({'was complete' if before.complete else 'source was unfinished'})")
+    kept = f"{len(before.tuning)} /tuning messages" if before.tuning and not before.steps else \
+        f"{before.steps} complete steps"
+    print(f"{dst}: {kept} kept ({'was complete' if before.complete else 'source was unfinished'})")
     return 0
 
 
@@ -778,13 +794,20 @@ def main(argv: list[str] | None = None) -> int:
         _close_bars()
         sys.stderr.write("torchbamdp: interrupted (every completed step is kept in the logs)\n")
         return 130
-    except BrokenPipeError:  # `torchbamdp inspect ... | head`: the reader left; stop quietly
-        try:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, sys.stdout.fileno())
-        except OSError:  # pragma: no cover
-            pass
-        return 141
+    except OSError as e:  # an output the package writes (atomic.OutputError names the path), a full disk
+        if isinstance(e, BrokenPipeError):  # `torchbamdp inspect ... | head`: the reader left; stop quietly
+            try:
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, sys.stdout.fileno())
+            except OSError:  # pragma: no cover
+                pass
+            return 141
+        _close_bars()
+        if debug:
+            raise
+        where = f" ({e.filename})" if getattr(e, "filename", None) and str(e.filename) not in str(e) else ""
+        sys.stderr.write(f"torchbamdp: error: {e}{where}\n")
+        return 2
     except ValueError as e:  # bad values that only the library could check (a scenario field, a sweep file)
         _close_bars()
         if debug:

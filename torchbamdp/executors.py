@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
+from .atomic import OutputError, atomic_write
+
 __all__ = ["PlannerSpec", "Task", "run_task", "Executor", "LocalExecutor", "RayExecutor", "make_executor",
            "EXECUTORS", "PARTIAL"]
 
@@ -146,7 +148,10 @@ def run_task(task: Task, out: str | Path, *, on_step: Callable[[int, dict], None
     remove_partials(out, task)
     final = _final_dir(out, task)
     tmp = final.with_name(final.name + PARTIAL + uuid.uuid4().hex[:8])
-    tmp.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a full disk, a vanished folder: name it
+        raise OutputError(e.errno, f"{tmp.parent}: cannot create the task's folder ({e.strerror or e})") from None
     planner = task.spec.make(task.scenario)
     t0 = time.perf_counter()
     tr = simulate(task.scenario, planner, trials=len(task.trial_ids), steps=task.steps,
@@ -175,7 +180,7 @@ def run_task(task: Task, out: str | Path, *, on_step: Callable[[int, dict], None
                      "belief_total_reward": float(btotals[i]), "update_failures": int(fails[i]),
                      "mpc_fallbacks": int(fallbacks[i]), "ms_per_step": ms, "task_s": wall,
                      "log": f"{task.key}/trial_{int(tid):03d}.mcap"})
-    (tmp / ROWS).write_text(json.dumps(rows, allow_nan=True))
+    atomic_write(tmp / ROWS, json.dumps(rows, allow_nan=True))
     try:
         os.rename(tmp, final)
     except OSError:  # another attempt finished first: keep its folder, drop ours
