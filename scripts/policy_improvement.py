@@ -9,7 +9,7 @@ the prior policy as roll-out policy):
 
 - ``mpc``: the certainty-equivalent MPC (``make_planner("mpc")``); ``policy``: the prior policy alone;
 - ``pg``: policy-centred proposals (``policy_gaussian``), the arg-max Q root rule (the paper's);
-- ``pg-keep``: the same search, ``root_action="prior_unless_better"`` (z = ``--z``);
+- ``pg-keep``: the same search, ``root_action="prior_unless_better"`` (family-wise level ``--alpha``);
 - ``pg-mpc-keep``: as ``pg-keep`` with CE-MPC's action as the root's first candidate (``root_prior="mpc"``);
 - ``pg-crn-keep``: ``pg-keep`` with common random numbers at the root (``root_crn``);
 - ``pg-sh``: sequential halving over 16 root candidates (``root_search="sequential_halving"``) with root CRN;
@@ -46,7 +46,7 @@ def make(variant: str, model, policy, n: int, z: float):
         return policy
     changes = {"action_proposal": "policy_gaussian"}
     if variant.endswith("-keep"):
-        changes.update(root_action="prior_unless_better", root_confidence=z)
+        changes.update(root_action="prior_unless_better", root_alpha=z)
     if variant == "pg-mpc-keep":
         changes["root_prior"] = "mpc"
     if "crn" in variant or "sh" in variant:
@@ -65,12 +65,12 @@ def main(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--seed", type=int, default=100, help="evaluation seed (docs: 100)")
-    ap.add_argument("--z", type=float, default=2.0, help="root_confidence of the keep-the-prior rule")
+    ap.add_argument("--alpha", dest="z", type=float, default=0.05, help="root_alpha of the keep-the-prior rule")
     ap.add_argument("--gains", required=True, help="the prior policy's gains file (torchbamdp tune --out)")
     ap.add_argument("--save")
     ap.add_argument("--load", nargs="*", default=[])
     a = ap.parse_args(argv)
-    settings = {k: getattr(a, k) for k in ("sigma", "iterations", "trials", "steps", "seed", "z", "gains")}
+    settings = {k: getattr(a, k) for k in ("sigma", "iterations", "trials", "steps", "seed", "gains")}
     if a.model != "double-integrator":
         settings["model"] = a.model
     torch.set_num_threads(1)
@@ -81,7 +81,7 @@ def main(argv=None) -> None:
     out = {"settings": settings, "revision": rev, "variants": {}}
     for f in a.load:
         old = json.loads(Path(f).read_text())
-        if old["settings"] != settings:
+        if old["settings"] != settings:  # (the keep rule's level is recorded per variant)
             raise SystemExit(f"--load {f}: settings {old['settings']} differ from {settings}")
         out["variants"].update(old["variants"])
     for v in a.variants:
@@ -90,7 +90,8 @@ def main(argv=None) -> None:
         tr = tb.simulate(sc, planner, trials=a.trials, steps=a.steps, record=False,
                          generator=torch.Generator().manual_seed(a.seed))
         out["variants"][v] = {"totals": tr.total_reward.tolist(), "ms_per_step": tr.ms_per_step,
-                              "wall_s": time.perf_counter() - t0, "revision": rev}
+                              "wall_s": time.perf_counter() - t0, "revision": rev,
+                              "planner": planner.config_dict() if hasattr(planner, "config_dict") else None}
         print(f"{v:>12}: {tr.mean_total_reward:9.1f} +- {tr.sem_total_reward:6.1f}  ({tr.ms_per_step:.1f} ms per "
               f"tree-step, {time.perf_counter() - t0:.0f} s)", flush=True)
         if a.save:

@@ -119,7 +119,7 @@ def test_sweep_through_an_executor_takes_mpc_options(tmp_path):
 
 
 def test_reproduce_takes_planner_options_and_refuses_bad_ones(tmp_path, capsys):
-    for opt, needle in (("no_such=1", "--planner-option no_such=1"), ("root_confidence=-1", "root_confidence")):
+    for opt, needle in (("no_such=1", "--planner-option no_such=1"), ("root_alpha=0", "root_alpha")):
         assert main(["reproduce", "--quick", "--only", "1d-process-noise", "--out", str(tmp_path / "r"),
                      "--no-figures", "--no-progress", "--planner-option", opt]) == 2
         err = capsys.readouterr().err.strip().splitlines()

@@ -21,10 +21,11 @@ def _setup(B=3):
 def test_keep_the_prior_rule_on_known_statistics():
     _, model, _ = _setup()
     pl = MCTSDPW(model, DPWConfig(n_iterations=10, root_prior="policy", root_action="prior_unless_better",
-                                  root_confidence=2.0))
-    # row 0: slot 2 beats the prior by 10 with se sqrt(4/4 + 4/4) = 1.41 -> chosen (lcb 8 + 10 - 2.83 > 8);
-    # row 1: slot 1 is better by 1 only (lcb below the prior) -> the prior; row 2: slot 1 has one return (no
-    # variance of its own: not a candidate) -> the prior, though its Q is larger.
+                                  root_alpha=0.05))
+    # Bonferroni z = Phi^-1(1 - 0.05 / k) for k candidates: 1.96 in rows 0, 1 (k = 2), 1.645 in row 2 (k = 1).
+    # row 0: slot 2 beats the prior by 10 with se sqrt(4/4 + 4/4) = 1.41 -> chosen (lcb 0 - 2.77 > -10);
+    # row 1: slot 1 is better by 1 only (lcb -11.77 below the prior) -> the prior; row 2: slot 1 has one return
+    # (no variance of its own: not a candidate) -> the prior, though its Q is larger; slot 2 is worse.
     q = torch.tensor([[-10.0, -12.0, 0.0], [-10.0, -9.0, -20.0], [-10.0, 50.0, -11.0]], dtype=f64)
     n = torch.tensor([[4.0, 4.0, 4.0], [4.0, 4.0, 4.0], [4.0, 1.0, 4.0]], dtype=f64)
     var = torch.full((3, 3), 4.0, dtype=f64)
@@ -76,7 +77,7 @@ def test_infinite_confidence_acts_like_the_prior(prior):
     sc, model, b = _setup(3)
     b = tb.Belief(b.mean + torch.tensor([[0.0, 3.0, 0.0], [1.0, -2.0, 0.0], [0.0, 0.5, 0.0]], dtype=f64), b.cov)
     cfg = DPWConfig.paper_1d(n_iterations=100, simulations_in_flight=5, root_prior=prior,
-                             root_action="prior_unless_better", root_confidence=1e12)
+                             root_action="prior_unless_better", root_alpha=1e-300)
     res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(0))
     if prior == "policy":
         expect = PositionController(model, 4.0).action(b.mean, b.cov)
@@ -88,16 +89,23 @@ def test_infinite_confidence_acts_like_the_prior(prior):
     assert (res.info["root_n"][:, 1:] > 0).any()  # the search did look elsewhere
 
 
-def test_zero_confidence_takes_the_best_candidate_with_a_variance():
+def test_the_rule_takes_the_best_lower_bound_among_the_candidates_that_pass():
+    from scipy.stats import norm
+
     sc, model, b = _setup(4)
     cfg = DPWConfig.paper_1d(n_iterations=200, simulations_in_flight=10, action_proposal="policy_gaussian",
-                             proposal_std=0.3, root_action="prior_unless_better", root_confidence=0.0)
+                             proposal_std=0.3, root_action="prior_unless_better", root_alpha=1.0)
     res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(1))
-    q, n = res.info["root_q"], res.info["root_n"]
+    q, n, se = res.info["root_q"], res.info["root_n"], res.info["root_se"]
+    switched = 0
     for row in range(4):
-        cand = [(float(q[row, a]), a) for a in range(1, q.shape[1]) if n[row, a] >= 2 and q[row, a] > q[row, 0]]
+        tested = [a for a in range(1, q.shape[1]) if n[row, a] >= 2]
+        z = norm.ppf(1 - 1.0 / len(tested))
+        cand = [(float(q[row, a] - z * se[row, a]), a) for a in tested if q[row, a] - z * se[row, a] > q[row, 0]]
         slot = max(cand)[1] if cand else 0
+        switched += slot != 0
         torch.testing.assert_close(res.action[row], res.info["root_actions"][row, slot])
+    assert switched >= 1  # (alpha = 1: the rule does move away from the prior here)
 
 
 def test_a_given_prior_planner_is_used_and_logged():
@@ -111,7 +119,7 @@ def test_a_given_prior_planner_is_used_and_logged():
 
 
 @pytest.mark.parametrize("kw,field", [
-    (dict(root_confidence=-1.0), "root_confidence"), (dict(root_confidence=math.nan), "root_confidence"),
+    (dict(root_alpha=0.0), "root_alpha"), (dict(root_alpha=math.nan), "root_alpha"), (dict(root_alpha=2), "root_alpha"),
     (dict(root_prior="lqr"), "root_prior"), (dict(root_action="prior_unless_better"), "root_action")])
 def test_bad_root_settings_name_the_field(kw, field):
     with pytest.raises(ValueError, match=f"DPWConfig.{field}"):

@@ -44,12 +44,14 @@ class DPWConfig:
             ``"most_visited"`` (largest N(b0, a); ties to the first unlocked) or ``"prior_unless_better"``:
             the prior's action (root slot 0: the ``root_prior``'s action, or the roll-out policy's under
             ``"policy_first"`` / ``"policy_gaussian"`` proposals) unless another root action with at least two
-            completed returns beats it with confidence, Q(a) - root_confidence * se > Q(prior), se =
-            sqrt(var(a) / N(a) + var(prior) / N(prior)) from the returns' sample variances (Welch's
-            standard error; an edge with one return takes the variance pooled over the root's edges); among those, the one of largest lower bound Q(a) - root_confidence * se. A
-            search that finds nothing significant acts like its prior, so noisy Q estimates cannot make a good
-            prior worse by the arg-max over ~36 candidates (the winner's curse of ``"max_q"``).
-        root_confidence: z of ``"prior_unless_better"`` (2.0 by default: one-sided ~2.3% per candidate).
+            completed returns beats it with confidence, Q(a) - z se > Q(prior), se = sqrt(var(a) / N(a) +
+            var(prior) / N(prior)) from the returns' sample variances (Welch's standard error; an edge with one
+            return takes the variance pooled over the root's edges) and z = Phi^-1(1 - root_alpha / k) for the k
+            candidates tested (Bonferroni: the chance that any of them passes by noise alone is at most
+            root_alpha); among those, the one of largest lower bound Q(a) - z se. A search that finds nothing
+            significant acts like its prior, so noisy Q estimates cannot make a good prior worse by the arg-max
+            over ~36 candidates (the winner's curse of ``"max_q"``).
+        root_alpha: the family-wise level of ``"prior_unless_better"`` (default 0.05), in (0, 1].
         root_search: ``"ucb"`` (default: the root chooses like every node, by UCB with action widening) or
             ``"sequential_halving"``: the root's first ``root_candidates`` actions (the proposal rule's draws,
             slot 0 the prior's) are all unlocked at once and raced by sequential halving (Karnin, Koren, Somekh,
@@ -162,7 +164,7 @@ class DPWConfig:
     discount: float = 0.99
     time_budget_s: float | None = None
     root_action: str = "max_q"
-    root_confidence: float = 2.0
+    root_alpha: float = 0.05
     root_prior: str = "none"
     root_crn: bool = False
     root_search: str = "ucb"
@@ -201,9 +203,9 @@ class DPWConfig:
             bad("time_budget_s", "None or a positive number of seconds")
         if self.root_action not in ROOT_ACTION_RULES:
             bad("root_action", f"one of {ROOT_ACTION_RULES}")
-        if isinstance(self.root_confidence, bool) or not isinstance(self.root_confidence, (int, float)) \
-                or not math.isfinite(self.root_confidence) or self.root_confidence < 0:
-            bad("root_confidence", "a finite number >= 0 (standard errors)")
+        if isinstance(self.root_alpha, bool) or not isinstance(self.root_alpha, (int, float)) \
+                or not 0 < self.root_alpha <= 1:
+            bad("root_alpha", "a number in (0, 1] (the family-wise error level)")
         if self.q_normalization not in Q_NORMALIZATIONS:
             bad("q_normalization", f"one of {Q_NORMALIZATIONS}")
         if self.root_search not in ROOT_SEARCHES:

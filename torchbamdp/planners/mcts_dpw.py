@@ -1054,9 +1054,12 @@ class MCTSDPW:
         var = torch.where(n >= 2.0, var, pooled)  # an edge with one return (the prior, say) takes the pooled one
         vm = var / n.clamp_min(1.0)
         se = (vm + vm[:, :1]).sqrt()
-        lcb = q - self.config.root_confidence * se
-        ok = visited & (n >= 2.0) & (lcb > q[:, :1])
-        ok[:, 0] = False
+        tested = visited & (n >= 2.0)
+        tested[:, 0] = False
+        k = tested.sum(1, keepdim=True).clamp_min(1).to(q.dtype)  # Bonferroni over the candidates tested
+        z = torch.special.ndtri(1.0 - self.config.root_alpha / k)
+        lcb = q - z * se
+        ok = tested & (lcb > q[:, :1])
         neg = torch.tensor(-math.inf, dtype=q.dtype, device=q.device)
         pick = torch.argmax(torch.where(ok, lcb, neg), dim=1)
         return torch.where(ok.any(1), pick, torch.zeros_like(pick)), se
