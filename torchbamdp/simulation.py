@@ -109,6 +109,80 @@ def _check_memory(B: int, T: int, S: int) -> None:
                          f"trajectory, more than this machine's {have / 2**30:.1f} GiB; run fewer trials per call")
 
 
+def _run_config(scenario: Scenario, model, planner_config: dict, filt: GaussianFilter, *, order: str, trials: int,
+                steps: int, extra: dict | None = None) -> dict:
+    """The run's configuration as logged (metadata ``config``) and returned in ``Trajectory.config``."""
+    model_cfg = {**model.config(), "position_index": list(model.position_index),
+                 "velocity_index": list(model.velocity_index)}
+    return {"scenario": scenario.to_dict(), "model": model_cfg, "planner": planner_config,
+            "filter": filt.config_dict(), "order": order, "trials": trials, "steps": steps, **(extra or {})}
+
+
+def _run_recorder(folder: Path, model, cfg: dict, s: Tensor, b: Belief, *, trial_ids: Tensor, seed: int | None,
+                  planner_seed: int | None, exclusive: bool):
+    """The :class:`~torchbamdp.recording.writer.RunRecorder` of B trials starting from true states ``s`` (B, S)
+    and belief ``b`` (the initial state, belief and physical parameters in metadata ``run``)."""
+    from .recording.writer import RunRecorder
+
+    return RunRecorder(folder, config=cfg, trials=s.shape[0], dt=model.dt, trial_ids=trial_ids.tolist(), seed=seed,
+                       planner_seed=planner_seed, exclusive_folder=exclusive,
+                       names={"state": list(model.augmented_names), "action": list(model.action_names),
+                              "observation": list(model.observation_names)},
+                       scene=_is_planar(model),
+                       initial={"state": s, "mean": b.mean, "cov": b.cov,
+                                "physical": (model.physical_params(b.mean, b.cov),
+                                             model.physical_params(s, torch.zeros_like(b.cov))[0])})
+
+
+def _true_noise(truth) -> tuple[Tensor, Tensor, bool]:
+    """The true system's noise levels: process stds (X,) on the physical state, measurement stds (Z,), and
+    whether any measurement std is > 0 (read once per run)."""
+    X = truth.x_dim
+    lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
+    rstd = truth.measurement_noise_std
+    return lq, rstd, bool((rstd > 0).any())
+
+
+def _true_step(truth, s: Tensor, u: Tensor, env: RowRNG, t: int, *, order: str,
+               noise: tuple[Tensor, Tensor, bool]) -> tuple[Tensor, Tensor]:
+    """One step of the true system: s' = f(s, u) + v (process noise on the physical state, tag
+    (``_TAG_PROCESS``, t)), o = h(s', u) (``order="paper"``: h(s, u)) + w (tag (``_TAG_MEAS``, t)).
+
+    Args:
+        truth: the true system (``scenario.make_model(for_filter=False)``).
+        s: (B, S) true states; u: (B, U) actions; env: the trials' streams (B rows); t: the step.
+        noise: :func:`_true_noise` of ``truth``.
+
+    Returns:
+        s' (B, S), o (B, Z).
+    """
+    lq, rstd, measured = noise
+    X = truth.x_dim
+    if order == "paper":
+        o = truth.observe(s, u)
+    v = torch.zeros_like(s)
+    v[:, :X] = lq * env.normal((_TAG_PROCESS, t), X, dtype=s.dtype)
+    s = truth.dynamics(s, u) + v
+    if order == "propagate-first":
+        o = truth.observe(s, u)
+    if measured:
+        o = o + rstd * env.normal((_TAG_MEAS, t), truth.z_dim, dtype=s.dtype)
+    return s, o
+
+
+def _step_record(model, s: Tensor, b: Belief, ok: Tensor, u: Tensor, o: Tensor, reward: Tensor,
+                 belief_reward: Tensor, *, plan_time_s: float, info: dict, value, planner_name: str,
+                 t_step: float) -> dict:
+    """The step record handed to ``on_step`` and ``RunRecorder.write_step`` (batched tensors, physical
+    parameters as lists)."""
+    pm_, ps_ = model.physical_params(b.mean, b.cov)
+    phys = {"names": list(model.physical_param_names), "mean": pm_.tolist(), "std": ps_.tolist(),
+            "true": model.physical_params(s, torch.zeros_like(b.cov))[0].tolist()}
+    return {"state": s, "belief": b, "update_ok": ok, "action": u, "observation": o, "physical": phys,
+            "reward": reward, "belief_reward": belief_reward, "plan_time_s": plan_time_s, "info": info,
+            "value": value, "planner_name": planner_name, "step_wall_s": time.perf_counter() - t_step}
+
+
 def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None, steps: int | None = None,
              generator: torch.Generator | None = None, planner_generator: torch.Generator | None = None,
              trial_ids: Tensor | None = None, order: str = "propagate-first", filter: GaussianFilter | None = None,
@@ -210,34 +284,25 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     if oracle_params:
         b = _oracle_belief(b.mean, b.cov, s, model.x_dim)
     X = model.x_dim
-    lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
-    rstd = truth.measurement_noise_std
+    noise = _true_noise(truth)
     states, means, covs = [s], [b.mean], [b.cov]
     acts, obs, rews, brews, times, infos, update_ok = [], [], [], [], [], [], []
-    model_cfg = {**model.config(), "position_index": list(model.position_index),
-                 "velocity_index": list(model.velocity_index)}
-    cfg = {"scenario": scenario.to_dict(), "model": model_cfg, "planner": planner.config_dict(),
-           "filter": ekf.config_dict(), "order": order, "trials": B, "steps": T, **(extra_config or {})}
+    cfg = _run_config(scenario, model, planner.config_dict(), ekf, order=order, trials=B, steps=T,
+                      extra=extra_config)
     if oracle_params:
         cfg["oracle_params"] = True
     pname = planner_name or type(planner).__name__
     recorder = None
     if record is not False:
-        from .recording.writer import RunRecorder, default_runs_dir, run_folder_name
+        from .recording.writer import default_runs_dir, run_folder_name
 
         if isinstance(record, bool):
             root = Path(runs_dir) if runs_dir is not None else default_runs_dir()
             folder, exclusive = root / run_folder_name(scenario.model_label, pname, seed=seed), True
         else:
             folder, exclusive = Path(record), False
-        recorder = RunRecorder(folder, config=cfg, trials=B, dt=model.dt, trial_ids=trial_ids.tolist(), seed=seed,
-                               planner_seed=planner_seed, exclusive_folder=exclusive,
-                               names={"state": list(model.augmented_names), "action": list(model.action_names),
-                                      "observation": list(model.observation_names)},
-                               scene=_is_planar(model),
-                               initial={"state": s, "mean": b.mean, "cov": b.cov,
-                                        "physical": (model.physical_params(b.mean, b.cov),
-                                                     model.physical_params(s, torch.zeros_like(b.cov))[0])})
+        recorder = _run_recorder(folder, model, cfg, s, b, trial_ids=trial_ids, seed=seed, planner_seed=planner_seed,
+                                 exclusive=exclusive)
     try:
         for t in range(T):
             t_step = time.perf_counter()
@@ -249,15 +314,7 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                                  f"({B}, {model.u_dim}), finite)")
             rews.append(truth.reward(s, u))
             brews.append(model.reward(b.mean, u))
-            if order == "paper":
-                o = truth.observe(s, u)
-            noise = torch.zeros_like(s)
-            noise[:, :X] = lq * env.normal((_TAG_PROCESS, t), X, dtype=s.dtype)
-            s = truth.dynamics(s, u) + noise
-            if order == "propagate-first":
-                o = truth.observe(s, u)
-            if bool((rstd > 0).any()):
-                o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
+            s, o = _true_step(truth, s, u, env, t, order=order, noise=noise)
             # a failed update (non-finite or not PSD) continues from the predicted belief, never hands the
             # planner a broken one; update_ok also flags an innovation far outside its covariance
             nm, nc, valid, nis = closed_loop_filter_step(ekf, b.mean, b.cov, u, o)
@@ -272,13 +329,8 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
             infos.append(res.info)
             if recorder is None and on_step is None:
                 continue  # nobody reads the step record: do not build it
-            pm_, ps_ = model.physical_params(b.mean, b.cov)
-            phys = {"names": list(model.physical_param_names), "mean": pm_.tolist(), "std": ps_.tolist(),
-                    "true": model.physical_params(s, torch.zeros_like(b.cov))[0].tolist()}
-            rec = {"state": s, "belief": b, "update_ok": ok, "action": u, "observation": o, "physical": phys,
-                   "reward": rews[-1],
-                   "belief_reward": brews[-1], "plan_time_s": times[-1], "info": res.info, "value": res.value,
-                   "planner_name": pname, "step_wall_s": time.perf_counter() - t_step}
+            rec = _step_record(model, s, b, ok, u, o, rews[-1], brews[-1], plan_time_s=times[-1], info=res.info,
+                               value=res.value, planner_name=pname, t_step=t_step)
             if recorder is not None:
                 recorder.write_step(t, rec)
             if on_step is not None:

@@ -15,8 +15,6 @@ from .gaussian import GaussianFilter, nis_threshold
 
 __all__ = ["consistency", "summarize", "closed_loop_filter_step"]
 
-_TAG_PROCESS, _TAG_MEAS = 21, 22  # the closed loop's tags (simulation.py): the same noise for one seed
-
 
 def closed_loop_filter_step(filt: GaussianFilter, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor):
     """One closed-loop belief update that trusts its filter: predict, update, and fall back to the predicted
@@ -80,6 +78,7 @@ def consistency(scenario, filter: GaussianFilter | str | None = None, *, trials:
     from scipy.stats import chi2
 
     from ..planners.rollout import PositionController
+    from ..simulation import _true_noise, _true_step
 
     model = scenario.make_model()
     truth = scenario.make_model(for_filter=False)
@@ -103,8 +102,7 @@ def consistency(scenario, filter: GaussianFilter | str | None = None, *, trials:
     b = scenario.initial_belief(B)
     mean, cov = b.mean, b.cov
     X, P, Z = model.x_dim, model.p_dim, model.z_dim
-    lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
-    rstd = truth.measurement_noise_std
+    noise = _true_noise(truth)
     nees_b = chi2.ppf([0.025, 0.975], P)
     nis_b = chi2.ppf([0.025, 0.975], Z)
     mean_b = chi2.ppf([0.025, 0.975], B * P) / B
@@ -123,12 +121,7 @@ def consistency(scenario, filter: GaussianFilter | str | None = None, *, trials:
     for t in range(T):
         with torch.no_grad():
             u = act(mean, cov)
-            noise = torch.zeros_like(s)
-            noise[:, :X] = lq * env.normal((_TAG_PROCESS, t), X, dtype=s.dtype)
-            s = truth.dynamics(s, u) + noise
-            o = truth.observe(s, u)
-            if bool((rstd > 0).any()):
-                o = o + rstd * env.normal((_TAG_MEAS, t), Z, dtype=s.dtype)
+            s, o = _true_step(truth, s, u, env, t, order="propagate-first", noise=noise)
             mean, cov, ok, nis = closed_loop_filter_step(filt, mean, cov, u, o)
             err = s[:, X:] - mean[:, X:]
             pp = cov[:, X:, X:]
