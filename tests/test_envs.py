@@ -10,7 +10,7 @@ import torchbamdp as tb  # noqa: E402
 from torchbamdp.envs import (ENV_ID, BeliefEnv, BeliefVectorEnv, EnvConfig, belief_from_observation,  # noqa: E402
                              belief_observation, episode_seed)
 from torchbamdp.planners import PositionController  # noqa: E402
-from torchbamdp.recording import load_runs, read_run  # noqa: E402
+from torchbamdp.recording import inspect_log, load_runs, read_run  # noqa: E402
 
 # measurement noise > 0 so that both of the true system's noise streams are exercised
 SC = tb.default_scenario().replace(steps=12, measurement_noise_std=0.05)
@@ -190,6 +190,7 @@ def test_recorded_episodes_read_back(tmp_path):
         assert log.outcome["steps"] == 4 and log.run["seed"] == 5 and log.run["trial"] == i
         np.testing.assert_array_equal(log.states, torch.stack(states, 1)[i].numpy())
         assert log.config["env"]["episode_seed"] == 5
+        assert inspect_log(p)["config"]["planner"] == {"class": "zero", "source": "torchbamdp.envs"}  # inspect's column
 
 
 def test_gymnasium_imported_only_by_the_envs_package():

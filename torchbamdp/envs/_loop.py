@@ -175,6 +175,7 @@ class ClosedLoop:
         self._rng = RowRNG.from_generator(gen, self.B, row_ids=self.trial_ids)  # simulate's draw order
         self.s = self.scenario.sample_true_state(self.B, generator=self._rng, model=self.model)
         self.belief = self._b0
+        self._true_params = self.model.physical_params(self.s, torch.zeros_like(self._b0.cov))[0]  # constant
         self.t = 0
         if self.config.record is not None:
             self._open_log(es)
@@ -184,7 +185,7 @@ class ClosedLoop:
         from ..recording.writer import run_folder_name
 
         c = self.config
-        cfg = _run_config(self.scenario, self.model, {"name": c.policy_name, "source": "torchbamdp.envs"},
+        cfg = _run_config(self.scenario, self.model, {"class": c.policy_name, "source": "torchbamdp.envs"},
                           self.filter, order=c.order, trials=self.B, steps=self.T,
                           extra={"env": {"episode": self.episode, "reset_seed": self.seed, "episode_seed": es}})
         folder = Path(c.record) / run_folder_name(self.scenario.model_label, c.policy_name, seed=es)
@@ -260,6 +261,5 @@ class ClosedLoop:
         ``t``, ``trial`` ids (B,) and the ``episode_seed``."""
         m, b = self.model, self.belief
         pm, ps = m.physical_params(b.mean, b.cov)
-        true = m.physical_params(self.s, torch.zeros_like(b.cov))[0]
-        return {"true_params": true, "param_mean": pm, "param_std": ps, "true_state": self.s,
+        return {"true_params": self._true_params, "param_mean": pm, "param_std": ps, "true_state": self.s,
                 "trial": self.trial_ids, "episode_seed": episode_seed(self.seed, self.episode), "t": self.t}

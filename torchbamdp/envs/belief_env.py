@@ -98,8 +98,8 @@ class BeliefEnv(gym.Env):
 
     def _info(self) -> dict:
         d = self.loop.info()
-        return {"true_params": d["true_params"][0].numpy(), "param_mean": d["param_mean"][0].numpy(),
-                "param_std": d["param_std"][0].numpy(), "true_state": d["true_state"][0].numpy(),
+        return {"true_params": d["true_params"][0].numpy().copy(), "param_mean": d["param_mean"][0].numpy(),
+                "param_std": d["param_std"][0].numpy(), "true_state": d["true_state"][0].numpy().copy(),
                 "t": d["t"], "trial": int(d["trial"][0]), "episode_seed": d["episode_seed"]}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -166,8 +166,8 @@ class BeliefVectorEnv(VectorEnv):
     def _info(self, ok) -> dict:
         d = self.loop.info()
         B = self.num_envs
-        info = {"true_params": d["true_params"].numpy(), "param_mean": d["param_mean"].numpy(),
-                "param_std": d["param_std"].numpy(), "true_state": d["true_state"].numpy(),
+        info = {"true_params": d["true_params"].numpy().copy(), "param_mean": d["param_mean"].numpy(),
+                "param_std": d["param_std"].numpy(), "true_state": d["true_state"].numpy().copy(),
                 "update_ok": np.broadcast_to(np.asarray(ok, dtype=bool), (B,)).copy(), "trial": d["trial"].numpy().copy(),
                 "t": np.full(B, d["t"], dtype=np.int64), "episode_seed": np.full(B, d["episode_seed"], dtype=np.int64)}
         return info
