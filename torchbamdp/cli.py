@@ -66,12 +66,15 @@ def _seed(name: str = "--seed"):
 _PROGRESS: list = []  # open progress bars, closed before any message so that it starts on its own line
 
 
-def _bar(total: int, desc: str, *, position: int = 0, leave: bool = True, unit: str = "step"):
-    """A tqdm progress bar on stderr (elapsed, ETA, rate); registered so messages never share its line."""
-    from tqdm import tqdm
+def _bar(total: int, desc: str, *, position: int = 0, leave: bool = True, unit: str = "step", note=None,
+         first_apart: bool = True):
+    """Progress on stderr (:class:`~torchbamdp.progress.Progress`: a tqdm bar with elapsed, ETA and rate that
+    leave the first step out, or plain lines without a terminal; ``note``: a compile note); registered so
+    messages never share its line."""
+    from .progress import Progress
 
-    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, position=position, leave=leave,
-               dynamic_ncols=True, mininterval=0.2)
+    bar = Progress(total, desc, unit=unit, file=sys.stderr, position=position, leave=leave, note=note,
+                   first_apart=first_apart)
     _PROGRESS.append(bar)
     return bar
 
@@ -302,7 +305,10 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UsageError(f"--trials {args.trials} --steps {args.steps}: {e}") from None
     root = None if args.no_record else _out_root(args.out)
-    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}")
+    from .progress import compile_note
+
+    bar = None if args.no_progress else _bar(args.steps, f"{label} x{args.trials}",
+                                             note=compile_note(args.planner, sc.model_label))
     tr = simulate(sc, planner, trials=args.trials, steps=args.steps, seed=args.seed, planner_name=label, filter=flt,
                   on_step=progress, record=not args.no_record, runs_dir=root,
                   extra_config=gains_cfg, oracle_params=args.oracle_params)
@@ -387,7 +393,10 @@ def _sweep(args: argparse.Namespace) -> int:
             _PROGRESS.remove(b)
             b.close()
             cases.update(1)
-        steps_bar.append(_bar(steps, "  steps", position=1, leave=False))
+        from .progress import compile_note
+
+        note = compile_note("mcts", sw.cases[0].scenario.model_label) if "mcts" in label.lower().split() else None
+        steps_bar.append(_bar(steps, "  steps", position=1, leave=False, note=note))
 
     def on_step(t: int, rec: dict) -> None:
         if steps_bar:
@@ -461,10 +470,15 @@ def _reproduce(args: argparse.Namespace) -> int:
         if args.no_progress:
             return
         if not bar:
-            bar.append(_bar(n, "reproduce", unit="task"))
+            bar.append(_bar(n, "reproduce", unit="task", first_apart=False))  # made after the first task
         bar[0].set_postfix_str(task.key.removeprefix("logs/"), refresh=False)
         bar[0].update(1)
 
+    from .progress import compile_note
+
+    note = None if args.no_progress else compile_note("mcts", "double-integrator")
+    if note is not None:
+        _message(f"reproduce: the first MCTS task starts by {note.text}")
     res = reproduce(out, trials=args.trials, steps=args.steps, quick_mode=args.quick, only=args.only,
                     ablations=args.ablations, executor=ex, seed=args.seed, chunk=args.chunk,
                     figures=not args.no_figures, command="torchbamdp " + " ".join(sys.argv[1:]),

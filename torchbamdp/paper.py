@@ -7,7 +7,10 @@ and of ``torchbamdp reproduce``'s catalogue (:mod:`torchbamdp.reproduce`).
 
 from __future__ import annotations
 
-__all__ = ["PAPER_X"]
+__all__ = ["PAPER_X", "PAPER_STEPS"]
+
+#: The paper's trials are 100 steps long: its totals are sums over 100 steps.
+PAPER_STEPS = 100
 
 PAPER_X: dict[str, tuple[float, ...]] = {
     "process1D": (0.1 ** 1.5, 0.1, 0.1 ** 0.5, 1.0, 5 ** 0.5),  # process noise sigma

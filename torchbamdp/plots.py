@@ -6,6 +6,8 @@ import math
 from pathlib import Path
 from typing import Iterable, Sequence
 
+from .paper import PAPER_STEPS  # the paper's figures are 100-step trials
+
 __all__ = ["plot_sweep", "plot_profiles", "sweep_figures", "profile_figure", "profile_labels", "paper_results",
            "paper_points", "summarize", "data_file", "PAPER_STEPS", "experiment_figure", "heatmap_figure",
            "save_figure", "format_p"]
@@ -56,9 +58,6 @@ def summarize(table):
     out = g.agg(["mean", "std", "count"]).reset_index()
     out["sem"] = out["std"] / out["count"].pow(0.5)
     return out
-
-
-PAPER_STEPS = 100  # the paper's figures are 100-step trials
 
 
 def sweep_figures(table) -> dict:

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from .paper import PAPER_X
+from .paper import PAPER_STEPS, PAPER_X
 from .plots import format_p as _p
 from .executors import PARTIAL, Executor, LocalExecutor, PlannerSpec, Task, done_rows
 
@@ -487,18 +487,37 @@ def _fmt(v: float, digits: int = 1) -> str:
     return f"{v:.{digits}f}"
 
 
+def _not_comparable(steps: int | None, quick: bool) -> str:
+    """Why the ratios to the paper are not comparable ("" when they are)."""
+    why = []
+    if steps is not None and steps != PAPER_STEPS:
+        why.append(f"these trials have {steps} steps, the paper's totals are sums over {PAPER_STEPS} (a total "
+                   f"grows with the steps)")
+    if quick:
+        why.append("--quick runs MCTS with fewer iterations (the n in the labels) and 3 trials: a smoke run, not "
+                   "a result")
+    return "; ".join(why)
+
+
 def render_section(exp: Experiment, summary: Sequence[dict], paired: Sequence[dict], *, seconds: float,
-                   tasks: int, figure: str | None = None) -> str:
-    """The report's section for one experiment (markdown)."""
+                   tasks: int, figure: str | None = None, steps: int | None = None, quick: bool = False) -> str:
+    """The report's section for one experiment (markdown). ``steps`` (the trials' length; None: the
+    paper's) other than the paper's 100, or ``quick``, marks the ratios ours / paper as not comparable."""
     lines = [f"## {exp.name}" + (f" (Fig. {exp.figure})" if exp.figure else ""), "", exp.title + ".", ""]
     if exp.note:
         lines += [exp.note, ""]
-    lines += ["| case | planner | trials | ours mean +- SE | paper mean +- SE | ours / paper | ms per step |",
+    why = _not_comparable(steps, quick) if exp.figure else ""
+    star = "*" if why else ""
+    lines += [f"| case | planner | trials | ours mean +- SE | paper mean +- SE | ours / paper{star} | ms per step |",
               "|---|---|---|---|---|---|---|"]
     for r in summary:
         paper = "-" if not math.isfinite(r["paper_mean"]) else f"{_fmt(r['paper_mean'])} +- {_fmt(r['paper_sem'])}"
+        ratio = _fmt(r["ratio_to_paper"], 2)
+        ratio += star if ratio != "-" else ""
         lines.append(f"| {r['label']} | {r['planner']} | {r['trials']} | {_fmt(r['mean_total_reward'])} +- "
-                     f"{_fmt(r['sem'])} | {paper} | {_fmt(r['ratio_to_paper'], 2)} | {_fmt(r['ms_per_step'], 2)} |")
+                     f"{_fmt(r['sem'])} | {paper} | {ratio} | {_fmt(r['ms_per_step'], 2)} |")
+    if why:
+        lines += ["", f"*Not comparable to the paper: {why}."]
     lines += ["", "Paired differences (same trials: same true mass and noise; > 0: A collects more reward):", "",
               "| case | A - B | n | difference +- SE | bootstrap 95% CI | paired t-test p |",
               "|---|---|---|---|---|---|"]
@@ -539,10 +558,14 @@ def render_report(sections: Sequence[str], *, settings: Mapping[str, Any], wall_
              f"Git revision: `{rev}`; platform: {platform.platform()}, "
              f"{platform.processor() or platform.machine()}.", "",
              "Versions: " + ", ".join(f"{k} {v}" for k, v in sorted(vers.items())), "",
-             "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items() if k != "command"), "",
-             f"Wall time of this invocation: {wall_s:.1f} s. Time per experiment (sum of task wall times, "
-             "including tasks completed by an earlier, resumed invocation):", "",
-             "| experiment | seconds |", "|---|---|"]
+             "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items() if k != "command"), ""]
+    why = _not_comparable(settings.get("steps"), bool(settings.get("quick")))
+    if why:
+        lines += [f"**The ratios ours / paper are not comparable** ({why}); the paper's columns are for "
+                  f"orientation only.", ""]
+    lines += [f"Wall time of this invocation: {wall_s:.1f} s. Time per experiment (sum of task wall times, "
+              "including tasks completed by an earlier, resumed invocation):", "",
+              "| experiment | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in times.items()]
     lines += ["", "Totals are sums over the steps of R(x_t, u_t) on the true state; mean +- standard error over "
                   "trials; paired differences A - B over the same trials with their SE, a percentile-bootstrap "
@@ -678,7 +701,8 @@ def reproduce(out: str | Path, *, trials: int | None = None, steps: int | None =
         secs = sum({t.key: done_rows(out, t)[0]["task_s"] for t in all_tasks[e.name]}.values())
         times[e.name] = secs
         fig = next((str(p.relative_to(out)) for p in figs if p.suffix == ".png"), None)
-        sections.append(render_section(e, summary, paired, seconds=secs, tasks=len(all_tasks[e.name]), figure=fig))
+        sections.append(render_section(e, summary, paired, seconds=secs, tasks=len(all_tasks[e.name]), figure=fig,
+                                       steps=steps, quick=quick_mode))
         result["experiments"][e.name] = {"summary": summary, "paired": paired, "figures": figs, "seconds": secs}
     wall = time.perf_counter() - t_start
     report = render_report(sections, settings=settings, wall_s=wall, times=times, revision=revision)
