@@ -91,10 +91,12 @@ class _TTY(io.StringIO):
 
 
 def test_zero_width_terminal_gets_lines(monkeypatch):
-    monkeypatch.setenv("COLUMNS", "0")
+    import os
+
+    monkeypatch.setattr(os, "get_terminal_size", lambda fd: os.terminal_size((0, 0)))  # a pty without a size
     assert terminal_columns(_TTY()) == 0
     assert Progress(10, "x", file=_TTY()).mode == "lines"
-    monkeypatch.setenv("COLUMNS", "80")
+    monkeypatch.setattr(os, "get_terminal_size", lambda fd: os.terminal_size((80, 24)))
     p = Progress(10, "x", file=_TTY())
     assert p.mode == "bar"
     p.close()
@@ -115,7 +117,7 @@ def test_compile_note_cold_then_warm(monkeypatch, tmp_path):
     p.update()  # the first step done: the graphs are in the cache
     assert cold.marker.exists()
     warm = compile_note("mcts", "double-integrator")
-    assert warm.warm and "first time" not in warm.text and "15-30 s" in warm.text
+    assert warm.warm and "first time" not in warm.text and "inductor's cache holds it: about 15-30 s" in warm.text
     assert not compile_note("mcts", "planar-manipulation").warm  # other graphs
 
 

@@ -27,30 +27,27 @@ LINE_FRACTION = 0.1
 LINE_SECONDS = 30.0
 
 # what the compiled roll-out costs before the first step (docs/design.md, "Known gaps": cold ~2-5 min once per
-# inductor cache, 1D and planar; warm 13-30 s per process)
-_COLD = "up to about 5 min, once per machine and torchbamdp version; later runs ~15-30 s"
-_WARM = "about 15-30 s (inductor's cache holds it)"
+# inductor cache, 1D and planar; warm 13-30 s per process; 73 s warm at load 7 on 2 cores, 1D)
+_COLD = "up to about 5 min on an idle machine, once per machine and torchbamdp version"
+_WARM = "inductor's cache holds it: about 15-30 s on an idle machine, ~1 min on a busy one"
 # the files whose code the compiled graphs are built from: a change to one of them means a cold compile
 _COMPILED_SOURCES = ("planners/_compiled_rollout.py", "planners/_entries.py", "planners/_select_pushdown.py",
                      "planners/_inductor_fixes.py", "planners/mcts_dpw.py")
 
 
 def terminal_columns(stream: IO) -> int | None:
-    """The width of the terminal ``stream`` writes to, or None when it is not a terminal. ``COLUMNS`` (when set
-    to an integer) overrides the terminal's own width, as :func:`shutil.get_terminal_size` does."""
+    """The width the terminal behind ``stream`` reports, 0 when it reports none (a pseudo-terminal without a
+    size: a CI runner, ``script``; tqdm draws nothing there), None when ``stream`` is not a terminal."""
     try:
         if not stream.isatty():
             return None
         fd = stream.fileno()
     except (AttributeError, ValueError, OSError):
         return None
-    env = os.environ.get("COLUMNS", "").strip()
-    if env.isdigit():
-        return int(env)
     try:
         return os.get_terminal_size(fd).columns
     except OSError:
-        return None
+        return 0
 
 
 @dataclass(frozen=True)
