@@ -80,6 +80,12 @@ def test_lines_without_a_terminal_every_tenth_and_every_30_s():
     # the first step, then every 6 steps (30 s) and the tenth at 100, from which the 30 s count restarts
     assert stamps == [1, 7, 13, 19, 25, 31, 37, 43, 49, 55, 61, 67, 73, 79, 85, 91, 97, 100, 106, 112, 118]
     assert LINE_SECONDS == 30.0
+    # without first_apart (a bar made after its slow first unit) the rate counts from the start
+    clock, out = Clock(), io.StringIO()
+    p = Progress(4, "reproduce", unit="task", file=out, clock=clock, first_apart=False)
+    clock.t += 10.0
+    p.update()
+    assert out.getvalue() == "reproduce: 1/4 tasks (25%), elapsed 00:10, 0.1 task/s, ETA 00:30\n"
 
 
 class _TTY(io.StringIO):

@@ -162,7 +162,8 @@ class Progress:
         self.postfix = ""
         self.first_step_s: float | None = None
         self._t0 = self.clock()
-        self._rate_t0 = self._rate_n0 = None  # the clock and count after the first step
+        # the clock and count the rate starts from: after the first step (from the start without first_apart)
+        self._rate_t0, self._rate_n0 = (None, None) if self.first_apart else (self._t0, 0)
         self._last_line_t, self._last_decile = self._t0, 0
         self._last_line_n = -1
         self.bar = None
@@ -210,7 +211,8 @@ class Progress:
                 self.bar.set_postfix_str(self._postfix(), refresh=True)
             return
         decile = int(self._n * (1 / LINE_FRACTION) // max(self.total, 1))
-        if first or self._last_line_n < 0 or self._n >= self.total or decile > self._last_decile or now - self._last_line_t >= LINE_SECONDS:
+        due = first or self._last_line_n < 0 or self._n >= self.total or decile > self._last_decile
+        if due or now - self._last_line_t >= LINE_SECONDS:
             self._last_decile = max(decile, self._last_decile)
             self._progress_line(now)
 

@@ -168,8 +168,9 @@ class BeliefVectorEnv(VectorEnv):
         B = self.num_envs
         info = {"true_params": d["true_params"].numpy().copy(), "param_mean": d["param_mean"].numpy(),
                 "param_std": d["param_std"].numpy(), "true_state": d["true_state"].numpy().copy(),
-                "update_ok": np.broadcast_to(np.asarray(ok, dtype=bool), (B,)).copy(), "trial": d["trial"].numpy().copy(),
-                "t": np.full(B, d["t"], dtype=np.int64), "episode_seed": np.full(B, d["episode_seed"], dtype=np.int64)}
+                "update_ok": np.broadcast_to(np.asarray(ok, dtype=bool), (B,)).copy(),
+                "trial": d["trial"].numpy().copy(), "t": np.full(B, d["t"], dtype=np.int64),
+                "episode_seed": np.full(B, d["episode_seed"], dtype=np.int64)}
         return info
 
     @staticmethod
