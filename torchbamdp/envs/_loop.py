@@ -3,6 +3,7 @@ from outside (torch only; the Gymnasium classes in :mod:`torchbamdp.envs.belief_
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -40,9 +41,14 @@ def belief_observation(mean: Tensor, cov: Tensor) -> Tensor:
     """The environments' observation of beliefs: (B, S + S (S + 1) / 2), the mean (B, S) then the covariance's
     upper triangle (B, S, S) row by row (``torch.triu_indices`` order: (0,0), (0,1), ..., (0,S-1), (1,1),
     ...). :func:`belief_from_observation` inverts it."""
-    S = mean.shape[-1]
-    iu = torch.triu_indices(S, S, device=mean.device)
+    iu = _triu(mean.shape[-1], mean.device)
     return torch.cat([mean, cov[:, iu[0], iu[1]]], 1)
+
+
+@functools.lru_cache(maxsize=16)
+def _triu(S: int, device: torch.device) -> Tensor:
+    """(2, S (S + 1) / 2) the upper triangle's row and column indices (built once per S and device)."""
+    return torch.triu_indices(S, S, device=device)
 
 
 def belief_from_observation(obs, s_dim: int) -> Belief:
@@ -55,7 +61,7 @@ def belief_from_observation(obs, s_dim: int) -> Belief:
     n = S + S * (S + 1) // 2
     if o.ndim != 2 or o.shape[1] != n:
         raise ValueError(f"obs: expected shape (B, {n}) or ({n},) for S = {S}, got {tuple(o.shape)}")
-    iu = torch.triu_indices(S, S)
+    iu = _triu(S, torch.device("cpu"))
     cov = torch.zeros(o.shape[0], S, S, dtype=o.dtype)
     cov[:, iu[0], iu[1]] = o[:, S:]
     cov[:, iu[1], iu[0]] = o[:, S:]
