@@ -204,3 +204,22 @@ def test_gymnasium_imported_only_by_the_envs_package():
                  for m in pattern.finditer(f.read_text())]
     assert offenders == []
     assert "envs" not in tb._SUBMODULES  # not imported by attribute access on the package either
+
+
+def test_replaying_an_mcts_runs_actions_gives_its_rewards_and_beliefs():
+    """A stochastic planner's run replayed action by action: the env meets simulate's true masses and noise."""
+    from torchbamdp.planners import DPWConfig, MCTSDPW
+
+    sc = SC.replace(steps=4)
+    model = sc.make_model()
+    cfg = DPWConfig.paper_1d(n_iterations=6, simulations_in_flight=3, depth=4, rollout_mode="state")
+    tr = tb.simulate(sc, MCTSDPW(model, cfg), trials=2, seed=9, record=False)
+    env = BeliefVectorEnv(sc, num_envs=2)
+    obs, _ = env.reset(seed=9)
+    for t in range(sc.steps):
+        obs, r, _, trunc, info = env.step(tr.actions[:, t].numpy())
+        np.testing.assert_allclose(r, tr.rewards[:, t].numpy(), rtol=1e-12, atol=0)
+        np.testing.assert_allclose(obs, belief_observation(tr.means[:, t + 1], tr.covs[:, t + 1]).numpy(),
+                                   rtol=1e-10, atol=1e-14)
+        np.testing.assert_array_equal(info["update_ok"], tr.update_ok[:, t].numpy())
+    assert trunc.all()
