@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The test suite and the compiled planner on another torch: a fresh venv with torch==VERSION and the project,
-# then the README's test command, the compiled roll-out tests (slow marker) and one compiled plan compared with
+# then (in a clone of the committed revision) the README's test command, the compiled roll-out tests (slow marker) and one compiled plan compared with
 # the eager one. Prints one line per check; the exit status is the first failure's.
 #   bash scripts/check_torch.sh 2.14.1 [WORKDIR]      (default: a new temporary folder; removed at the end)
 set -uo pipefail
@@ -9,9 +9,11 @@ repo="$(cd "$(dirname "$0")/.." && pwd)"
 work="${2:-$(mktemp -d)}"
 keep="${2:+yes}"
 status=0
+git clone -q "$repo" "$work/clone"  # the committed revision, whatever the working tree holds meanwhile
+cd "$work/clone"
+echo "revision: $(git rev-parse --short HEAD)"
 python3 -m venv "$work/venv"
 source "$work/venv/bin/activate"
-cd "$repo"
 t0=$(date +%s)
 if ! pip install -q "torch==$version" -e '.[dev]' > "$work/pip.log" 2>&1; then
   echo "install torch==$version: FAILED (see $work/pip.log)"; exit 1
