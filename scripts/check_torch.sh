@@ -12,7 +12,7 @@ status=0
 git clone -q "$repo" "$work/clone"  # the committed revision, whatever the working tree holds meanwhile
 cd "$work/clone"
 echo "revision: $(git rev-parse --short HEAD)"
-python3 -m venv "$work/venv"
+"${PYTHON:-python}" -m venv "$work/venv"
 source "$work/venv/bin/activate"
 t0=$(date +%s)
 if ! pip install -q "torch==$version" -e '.[dev]' > "$work/pip.log" 2>&1; then
