@@ -360,3 +360,38 @@ def test_planner_options_reach_every_variant_of_their_kind_and_are_kept_in_the_m
     assert a["ran"] == 2
     with pytest.raises(ValueError, match="planner_options"):  # the folder was started with other options
         reproduce(tmp_path / "a", only=[small], trials=2, steps=2, figures=False)
+
+
+def test_the_planners_experiment_pairs_each_belief_planner_with_its_information_ablation():
+    from torchbamdp.executors import TUNED_GAINS
+    from torchbamdp.reproduce import PLANNERS_PRIOR_STDS, PLANNERS_SIGMAS
+
+    exp = experiment("planners")
+    grid = {(c.extra["process_noise_std"], c.extra["initial_mass_std"]) for c in exp.cases}
+    assert grid == {(s, m) for s in PLANNERS_SIGMAS for m in PLANNERS_PRIOR_STDS}
+    for c in exp.cases:
+        assert c.scenario.process_noise_std == c.extra["process_noise_std"]
+        assert c.scenario.param_std == (c.extra["initial_mass_std"],)
+    specs = {s.label: s for s in exp.planners}
+    for a, b in exp.comparisons:
+        assert a in specs and b in specs
+    for label, s in specs.items():  # every belief planner's ablation differs from it in learn_in_search alone
+        if s.planner == "mcts" and not label.endswith("no-learn"):
+            abl = specs[label + " no-learn"]
+            assert (label, abl.label) in exp.comparisons
+            assert {**s.dpw, "learn_in_search": False} == dict(abl.dpw) and abl.rollout_gains == s.rollout_gains
+    # the packaged gains: the tuned file nearest the case's noise, equal to the docs' copy
+    pol = specs["policy"]
+    for sigma, want in ((0.1, 0.1), (0.3, 0.1), (1.0, 1.0), (2.2, 1.0)):
+        sc = exp.cases[0].scenario.replace(process_noise_std=sigma)
+        got = pol.make(sc)
+        ref = tb.tuning.load_policy(Path(__file__).parents[1] / "docs" / "gains" /
+                                    f"1d_tuned-belief-feedback_sigma{want:g}.json", sc.make_model())
+        assert got.config_dict() == ref.config_dict(), (sigma, TUNED_GAINS[want])
+
+
+@pytest.mark.slow
+def test_quick_planners_experiment_runs_and_reports_every_comparison(tmp_path):
+    res = reproduce(tmp_path, only=["planners"], quick_mode=True, figures=False)
+    paired = res["experiments"]["planners"]["paired"]
+    assert len(paired) == len(experiment("planners").cases) * len(experiment("planners").comparisons)

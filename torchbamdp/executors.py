@@ -47,6 +47,10 @@ class PlannerSpec:
             ``{"b_form": "physical"}`` plans with B = [dt/m, dt^2/(2m)] against the printed system.
         paper_label: the planner's name in the paper's results (None: not in the paper).
         oracle_params: run with the true parameters (``simulate(oracle_params=True)``: the oracle bound).
+        rollout_gains: the roll-out policy (MCTS) or the policy run alone (``"rollout"``): a gains file
+            (``torchbamdp tune --out``), or ``"tuned-belief-feedback"``: the packaged 1D belief-feedback gains
+            tuned at the process noise nearest the case's (0.1 or 1.0, on a log scale; docs/results.md,
+            "Tuned roll-out policies"). None: the paper's position controller.
     """
 
     label: str
@@ -59,6 +63,7 @@ class PlannerSpec:
     planner_model_options: Mapping[str, Any] | None = None
     paper_label: str | None = None
     oracle_params: bool = False
+    rollout_gains: str | None = None
 
     def make(self, scenario):
         """The planner for ``scenario`` (built on the scenario's model, or on the planner model's options)."""
@@ -71,8 +76,28 @@ class PlannerSpec:
         model = sc.make_model()
         if self.planner == "mpc":
             return MPC(model, MPCConfig(**{"fallback_gain": preset_for(model).gain, **dict(self.mpc)}))
+        policy = None if self.rollout_gains is None else _load_gains(self.rollout_gains, sc, model)
         return make_planner(self.planner, model, iterations=self.iterations, in_flight=self.in_flight,
-                            filter=sc.make_filter(model), **dict(self.dpw))
+                            filter=sc.make_filter(model), rollout_policy=policy, **dict(self.dpw))
+
+
+TUNED_GAINS = {0.1: "gains_1d_tuned-belief-feedback_sigma0.1.json", 1.0: "gains_1d_tuned-belief-feedback_sigma1.json"}
+
+
+def _load_gains(gains: str, scenario, model):
+    """The policy of ``PlannerSpec.rollout_gains`` for ``scenario`` (see there)."""
+    import math
+
+    from .tuning.policies import load_policy
+
+    if gains == "tuned-belief-feedback":
+        from importlib.resources import as_file, files
+
+        sigma = float(scenario.process_noise_std)
+        near = min(TUNED_GAINS, key=lambda s: abs(math.log(s) - math.log(max(sigma, 1e-12))))
+        with as_file(files("torchbamdp").joinpath("data", TUNED_GAINS[near])) as path:
+            return load_policy(path, model)
+    return load_policy(gains, model)
 
 
 @dataclass(frozen=True)

@@ -315,6 +315,50 @@ def _information_planar() -> Experiment:
                             "planar manipulation")
 
 
+PLANNERS_EXP = "planners"
+#: ``planners``: process noise stds x prior mass stds, MCTS simulations per step (eager, W = 20).
+PLANNERS_SIGMAS = (0.1, 0.3, 1.0, 2.2)
+PLANNERS_PRIOR_STDS = (1.0, 10 ** 0.5, 10.0)
+PLANNERS_N = 500
+#: The search that keeps its prior unless it finds better with confidence (docs/results.md, "Search as policy
+#: improvement"): policy-centred proposals, the keep-the-prior rule at family-wise level 0.05.
+PRIOR_SEARCH = {"action_proposal": "policy_gaussian", "root_action": "prior_unless_better", "root_alpha": 0.05}
+
+
+def _planners() -> Experiment:
+    """Does information pay? MPC, the tuned belief-feedback policy alone, MCTS (the paper's preset, and the search
+    around that policy under the keep-the-prior rule) and the information ablation of each belief planner (its
+    search's G never learns the parameters), over process noise x prior mass std on the 1D model."""
+    from .scenarios import default_scenario
+
+    base = default_scenario()
+    cases = []
+    for sigma in PLANNERS_SIGMAS:
+        for sd in PLANNERS_PRIOR_STDS:
+            sc = base.replace(process_noise_std=sigma, param_std=(sd,))
+            cases.append(Case(sc, "case", float(len(cases)), label=f"sigma {sigma:g}, prior sd {sd:.3g}",
+                              extra={"process_noise_std": sigma, "initial_mass_std": sd}))
+    n = PLANNERS_N
+    tuned = "tuned-belief-feedback"
+    pol = PlannerSpec("policy", "rollout", rollout_gains=tuned)
+    prior = _mcts(n, f"MCTS n={n} prior", paper=False, dpw=PRIOR_SEARCH, rollout_gains=tuned)
+    no_learn = _mcts(n, f"MCTS n={n} prior no-learn", paper=False, dpw={**PRIOR_SEARCH, "learn_in_search": False},
+                     rollout_gains=tuned)
+    paper = _mcts(n, f"MCTS n={n}", paper=False)
+    paper_nl = _mcts(n, f"MCTS n={n} no-learn", paper=False, dpw={"learn_in_search": False})
+    planners = (_mpc(), pol, paper, paper_nl, prior, no_learn)
+    p, m = prior.label, paper.label
+    comps = (("policy", "MPC"), (p, "policy"), (p, "MPC"), (p, no_learn.label), (m, "MPC"), (m, paper_nl.label))
+    return Experiment(
+        PLANNERS_EXP, "", "Beyond the paper: does information pay? Planners and their information ablations (1D)",
+        tuple(cases), planners, comps, kind="bar", xlabel="case",
+        note=f"1D default_scenario (EKF on 1/m). policy: the belief-feedback roll-out policy tuned at the nearest "
+             f"process noise (0.1 or 1.0) run alone; MCTS n={n}: the paper's 1D preset at W = 20, eager; "
+             f"prior: policy-centred proposals around that policy, its roll-outs, and the keep-the-prior root rule "
+             f"(DPWConfig.root_action='prior_unless_better', root_alpha 0.05); no-learn: the information ablation "
+             f"(DPWConfig.learn_in_search=False): planning-to-learn minus it is the value of planning to learn.")
+
+
 def experiment(name: str) -> Experiment:
     """A named experiment: one of :data:`PAPER_EXPERIMENTS`, ``"ablations"`` or ``"value-of-information"``."""
     if name in PAPER_EXPERIMENTS:
@@ -329,10 +373,12 @@ def experiment(name: str) -> Experiment:
         return _information_planar()
     if name == "information-planners":
         return _information_planners()
+    if name == PLANNERS_EXP:
+        return _planners()
     raise ValueError(f"experiment: expected one of {list(EXPERIMENTS)}, got {name!r}")
 
 
-EXPERIMENTS = PAPER_EXPERIMENTS + (ABLATIONS, VOI) + INFORMATION_EXPERIMENTS
+EXPERIMENTS = PAPER_EXPERIMENTS + (ABLATIONS, VOI) + INFORMATION_EXPERIMENTS + (PLANNERS_EXP,)
 
 GROUPS = {INFORMATION: INFORMATION_EXPERIMENTS}
 """Names that ``only`` expands to several experiments."""
