@@ -17,6 +17,7 @@ from .models.base import Model
 from .planners.dpw_config import DPWConfig
 from .planners.mcts_dpw import MCTSDPW
 from .planners.mpc import MPC, MPCConfig
+from .planners.pathwise_mpc import PathwiseMPC, PathwiseMPCConfig
 from .planners.rollout import PositionController
 from .paper import PAPER_X
 from .scenarios import Scenario, default_scenario
@@ -24,7 +25,7 @@ from .simulation import Trajectory, simulate
 
 __all__ = ["PLANNERS", "PAPER_X", "default_in_flight", "make_planner", "Case", "Sweep", "SWEEPS", "run_sweep", "load_sweep"]
 
-PLANNERS = ("mcts", "mpc", "rollout")
+PLANNERS = ("mcts", "mpc", "rollout", "pathwise-mpc")
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.=+-]{0,99}")
 
@@ -56,13 +57,15 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     ``mcts``: :class:`MCTSDPW` with ``DPWConfig.paper_1d()`` or ``paper_planar()``; ``iterations`` overrides n,
     ``in_flight`` sets ``simulations_in_flight`` (default: :func:`default_in_flight`, the batched mode; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
-    ``filter``: the filter of the planner's belief MDP G (MCTS; default ``EKF(model)``); pass the run's
-    filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
+    ``pathwise-mpc``: :class:`PathwiseMPC` (:class:`PathwiseMPCConfig` defaults: H 20, 16 futures, 10 Adam steps,
+    offsets on the roll-out policy).
+    ``filter``: the filter of the planner's belief MDP G (MCTS, pathwise MPC; default ``EKF(model)``); pass the
+    run's filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
     ``rollout_policy`` (e.g. tuned gains, :func:`torchbamdp.tuning.load_policy`) replaces the paper's roll-out
-    policy: MCTS values its leaves with it, ``rollout`` runs it alone; MPC ignores it.
+    policy: MCTS values its leaves with it, ``rollout`` runs it alone, pathwise MPC offsets it; MPC ignores it.
     ``changes``: config fields changed from the preset, :class:`DPWConfig` fields for ``mcts``,
-    :class:`MPCConfig` fields for ``mpc`` (``planners.options.planner_changes`` converts them from text);
-    the roll-out controller takes none.
+    :class:`MPCConfig` fields for ``mpc``, :class:`PathwiseMPCConfig` fields for ``pathwise-mpc``
+    (``planners.options.planner_changes`` converts them from text); the roll-out controller takes none.
     """
     planar = model.u_dim > 1
     for opt, v in (("iterations", iterations), ("in_flight", in_flight)):
@@ -76,6 +79,8 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
                        rollout_policy=rollout_policy)
     if name == "mpc":
         return MPC(model, MPCConfig(**{"fallback_gain": 8.0 if planar else 4.0, **changes}))
+    if name == "pathwise-mpc":
+        return PathwiseMPC(model, PathwiseMPCConfig(**changes), filter=filter, policy=rollout_policy)
     if name == "rollout":
         if changes:
             raise ValueError(f"planner 'rollout' takes no config fields, got {', '.join(sorted(changes))}")

@@ -197,6 +197,9 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
         raise ValueError(f"planner: its belief MDP filters with {inner.config_dict()}, the closed loop with "
                          f"{ekf.config_dict()}; build the planner with the run's filter "
                          f"(make_planner(..., filter=scenario.make_filter(model)))")
+    reset = getattr(planner, "reset", None)
+    if callable(reset):  # state kept between calls (PathwiseMPC's warm starts): every run starts fresh
+        reset()
     nis_max = nis_threshold(model.z_dim)
     env = RowRNG.from_generator(generator, B, row_ids=trial_ids)
     planner_seed = None

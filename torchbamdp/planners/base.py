@@ -38,7 +38,9 @@ class Planner(Protocol):
     inside the model's action box; it must not modify ``belief``. Randomness comes only from ``generator``
     (a ``torch.Generator``), so the same generator state gives the same result. ``row_ids`` (B,) names the
     rows for per-row random streams: row j planned alone with ``row_ids=[j]`` equals row j of the batch.
-    ``config_dict()`` returns every setting as plain data (written into logs).
+    ``config_dict()`` returns every setting as plain data (written into logs). A planner that keeps state
+    between calls (:class:`~torchbamdp.planners.PathwiseMPC`'s warm starts) offers ``reset()``, which forgets
+    it: ``simulate`` calls it at the start of each run, ``check_planner`` before each checked call.
     """
 
     def plan(self, belief: Belief, *, generator: torch.Generator | None = None,

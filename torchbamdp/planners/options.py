@@ -2,9 +2,9 @@
 (``--planner-config``), checked against the chosen planner's config dataclass.
 
 Each planner name maps to its config class (:data:`CONFIG_CLASSES`): ``mcts`` -> :class:`DPWConfig`, ``mpc`` ->
-:class:`MPCConfig`; the roll-out controller has none. A value is converted by the field's annotated
-type (bool, int, float, str, None, or a tuple of numbers written ``4,2``), and the config's own checks
-then run, so every error names the option and what it expects.
+:class:`MPCConfig`, ``pathwise-mpc`` -> :class:`PathwiseMPCConfig`; the roll-out controller has none. A value
+is converted by the field's annotated type (bool, int, float, str, None, or a tuple of numbers written
+``4,2``), and the config's own checks then run, so every error names the option and what it expects.
 """
 
 from __future__ import annotations
@@ -20,11 +20,12 @@ __all__ = ["CONFIG_CLASSES", "config_fields", "parse_planner_options", "load_pla
 def _classes() -> dict[str, type]:
     from .dpw_config import DPWConfig
     from .mpc import MPCConfig
+    from .pathwise_mpc import PathwiseMPCConfig
 
-    return {"mcts": DPWConfig, "mpc": MPCConfig}
+    return {"mcts": DPWConfig, "mpc": MPCConfig, "pathwise-mpc": PathwiseMPCConfig}
 
 
-CONFIG_CLASSES = ("mcts", "mpc")
+CONFIG_CLASSES = ("mcts", "mpc", "pathwise-mpc")
 """Planners whose config fields can be set by name."""
 
 # fields that other options own: the iteration count and the in-flight width (--iterations, --in-flight)

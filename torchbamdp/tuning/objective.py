@@ -102,7 +102,9 @@ class Objective:
     def returns(self, policy, belief: Belief, rng: RowRNG, *, smooth: bool | None = None) -> Tensor:
         """(B,) discounted returns of ``policy`` from ``belief`` (B, S) on the draws of ``rng`` (B rows).
 
-        ``policy`` is anything with ``action(mean (B, S), cov (B, S, S), *, smooth) -> (B, U)``.
+        ``policy`` is anything with ``action(mean (B, S), cov (B, S, S), *, smooth) -> (B, U)``; a policy with
+        ``time_indexed = True`` (a plan over the steps, :class:`~torchbamdp.planners.PathwiseMPC`'s) is called
+        with the step too, ``action(mean, cov, smooth=smooth, t=t)``, t = 0 .. horizon - 1.
         """
         cfg = self.config
         smooth = cfg.smooth if smooth is None else smooth
@@ -124,8 +126,9 @@ class Objective:
             q = tr.process_noise_std
             rstd = tr.measurement_noise_std
             meas = bool((rstd > 0).any())
+        by_step = bool(getattr(policy, "time_indexed", False))
         for t in range(cfg.horizon):
-            u = policy.action(mean, cov, smooth=smooth)
+            u = policy.action(mean, cov, smooth=smooth, t=t) if by_step else policy.action(mean, cov, smooth=smooth)
             if cfg.mode == "belief":
                 nm, nc, r = self.mdp._generate(mean, cov, u, rng, (_TAG_OBJECTIVE, t))
             else:
