@@ -1,7 +1,7 @@
 """PathwiseMPC: planning time per tree-step and a paired closed loop against the CE-MPC baseline.
 
     python scripts/bench_pathwise_mpc.py --speed                     # ms per tree-step, 1D, B = 30 (one thread)
-    python scripts/bench_pathwise_mpc.py --speed --set iterations=5 --set futures=8
+    python scripts/bench_pathwise_mpc.py --speed --set optimizer_steps=5 --set futures=8
     python scripts/bench_pathwise_mpc.py --closed-loop --trials 30 --steps 100
 
 ``--speed``: the wall time of ``PathwiseMPC.plan`` on the 1D default scenario's prior (B rows), after one
@@ -57,7 +57,7 @@ def speed(changes: dict, B: int, reps: int) -> dict:
         times.append(time.perf_counter() - t0)
     c = planner.config
     return {"revision": _revision(), "B": B, "horizon": c.horizon, "futures": c.futures,
-            "iterations": c.iterations, "parametrization": c.parametrization, "reps": reps,
+            "optimizer_steps": c.optimizer_steps, "parametrization": c.parametrization, "reps": reps,
             "ms_per_tree_step": 1e3 * statistics.median(times) / B,
             "ms_per_tree_step_min": 1e3 * min(times) / B}
 

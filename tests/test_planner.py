@@ -155,6 +155,18 @@ def test_check_planner_on_the_light_dark_model():
         check_planner(make_planner(name, model, **kw), sc.initial_belief(3))
 
 
+@pytest.mark.parametrize("model,B,extra", [("double-integrator", 3, {}),
+                                           ("planar-manipulation", 2, {"parametrization": "open_loop"})])
+def test_check_planner_on_pathwise_mpc(model, B, extra):
+    from torchbamdp.experiments import make_planner
+
+    sc = tb.default_scenario(model)
+    m = sc.make_model()
+    p = make_planner("pathwise-mpc", m, filter=sc.make_filter(m), horizon=3, futures=2, optimizer_steps=2, **extra)
+    res = check_planner(p, sc.initial_belief(B))
+    assert bool((res.value >= res.info["objective_first"]).all())
+
+
 def test_parallel_mode_keeps_the_counts():
     cfg = DPWConfig.paper_1d(n_iterations=200, simulations_in_flight=20)
     _, res = _plan(cfg, B=2)

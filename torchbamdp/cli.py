@@ -230,9 +230,10 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _run_args(r: argparse.ArgumentParser) -> None:
     _add_scenario_options(r)
-    r.add_argument("--planner", choices=("mcts", "mpc", "rollout"), default="mcts",
+    r.add_argument("--planner", choices=("mcts", "mpc", "rollout", "pathwise-mpc"), default="mcts",
                    help="mcts: MCTS-DPW with the paper's preset; mpc: certainty-equivalent MPC; rollout: the "
-                        "roll-out position controller alone (default mcts)")
+                        "roll-out position controller alone; pathwise-mpc: stochastic MPC by pathwise gradients "
+                        "over sampled futures of the belief MDP (default mcts)")
     r.add_argument("--trials", type=_positive_int("--trials"), default=10, help="paired trials (default 10)")
     r.add_argument("--steps", type=_positive_int("--steps"), default=100, help="steps per trial (default 100)")
     r.add_argument("--iterations", type=_positive_int("--iterations"), default=None,
@@ -334,6 +335,8 @@ def _sweep_args(w: argparse.ArgumentParser) -> None:
                                  "pm-mass-uncertainty, or a JSON file (see torchbamdp.experiments.load_sweep)")
     w.add_argument("--trials", type=_positive_int("--trials"), default=None, help="trials per case (default 30)")
     w.add_argument("--steps", type=_positive_int("--steps"), default=None, help="steps per trial (default 100)")
+    w.add_argument("--planners", nargs="+", default=None, metavar="PLANNER",
+                   help="the planners to run, from mcts, mpc, rollout, pathwise-mpc (default: the sweep's)")
     w.add_argument("--iterations", type=_positive_int("--iterations"), nargs="+", default=None,
                    help="MCTS iterations per step, one or more values (default: the sweep's, Table I)")
     w.add_argument("--in-flight", type=_positive_int("--in-flight"), default=None,
@@ -365,6 +368,8 @@ def _sweep(args: argparse.Namespace) -> int:
         sw = load_sweep(args.sweep)
         if args.iterations is not None:
             sw = sw.replace(iterations=tuple(args.iterations))
+        if args.planners is not None:
+            sw = sw.replace(planners=tuple(dict.fromkeys(args.planners)))
     except ValueError as e:
         raise UsageError(str(e)) from None
     popts = _planner_options(args, sw.planners)
@@ -596,7 +601,8 @@ def _add_rollout_gains_option(p: argparse.ArgumentParser) -> None:
 
 def _add_planner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planner-option", action="append", default=None, metavar="NAME=VALUE",
-                   help="set a field of the planner's config (DPWConfig for mcts, MPCConfig for mpc), e.g. "
+                   help="set a field of the planner's config (DPWConfig for mcts, MPCConfig for mpc, "
+                        "PathwiseMPCConfig for pathwise-mpc), e.g. "
                         "reward_at=sample, learn_in_search=false, exploration=30, rollout_kd=2; repeatable; "
                         "recorded in the logs' planner config")
     p.add_argument("--planner-config", default=None, metavar="FILE.toml",

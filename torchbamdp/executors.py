@@ -35,11 +35,14 @@ class PlannerSpec:
 
     Attributes:
         label: the name in tables and figures (``"MPC"``, ``"MCTS n=2000"``, ``"MPC swapped x0"``).
-        planner: ``"mcts"``, ``"mpc"`` or ``"rollout"`` (:func:`~torchbamdp.experiments.make_planner`).
+        planner: ``"mcts"``, ``"mpc"``, ``"rollout"`` or ``"pathwise-mpc"``
+            (:func:`~torchbamdp.experiments.make_planner`).
         iterations: MCTS iterations per step (None: the model's Table I preset).
         in_flight: MCTS simulations in flight per tree (None: ``experiments.default_in_flight``, min(n // 20, 20)).
         mpc: :class:`~torchbamdp.planners.MPCConfig` fields changed from the baseline's.
         dpw: :class:`~torchbamdp.planners.DPWConfig` fields changed from the preset.
+        options: config fields of the other planners (``pathwise-mpc``:
+            :class:`~torchbamdp.planners.PathwiseMPCConfig`), passed to ``make_planner``.
         order: the closed loop's order (``"propagate-first"`` or the literal Algorithm 1, ``"paper"``).
         planner_model_options: model options of the planner's own model (None: the scenario's); e.g.
             ``{"b_form": "physical"}`` plans with B = [dt/m, dt^2/(2m)] against the printed system.
@@ -53,6 +56,7 @@ class PlannerSpec:
     in_flight: int | None = None
     mpc: Mapping[str, Any] = field(default_factory=dict)
     dpw: Mapping[str, Any] = field(default_factory=dict)
+    options: Mapping[str, Any] = field(default_factory=dict)
     order: str = "propagate-first"
     planner_model_options: Mapping[str, Any] | None = None
     paper_label: str | None = None
@@ -69,7 +73,7 @@ class PlannerSpec:
         if self.planner == "mpc":
             return MPC(model, MPCConfig(**{"fallback_gain": 8.0 if model.u_dim > 1 else 4.0, **dict(self.mpc)}))
         return make_planner(self.planner, model, iterations=self.iterations, in_flight=self.in_flight,
-                            filter=sc.make_filter(model), **dict(self.dpw))
+                            filter=sc.make_filter(model), **dict(self.dpw), **dict(self.options))
 
 
 @dataclass(frozen=True)

@@ -347,6 +347,7 @@ def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight
                 po = dict((planner_options or {}).get(pname, {}))
                 spec = PlannerSpec(label, pname, iterations=n_eff, in_flight=in_flight,
                                    dpw=po if pname == "mcts" else {}, mpc=po if pname == "mpc" else {},
+                                   options=po if pname not in ("mcts", "mpc") else {},
                                    oracle_params=oracle_params)
                 tag = f"{ci:02d}_{case.swept}={case.x:g}_{label.replace(' ', '')}"
                 B = trials or sc.trials

@@ -37,6 +37,9 @@ FUTURE_MODES = ("belief", "closed_loop")
 """How a future is simulated (:class:`~torchbamdp.tuning.ObjectiveConfig` ``mode``)."""
 
 
+_ADAM_BETAS, _ADAM_EPS = (0.9, 0.999), 1e-8
+
+
 def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -53,7 +56,7 @@ class PathwiseMPCConfig:
         horizon: H, steps of the plan and of every sampled future (default 20, the MCTS depth and the MPC
             horizon of Table I). Integer >= 1.
         futures: M, sampled futures per tree and call (default 16). Integer >= 1.
-        iterations: Adam steps per call (default 10). Integer >= 0 (0: the start plan, scored only).
+        optimizer_steps: Adam steps per call (default 10). Integer >= 0 (0: the start plan, scored only).
         lr: Adam's step size in units of ``u_max`` (the plan is stored divided by ``u_max``, so one step
             moves an action by about ``lr * u_max``; default 0.05). Finite number > 0.
         discount: gamma of the return (default 0.99, the planners'). Number in (0, 1].
@@ -81,7 +84,7 @@ class PathwiseMPCConfig:
 
     horizon: int = 20
     futures: int = 16
-    iterations: int = 10
+    optimizer_steps: int = 10
     lr: float = 0.05
     discount: float = 0.99
     parametrization: str = "offsets"
@@ -91,7 +94,7 @@ class PathwiseMPCConfig:
     seed: int | None = None
 
     def __post_init__(self) -> None:
-        for name, low in (("horizon", 1), ("futures", 1), ("iterations", 0)):
+        for name, low in (("horizon", 1), ("futures", 1), ("optimizer_steps", 0)):
             v = getattr(self, name)
             if not _is_int(v) or v < low:
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
@@ -162,17 +165,17 @@ class PathwiseMPC:
     (the call's seed, row id, future index): row i's plan depends only on its belief, its id, its warm start
     and the seed, never on the other rows or on B. The draws are the same at every iteration of a call
     (common random numbers), so J is a deterministic function of w, differentiated pathwise through the
-    policy, the dynamics, the filter and the belief sampling. ``iterations`` Adam steps (loss: minus the sum
+    policy, the dynamics, the filter and the belief sampling. ``optimizer_steps`` Adam steps (loss: minus the sum
     over rows of J, so a row's gradient does not depend on B) run from the start plan (the warm start or
     the cold start); every iterate, the last included, is scored on the call's draws and each row keeps its
     best, so the returned plan never scores below the start plan on those draws. A row whose gradient is
-    not finite skips that step (its gradient is set to 0).
+    not finite skips that step (plan and Adam moments unchanged).
 
     Returns the first action of the best plan, clipped to the box (see ``smooth``); ``value`` is its J (the
     optimised estimate of the expected return, NaN-free unless every iterate scored NaN). ``info``:
     ``objective`` (B,) = value (logged), ``objective_first`` (B,) the start plan's J, ``objective_last`` (B,)
     the last iterate's J, ``best_iteration`` (B,) int64 (0: the start plan), ``plan`` (B, H, U) the best plan
-    in action units (actions or offsets), ``warm_started`` (B,) bool, ``iterations`` (int), ``plan_time_s``.
+    in action units (actions or offsets), ``warm_started`` (B,) bool, ``iterations`` (int, the Adam steps), ``plan_time_s``.
 
     Args:
         model: the system (the model of G and of the policy).
@@ -255,6 +258,18 @@ class PathwiseMPC:
             warm[i] = True
         return w0, warm
 
+    def _adam(self, g: Tensor, m1: Tensor, m2: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Adam's n-th step (Kingma and Ba, 2015; beta 0.9 / 0.999, eps 1e-8) for the gradient g (B, H, U) of the
+        loss: (new first moment, new second moment, the step to subtract). Written out entry by entry (no
+        torch.optim: importing it pulls in torch._dynamo, seconds per process), so a row's steps depend on its
+        own gradients only."""
+        b1, b2 = _ADAM_BETAS
+        m1 = b1 * m1 + (1 - b1) * g
+        m2 = b2 * m2 + (1 - b2) * (g * g)
+        mhat = m1 / (1 - b1 ** n)
+        vhat = m2 / (1 - b2 ** n)
+        return m1, m2, self.config.lr * mhat / (torch.sqrt(vhat) + _ADAM_EPS)
+
     def plan(self, belief: Belief, *, generator: torch.Generator | None = None,
              row_ids: Tensor | None = None) -> PlanResult:
         """The first action of each row's optimised plan (see the class docstring).
@@ -284,12 +299,12 @@ class PathwiseMPC:
         start = Belief(mean.repeat_interleave(M, 0), cov.repeat_interleave(M, 0))
         w0, warm = self._start_plan(ids, mean.dtype, mean.device)
         w = w0.clone().requires_grad_(True)
-        opt = torch.optim.Adam([w], lr=cfg.lr)
+        m1, m2 = torch.zeros_like(w0), torch.zeros_like(w0)  # Adam's moments
         best_j = torch.full((B,), -math.inf, dtype=mean.dtype, device=mean.device)
         best_w = w0.clone()
         best_it = torch.zeros(B, dtype=torch.int64)
         first = last = best_j
-        for k in range(cfg.iterations + 1):
+        for k in range(cfg.optimizer_steps + 1):
             j = self._returns(w, start, rng)  # (B,), with the graph on every iterate: one code path for all B
             jd = j.detach()
             better = jd > best_j  # NaN never improves
@@ -299,14 +314,13 @@ class PathwiseMPC:
             if k == 0:
                 first = jd
             last = jd
-            if k == cfg.iterations:
+            if k == cfg.optimizer_steps:
                 break
             (g,) = torch.autograd.grad(-j.sum(), w)
-            bad = ~torch.isfinite(g).flatten(1).all(1)
-            if bool(bad.any()):
-                g = torch.where(bad.view(-1, 1, 1), torch.zeros_like(g), g)
-            w.grad = g
-            opt.step()
+            ok = torch.isfinite(g).flatten(1).all(1).view(-1, 1, 1)  # a row with a non-finite gradient skips
+            n1, n2, step = self._adam(torch.where(ok, g, torch.zeros_like(g)), m1, m2, k + 1)
+            m1, m2 = torch.where(ok, n1, m1), torch.where(ok, n2, m2)
+            w = (w.detach() - torch.where(ok, step, torch.zeros_like(step))).requires_grad_(True)
         with torch.no_grad():
             d0 = best_w[:, 0] * m.u_max  # (B, U)
             v0 = d0 if cfg.parametrization == "open_loop" else self.policy.action(mean, cov, smooth=False) + d0
@@ -317,7 +331,7 @@ class PathwiseMPC:
         info: dict[str, Any] = {
             "objective": best_j.clone(), "objective_first": first, "objective_last": last,
             "best_iteration": best_it, "plan": best_w * m.u_max, "warm_started": warm,
-            "iterations": cfg.iterations, "plan_time_s": time.perf_counter() - t0,
+            "iterations": cfg.optimizer_steps, "plan_time_s": time.perf_counter() - t0,
         }
         return PlanResult(action=u, value=best_j, info=info)
 
