@@ -6,7 +6,7 @@
 
 ``--speed``: the wall time of ``PathwiseMPC.plan`` on the 1D default scenario's prior (B rows), after one
 warm-up call, median over ``--reps`` calls (each a new generator seed, warm starts kept as in a run), divided
-by B. ``--closed-loop``: ``simulate(default_scenario().replace(process_noise_std=1.0), planner, trials, steps,
+by B (and the process's CPU time, the better measure on a shared machine). ``--closed-loop``: ``simulate(default_scenario().replace(process_noise_std=1.0), planner, trials, steps,
 generator=Generator().manual_seed(100), record=False)`` for ``make_planner("pathwise-mpc")`` and
 ``make_planner("mpc")``, and ``analysis.paired_difference`` of the total rewards (pathwise minus MPC).
 ``--set NAME=VALUE`` changes a :class:`~torchbamdp.planners.PathwiseMPCConfig` field (both modes).
@@ -50,16 +50,18 @@ def speed(changes: dict, B: int, reps: int) -> dict:
     planner = make_planner("pathwise-mpc", model, filter=sc.make_filter(model), **changes)
     belief = sc.initial_belief(B)
     planner.plan(belief, generator=torch.Generator().manual_seed(0))
-    times = []
+    times, cpu = [], []
     for k in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         planner.plan(belief, generator=torch.Generator().manual_seed(k + 1))
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     c = planner.config
     return {"revision": _revision(), "B": B, "horizon": c.horizon, "futures": c.futures,
             "optimizer_steps": c.optimizer_steps, "parametrization": c.parametrization, "reps": reps,
             "ms_per_tree_step": 1e3 * statistics.median(times) / B,
-            "ms_per_tree_step_min": 1e3 * min(times) / B}
+            "ms_per_tree_step_min": 1e3 * min(times) / B, "cpu_ms_per_tree_step": 1e3 * statistics.median(cpu) / B,
+            "load_average": os.getloadavg()[0]}
 
 
 def closed_loop(changes: dict, trials: int, steps: int) -> dict:
