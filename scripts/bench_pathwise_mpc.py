@@ -4,9 +4,10 @@
     python scripts/bench_pathwise_mpc.py --speed --set optimizer_steps=5 --set futures=8
     python scripts/bench_pathwise_mpc.py --closed-loop --trials 30 --steps 100
 
-``--speed``: the wall time of ``PathwiseMPC.plan`` on the 1D default scenario's prior (B rows), after one
-warm-up call, median over ``--reps`` calls (each a new generator seed, warm starts kept as in a run), divided
-by B (and the process's CPU time, the better measure on a shared machine). ``--closed-loop``: ``simulate(default_scenario().replace(process_noise_std=1.0), planner, trials, steps,
+``--speed``: the wall time of ``PathwiseMPC.plan`` on the prior of the 1D default scenario with process noise
+sigma 1 (B rows), after one warm-up call, median over ``--reps`` calls (each a new generator seed, warm starts
+kept as in a run), divided by B; also the process's CPU time, the better measure on a shared machine.
+``--closed-loop``: ``simulate(default_scenario().replace(process_noise_std=1.0), planner, trials, steps,
 generator=Generator().manual_seed(100), record=False)`` for ``make_planner("pathwise-mpc")`` and
 ``make_planner("mpc")``, and ``analysis.paired_difference`` of the total rewards (pathwise minus MPC).
 ``--set NAME=VALUE`` changes a :class:`~torchbamdp.planners.PathwiseMPCConfig` field (both modes).

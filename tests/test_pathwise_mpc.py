@@ -157,3 +157,14 @@ def test_simulate_resets_the_warm_starts_so_runs_repeat():
     b = tb.simulate(sc, p, trials=2, steps=2, seed=4, record=False)
     assert torch.equal(a.total_reward, b.total_reward)
     assert [bool(i["warm_started"].all()) for i in b.planner_info] == [False, True]
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["run", "--planner", "pathwise-mpc", "--planner-option", "futures=0"], "futures: expected an integer >= 1"),
+    (["run", "--planner", "pathwise-mpc", "--planner-option", "parametrization=both"], "parametrization: expected"),
+    (["sweep", "1d-process-noise", "--planners", "pathwise"], "planner 'pathwise' not in"),
+])
+def test_bad_cli_input_exits_2_naming_the_option(argv, needle, capsys):
+    code = main(argv + ["--no-record"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("torchbamdp: error: ") and needle in lines[0], lines

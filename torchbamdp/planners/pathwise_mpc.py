@@ -165,8 +165,8 @@ class PathwiseMPC:
     (the call's seed, row id, future index): row i's plan depends only on its belief, its id, its warm start
     and the seed, never on the other rows or on B. The draws are the same at every iteration of a call
     (common random numbers), so J is a deterministic function of w, differentiated pathwise through the
-    policy, the dynamics, the filter and the belief sampling. ``optimizer_steps`` Adam steps (loss: minus the sum
-    over rows of J, so a row's gradient does not depend on B) run from the start plan (the warm start or
+    policy, the dynamics, the filter and the belief sampling. ``optimizer_steps`` Adam steps (loss: minus the
+    sum over rows of J, so a row's gradient does not depend on B) run from the start plan (the warm start or
     the cold start); every iterate, the last included, is scored on the call's draws and each row keeps its
     best, so the returned plan never scores below the start plan on those draws. A row whose gradient is
     not finite skips that step (plan and Adam moments unchanged).
@@ -175,7 +175,8 @@ class PathwiseMPC:
     optimised estimate of the expected return, NaN-free unless every iterate scored NaN). ``info``:
     ``objective`` (B,) = value (logged), ``objective_first`` (B,) the start plan's J, ``objective_last`` (B,)
     the last iterate's J, ``best_iteration`` (B,) int64 (0: the start plan), ``plan`` (B, H, U) the best plan
-    in action units (actions or offsets), ``warm_started`` (B,) bool, ``iterations`` (int, the Adam steps), ``plan_time_s``.
+    in action units (actions or offsets), ``warm_started`` (B,) bool, ``iterations`` (int, the Adam steps),
+    ``plan_time_s``.
 
     Args:
         model: the system (the model of G and of the policy).
