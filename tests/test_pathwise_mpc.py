@@ -140,14 +140,18 @@ def test_registered_by_name_and_options_and_the_cli():
         p.plan(sc.initial_belief(2), row_ids=torch.tensor([1, 1]))
 
 
-def test_cli_run_logs_its_config(capsys):
+def test_cli_run_logs_its_config(capsys, tmp_path):
+    from torchbamdp.recording import read_run
+
     assert main(["run", "--planner", "pathwise-mpc", "--planner-option", "horizon=3", "--planner-option", "futures=2",
-                 "--planner-option", "optimizer_steps=1", "--trials", "2", "--steps", "2", "--json", "--no-record",
-                 "--no-progress"]) == 0
+                 "--planner-option", "optimizer_steps=1", "--trials", "2", "--steps", "2", "--json", "--out",
+                 str(tmp_path), "--no-progress"]) == 0
     out = json.loads(capsys.readouterr().out)
-    cfg = out["config"]["planner"]
+    log = read_run(out["files"][0])
+    cfg = log.config["planner"]
+    assert cfg == out["config"]["planner"]
     assert cfg["class"] == "PathwiseMPC" and cfg["horizon"] == 3 and cfg["futures"] == 2
-    assert cfg["policy"]["class"] == "PositionController" and cfg["filter"] == out["config"]["filter"]
+    assert cfg["policy"]["class"] == "PositionController" and cfg["filter"] == log.config["filter"]
 
 
 def test_simulate_resets_the_warm_starts_so_runs_repeat():
