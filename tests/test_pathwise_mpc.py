@@ -136,6 +136,11 @@ def test_registered_by_name_and_options_and_the_cli():
         planner_changes("pathwise-mpc", {"futures": "0"})
     with pytest.raises(ValueError, match="not a PathwiseMPCConfig field"):
         planner_changes("pathwise-mpc", {"depth": "3"})
+    from torchbamdp.executors import PlannerSpec
+
+    spec = PlannerSpec("pathwise", "pathwise-mpc", options={"horizon": 3, "futures": 2}).make(sc)
+    assert isinstance(spec, PathwiseMPC) and (spec.config.horizon, spec.config.futures) == (3, 2)
+    assert spec.mdp.filter.config_dict() == flt.config_dict()
     with pytest.raises(ValueError, match="row_ids: expected distinct ids"):
         p.plan(sc.initial_belief(2), row_ids=torch.tensor([1, 1]))
 

@@ -283,7 +283,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
             for n in (sweep.iterations if pname == "mcts" else (None,)):
                 extra_cfg = {}
                 pol = None
-                if rollout_gains is not None and pname in ("mcts", "rollout"):
+                if rollout_gains is not None and pname in ("mcts", "rollout", "pathwise-mpc"):
                     from .tuning.policies import load_policy
 
                     pol = load_policy(rollout_gains, model)
