@@ -177,3 +177,21 @@ def test_bad_cli_input_exits_2_naming_the_option(argv, needle, capsys):
     code = main(argv + ["--no-record"])
     lines = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and lines[0].startswith("torchbamdp: error: ") and needle in lines[0], lines
+
+
+def test_the_information_ablation_plans_with_futures_that_never_learn():
+    sc = tb.default_scenario()
+    model = sc.make_model()
+    b = sc.initial_belief(2)
+    out = {}
+    for learn in (True, False):
+        pl = PathwiseMPC(model, PathwiseMPCConfig(horizon=4, futures=4, optimizer_steps=2, learn_params=learn, seed=0))
+        assert pl.mdp.learn_params is learn
+        out[learn] = pl.plan(b)
+        # one step of the planner's G under a force: the parameters' variance shrinks only when it learns
+        m1, c1, _ = pl.mdp._generate(b.mean, b.cov, torch.full((2, 1), 50.0, dtype=b.dtype), tb.RowRNG.from_generator(torch.Generator().manual_seed(0), 2), (1,))
+        shrinks = bool((c1[:, -1, -1] < b.cov[:, -1, -1] - 1e-12).all())
+        assert shrinks is learn
+    assert not torch.equal(out[True].value, out[False].value)
+    with pytest.raises(ValueError, match="learn_params"):
+        PathwiseMPCConfig(learn_params=False, mode="closed_loop")

@@ -375,11 +375,15 @@ def test_the_planners_experiment_pairs_each_belief_planner_with_its_information_
     specs = {s.label: s for s in exp.planners}
     for a, b in exp.comparisons:
         assert a in specs and b in specs
-    for label, s in specs.items():  # every belief planner's ablation differs from it in learn_in_search alone
-        if s.planner == "mcts" and not label.endswith("no-learn"):
+    for label, s in specs.items():  # every belief planner's ablation differs from it in learning alone
+        if s.planner in ("mcts", "pathwise-mpc") and not label.endswith("no-learn"):
             abl = specs[label + " no-learn"]
-            assert (label, abl.label) in exp.comparisons
-            assert {**s.dpw, "learn_in_search": False} == dict(abl.dpw) and abl.rollout_gains == s.rollout_gains
+            assert (label, abl.label) in exp.comparisons and abl.rollout_gains == s.rollout_gains
+            if s.planner == "mcts":
+                assert {**s.dpw, "learn_in_search": False} == dict(abl.dpw)
+            else:
+                assert {**s.options, "learn_params": False} == dict(abl.options)
+                assert abl.make(exp.cases[0].scenario).mdp.learn_params is False
     # the packaged gains: the tuned file nearest the case's noise, equal to the docs' copy
     pol = specs["policy"]
     for sigma, want in ((0.1, 0.1), (0.3, 0.1), (1.0, 1.0), (2.2, 1.0)):

@@ -346,17 +346,21 @@ def _planners() -> Experiment:
                      rollout_gains=tuned)
     paper = _mcts(n, f"MCTS n={n}", paper=False)
     paper_nl = _mcts(n, f"MCTS n={n} no-learn", paper=False, dpw={"learn_in_search": False})
-    planners = (_mpc(), pol, paper, paper_nl, prior, no_learn)
+    pw = PlannerSpec("PathwiseMPC", "pathwise-mpc", rollout_gains=tuned)
+    pw_nl = PlannerSpec("PathwiseMPC no-learn", "pathwise-mpc", rollout_gains=tuned, options={"learn_params": False})
+    planners = (_mpc(), pol, paper, paper_nl, prior, no_learn, pw, pw_nl)
     p, m = prior.label, paper.label
-    comps = (("policy", "MPC"), (p, "policy"), (p, "MPC"), (p, no_learn.label), (m, "MPC"), (m, paper_nl.label))
+    comps = (("policy", "MPC"), (p, "policy"), (p, "MPC"), (p, no_learn.label), (m, "MPC"), (m, paper_nl.label),
+             (pw.label, "MPC"), (pw.label, "policy"), (pw.label, pw_nl.label))
     return Experiment(
         PLANNERS_EXP, "", "Beyond the paper: does information pay? Planners and their information ablations (1D)",
         tuple(cases), planners, comps, kind="bar", xlabel="case",
         note=f"1D default_scenario (EKF on 1/m). policy: the belief-feedback roll-out policy tuned at the nearest "
              f"process noise (0.1 or 1.0) run alone; MCTS n={n}: the paper's 1D preset at W = 20, eager; "
              f"prior: policy-centred proposals around that policy, its roll-outs, and the keep-the-prior root rule "
-             f"(DPWConfig.root_action='prior_unless_better', root_alpha 0.05); no-learn: the information ablation "
-             f"(DPWConfig.learn_in_search=False): planning-to-learn minus it is the value of planning to learn.")
+             f"(DPWConfig.root_action='prior_unless_better', root_alpha 0.05); PathwiseMPC: its defaults, offsets on "
+             f"that policy; no-learn: the information ablation (DPWConfig.learn_in_search=False, "
+             f"PathwiseMPCConfig.learn_params=False): planning-to-learn minus it is the value of planning to learn.")
 
 
 def experiment(name: str) -> Experiment:

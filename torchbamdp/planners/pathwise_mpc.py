@@ -77,6 +77,10 @@ class PathwiseMPCConfig:
             the tree's roll-outs; ``"closed_loop"``: true parameters drawn once per future from the belief, the
             true system moving with its own noise, the filter following it, the reward on the true state
             (:class:`~torchbamdp.tuning.ObjectiveConfig`).
+        learn_params: True (default): the futures' filter learns the parameters as the closed loop's does.
+            False: the information ablation, futures whose belief never learns the parameters
+            (``BeliefMDP(learn_params=False)``, ``mode="belief"`` only); planning-to-learn minus it is the value
+            of planning to learn.
         seed: where the futures' draws come from: None (default) one seed drawn from the ``generator`` given
             to ``plan`` per call (so every call sees new futures, and one generator seed gives one run); an
             integer: the same futures at every call, whatever the generator (integer >= 0).
@@ -91,6 +95,7 @@ class PathwiseMPCConfig:
     smooth: bool = True
     warm_start: bool = True
     mode: str = "belief"
+    learn_params: bool = True
     seed: int | None = None
 
     def __post_init__(self) -> None:
@@ -106,6 +111,11 @@ class PathwiseMPCConfig:
         object.__setattr__(self, "discount", float(self.discount))
         if self.parametrization not in PARAMETRIZATIONS:
             raise ValueError(f"parametrization: expected one of {PARAMETRIZATIONS}, got {self.parametrization!r}")
+        if not isinstance(self.learn_params, bool):
+            raise ValueError(f"learn_params: expected true or false, got {self.learn_params!r}")
+        if not self.learn_params and self.mode != "belief":
+            raise ValueError(f"learn_params: False (the information ablation) needs mode 'belief', got mode "
+                             f"{self.mode!r}")
         for name in ("smooth", "warm_start"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
@@ -198,7 +208,9 @@ class PathwiseMPC:
         if not isinstance(config, PathwiseMPCConfig):
             raise ValueError(f"config: expected a PathwiseMPCConfig, got {type(config).__name__}")
         if policy is None:
-            policy = PositionController(model, 8.0 if model.u_dim > 1 else 4.0)
+            from .presets import preset_for
+
+            policy = PositionController(model, preset_for(model).gain)
         elif not callable(getattr(policy, "action", None)):
             raise ValueError(f"policy: expected a belief policy with action(mean, cov, *, smooth), got "
                              f"{type(policy).__name__}")
@@ -210,6 +222,8 @@ class PathwiseMPC:
         self.objective = Objective(model, ObjectiveConfig(mode=config.mode, horizon=config.horizon,
                                                           discount=config.discount, smooth=config.smooth),
                                    filter=filter)
+        if not config.learn_params:  # the information ablation: futures that never learn the parameters
+            self.objective.mdp = BeliefMDP(model, self.objective.mdp.filter, learn_params=False)
         self.mdp: BeliefMDP = self.objective.mdp
         self._store: dict[int, Tensor] = {}  # row id -> (H, U) the last call's best plan (scaled by u_max)
 
