@@ -60,7 +60,7 @@ class DPWConfig:
             so the race is decided by Q): ceil(log2 m) phases, each giving every remaining candidate the same
             number of simulations (the budget split evenly over the phases), then keeping the better half by
             Q. The survivor is the action (with ``"prior_unless_better"``: the survivor only when it beats the
-            prior with confidence). Below the root the search is DPW as usual.
+            prior with confidence, Bonferroni over the m - 1 candidates it was chosen from). Below the root the search is DPW as usual.
         root_candidates: m of ``"sequential_halving"`` (default 16, at most ``action_slots``).
         root_crn: False (default). True: common random numbers at the root: the k-th child of every root
             action is generated (G: the sampled state and parameters, process and measurement noise) and rolled

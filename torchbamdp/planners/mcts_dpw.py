@@ -1042,11 +1042,13 @@ class MCTSDPW:
         n = 2000 in 1D), e.g. before planning with other shapes for a long time."""
         self.__dict__.pop("_tree_cache", None)
 
-    def _prior_unless_better(self, q: Tensor, n: Tensor, q2: Tensor, visited: Tensor) -> tuple[Tensor, Tensor]:
+    def _prior_unless_better(self, q: Tensor, n: Tensor, q2: Tensor, visited: Tensor, raced: int | None = None
+                             ) -> tuple[Tensor, Tensor]:
         """The root slot of ``root_action="prior_unless_better"`` (B,) and the standard error of each root
         action's difference to the prior (slot 0), (B, Ka): Q (B, Ka) means of n (B, Ka) completed returns whose
         squares sum to q2 (B, Ka); candidates need n >= 2 (a sample variance); an edge with fewer returns
-        (the prior after one bad draw, say) takes the variance pooled over the root's edges."""
+        (the prior after one bad draw, say) takes the variance pooled over the root's edges. ``raced``: the
+        survivor of sequential halving was chosen among that many candidates, so the Bonferroni count is theirs."""
         dof = (n - 1.0).clamp_min(0.0)
         ss = (q2 - n * q.square()).clamp_min(0.0) * (n >= 2.0)  # sum of squared deviations
         var = ss / dof.clamp_min(1.0)  # unbiased sample variance where n >= 2
@@ -1057,6 +1059,8 @@ class MCTSDPW:
         tested = visited & (n >= 2.0)
         tested[:, 0] = False
         k = tested.sum(1, keepdim=True).clamp_min(1).to(q.dtype)  # Bonferroni over the candidates tested
+        if raced is not None:
+            k = torch.full_like(k, float(max(raced, 1)))
         z = torch.special.ndtri(1.0 - self.config.root_alpha / k)
         lcb = q - z * se
         ok = tested & (lcb > q[:, :1])
@@ -1080,7 +1084,8 @@ class MCTSDPW:
             best = survivor
             if cfg.root_action == "prior_unless_better":
                 only = slots.unsqueeze(0) == survivor.unsqueeze(1)
-                best, se = self._prior_unless_better(rq, t.ndone[r_f], t.rq2, visited & (only | (slots == 0)))
+                best, se = self._prior_unless_better(rq, t.ndone[r_f], t.rq2, visited & (only | (slots == 0)),
+                                                     raced=int(t.nact[r_f][0]) - 1)
         elif cfg.root_action == "prior_unless_better":
             best, se = self._prior_unless_better(rq, t.ndone[r_f], t.rq2, visited)
         else:
