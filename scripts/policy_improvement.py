@@ -8,6 +8,7 @@ Variants (``--variants``; every MCTS variant: the model's Table I preset at n = 
 the prior policy as roll-out policy):
 
 - ``mpc``: the certainty-equivalent MPC (``make_planner("mpc")``); ``policy``: the prior policy alone;
+- ``uniform``: the paper's uniform proposals and arg-max Q (the prior only as roll-out policy);
 - ``pg``: policy-centred proposals (``policy_gaussian``), the arg-max Q root rule (the paper's);
 - ``pg-keep``: the same search, ``root_action="prior_unless_better"`` (family-wise level ``--alpha``);
 - ``pg-mpc-keep``: as ``pg-keep`` with CE-MPC's action as the root's first candidate (``root_prior="mpc"``);
@@ -36,7 +37,7 @@ from torchbamdp.analysis import paired_difference
 from torchbamdp.experiments import make_planner
 from torchbamdp.tuning import load_policy
 
-VARIANTS = ("mpc", "policy", "pg", "pg-keep", "pg-mpc-keep", "pg-crn-keep", "pg-sh", "pg-sh-keep")
+VARIANTS = ("mpc", "policy", "uniform", "pg", "pg-keep", "pg-mpc-keep", "pg-crn-keep", "pg-sh", "pg-sh-keep")
 
 
 def make(variant: str, model, policy, n: int, z: float):
@@ -44,6 +45,8 @@ def make(variant: str, model, policy, n: int, z: float):
         return make_planner("mpc", model)
     if variant == "policy":
         return policy
+    if variant == "uniform":  # the paper's proposals (uniform in the box) with the prior as roll-out policy
+        return make_planner("mcts", model, iterations=n, rollout_policy=policy)
     changes = {"action_proposal": "policy_gaussian"}
     if variant.endswith("-keep"):
         changes.update(root_action="prior_unless_better", root_alpha=z)
@@ -66,7 +69,8 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--seed", type=int, default=100, help="evaluation seed (docs: 100)")
     ap.add_argument("--alpha", dest="z", type=float, default=0.05, help="root_alpha of the keep-the-prior rule")
-    ap.add_argument("--gains", required=True, help="the prior policy's gains file (torchbamdp tune --out)")
+    ap.add_argument("--gains", required=True, help="the prior policy's gains file (torchbamdp tune --out), or "
+                                                   "'paper': the paper's roll-out position controller")
     ap.add_argument("--save")
     ap.add_argument("--load", nargs="*", default=[])
     a = ap.parse_args(argv)
@@ -76,7 +80,13 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     sc = tb.default_scenario(a.model).replace(process_noise_std=a.sigma)
     model = sc.make_model()
-    policy = load_policy(a.gains, model)
+    if a.gains == "paper":  # the paper's roll-out controller (Table I gains) as the prior
+        from torchbamdp.planners import PositionController
+        from torchbamdp.planners.presets import preset_for
+
+        policy = PositionController(model, preset_for(model).gain)
+    else:
+        policy = load_policy(a.gains, model)
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     out = {"settings": settings, "revision": rev, "variants": {}}
     for f in a.load:
