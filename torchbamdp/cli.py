@@ -267,6 +267,10 @@ def _run(args: argparse.Namespace) -> int:
     import json
     import math
 
+    if sys.stderr.isatty():  # at once, before the seconds of importing torch (a terminal only: logs keep theirs)
+        steps = "its steps" if args.steps is None else f"{args.steps} steps"
+        _message(f"torchbamdp run: {args.planner} on {args.model}, {args.trials} trials x {steps}; loading torch "
+                 f"and the model ...")
     import torch
 
     from .experiments import make_planner
