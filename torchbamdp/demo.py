@@ -29,7 +29,7 @@ class DemoConfig:
         steps: closed-loop steps per trial (T). Default 30 (3 s at dt = 0.1; the filter pins the mass
             within ~10 steps).
         iterations: MCTS-DPW simulations per step (n). Default 400 (the paper: 2000); the simulations in
-            flight follow the library's default (``experiments.default_in_flight``: 20 at n = 400).
+            flight follow the library's default (``planners.factory.default_in_flight``: 20 at n = 400).
         process_noise: process noise sigma on (v, p). Default 0.1.
         seed: seed of the paired environment noise and of the planners. Default 0.
     """

@@ -38,9 +38,9 @@ class PlannerSpec:
     Attributes:
         label: the name in tables and figures (``"MPC"``, ``"MCTS n=2000"``, ``"MPC swapped x0"``).
         planner: ``"mcts"``, ``"mpc"``, ``"rollout"`` or ``"pathwise-mpc"``
-            (:func:`~torchbamdp.experiments.make_planner`).
+            (:func:`~torchbamdp.planners.factory.make_planner`).
         iterations: MCTS iterations per step (None: the model's Table I preset).
-        in_flight: MCTS simulations in flight per tree (None: ``experiments.default_in_flight``, min(n // 20, 20)).
+        in_flight: MCTS simulations in flight per tree (None: ``planners.factory.default_in_flight``, min(n // 20, 20)).
         mpc: :class:`~torchbamdp.planners.MPCConfig` fields changed from the baseline's.
         dpw: :class:`~torchbamdp.planners.DPWConfig` fields changed from the preset.
         options: config fields of the other planners (``pathwise-mpc``:
@@ -71,7 +71,7 @@ class PlannerSpec:
 
     def make(self, scenario):
         """The planner for ``scenario`` (built on the scenario's model, or on the planner model's options)."""
-        from .experiments import make_planner
+        from .planners.factory import make_planner
         from .planners.mpc import MPC, MPCConfig
         from .planners.presets import preset_for
 

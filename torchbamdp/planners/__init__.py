@@ -9,5 +9,7 @@ from .pathwise_mpc import PathwiseMPC, PathwiseMPCConfig
 from .belief_feedback import BeliefFeedbackPolicy
 from .rollout import BeliefPolicy, PositionController
 from .tree import Tree
+from .factory import PLANNERS, default_in_flight, make_planner
 
-__all__ = ["Planner", "PlanResult", "DPWConfig", "MCTSDPW", "MPC", "MPCConfig", "PathwiseMPC", "PathwiseMPCConfig", "BeliefPolicy", "PositionController", "BeliefFeedbackPolicy", "Tree", "check_planner"]
+__all__ = ["Planner", "PlanResult", "DPWConfig", "MCTSDPW", "MPC", "MPCConfig", "PathwiseMPC", "PathwiseMPCConfig", "BeliefPolicy", "PositionController", "BeliefFeedbackPolicy", "Tree", "check_planner", "PLANNERS",
+           "make_planner", "default_in_flight"]

@@ -125,7 +125,7 @@ class DPWConfig:
             stay independent of B. Costs more waves: about 1/g (1 + ln(g W)) + (n - W/g) / W instead of n / W.
             Measured (1D, n = 2000, W = 100, g in {0.1, 0.2, 0.5}, 10 paired trials x 100 steps): no better than
             fixed waves of 100 against exact W = 1 (docs/results.md): the late waves' size is what costs reward,
-            so the default batched mode caps W instead (``experiments.default_in_flight``).
+            so the default batched mode caps W instead (``planners.factory.default_in_flight``).
         learn_in_search: True (default): the search's belief MDP G updates the parameters like the closed
             loop's filter. False: the information ablation, a search whose model of the future never learns
             the parameters (``BeliefMDP(learn_params=False)``: the update leaves the parameters' mean and
