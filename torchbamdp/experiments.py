@@ -57,7 +57,9 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     ``in_flight`` sets ``simulations_in_flight`` (default: :func:`default_in_flight`, the batched mode; 1 is exact).
     ``mpc``: :class:`MPC` (horizon 20). ``rollout``: the roll-out position controller alone.
     ``filter``: the filter of the planner's belief MDP G (MCTS; default ``EKF(model)``); pass the run's
-    filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run.
+    filter (``scenario.make_filter(model)``) so that one filter makes every belief update of a run. A
+    :class:`~torchbamdp.filters.ParticleFilter` hands G its Gaussian ``planning_filter`` (``pf.gaussian``): the
+    tree holds Gaussians started from the particle belief's mean and covariance.
     ``rollout_policy`` (e.g. tuned gains, :func:`torchbamdp.tuning.load_policy`) replaces the paper's roll-out
     policy: MCTS values its leaves with it, ``rollout`` runs it alone; MPC ignores it.
     ``changes``: config fields changed from the preset, :class:`DPWConfig` fields for ``mcts``,
@@ -68,6 +70,10 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
     for opt, v in (("iterations", iterations), ("in_flight", in_flight)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise ValueError(f"{opt}: expected an integer >= 1 or None (the preset), got {v!r}")
+    from .filters.particle import ParticleFilter
+
+    if isinstance(filter, ParticleFilter):
+        filter = filter.gaussian
     if name == "mcts":
         cfg = DPWConfig.paper_planar() if planar else DPWConfig.paper_1d()
         n = cfg.n_iterations if iterations is None else iterations

@@ -93,6 +93,17 @@ class RowRNG:
     def __getitem__(self, index) -> "RowRNG":
         return RowRNG(self.keys[index])
 
+    def child(self, tag: tuple[int, ...]) -> "RowRNG":
+        """Independent streams for a sub-purpose addressed by ``tag``: row i's key mixed with the tag's (row i of
+        the child depends only on row i's key)."""
+        return RowRNG(_mix(self.keys + _tag_key(tuple(tag))))
+
+    def split(self, n: int) -> "RowRNG":
+        """B * n streams, row-major: n independent streams per row (row i's in rows i * n .. i * n + n - 1),
+        e.g. one per particle, each depending only on row i's key."""
+        idx = (torch.arange(n, dtype=torch.int64, device=self.keys.device) + 1) * _GOLD
+        return RowRNG(_mix(self.keys.unsqueeze(1) + idx).reshape(-1))
+
     @property
     def batch_size(self) -> int:
         return self.keys.shape[0]

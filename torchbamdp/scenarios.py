@@ -126,11 +126,16 @@ class Scenario:
             ``param_form`` (``"mass"`` or ``"inverse"``) for both). ``param_mean``, ``param_std`` and
             ``param_drift_std`` stay physical; the model maps them to its coordinates.
         filter: the filter of every belief update of a run, closed loop and planner (G) alike: ``"ekf"``,
-            ``"iekf"`` or ``"ukf"`` with its default config (:meth:`make_filter`).
+            ``"iekf"``, ``"ukf"`` or ``"pf"`` (the :class:`~torchbamdp.filters.ParticleFilter` in the closed
+            loop; a planner's G then runs its Gaussian ``PFConfig.planning_filter`` on the particles' mean and
+            covariance), with its default config changed by ``filter_options`` (:meth:`make_filter`).
         x0_std: prior std of the physical state (X,), or None. Each trial's true initial state is drawn from
             N(x0, diag(x0_std^2)) and the initial belief's state block is diag(x0_std^2). None or all zeros:
             the state starts exactly at x0, known exactly (no draw is made, so the runs are those without
             the field).
+        filter_options: fields of the filter's config (``EKFConfig``, ``IEKFConfig``, ``UKFConfig``,
+            ``PFConfig``), e.g. ``{"particles": 10000}`` for ``filter="pf"``; checked by that config. Default
+            empty (the config's defaults).
     """
 
     model: Any = "double-integrator"
@@ -146,12 +151,23 @@ class Scenario:
     model_options: Mapping[str, Any] = field(default_factory=dict)
     filter: str = "ekf"
     x0_std: tuple[float, ...] | None = None
+    filter_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         from .filters import FILTERS
 
         if self.filter not in FILTERS:
             raise ValueError(f"scenario.filter: expected one of {tuple(FILTERS)}, got {self.filter!r}")
+        if not isinstance(self.filter_options, Mapping):
+            raise ValueError(f"scenario.filter_options: expected a mapping of {self.filter!r} config fields, got "
+                             f"{type(self.filter_options).__name__}")
+        cfg_cls = FILTERS[self.filter].config_class
+        known = {f.name for f in fields(cfg_cls)}
+        unknown = sorted(set(self.filter_options) - known)
+        if unknown:
+            raise ValueError(f"scenario.filter_options: {', '.join(map(repr, unknown))} not fields of "
+                             f"{cfg_cls.__name__} (filter {self.filter!r}; expected some of {sorted(known)})")
+        cfg_cls(**self.filter_options)  # its own checks name the field
         m = self.model
         if isinstance(m, str):
             resolve_model(m)  # raises ValueError naming the model
@@ -221,7 +237,10 @@ class Scenario:
         return cached
 
     def replace(self, **changes) -> "Scenario":
-        """The scenario with ``changes`` (ValueError for fields a model instance owns)."""
+        """The scenario with ``changes`` (ValueError for fields a model instance owns); a new ``filter``
+        without ``filter_options`` starts from that filter's defaults (options are fields of one config)."""
+        if changes.get("filter", self.filter) != self.filter and "filter_options" not in changes:
+            changes["filter_options"] = {}
         if isinstance(self.model, Model) and "model" not in changes:
             for k in _MODEL_OWNED:
                 if k in changes and changes[k] != getattr(self, k) and not (k == "model_options" and
@@ -254,11 +273,26 @@ class Scenario:
         return model
 
     def make_filter(self, model: Model | None = None, **config):
-        """The scenario's filter (``self.filter``) for ``model`` (default ``self.make_model()``); keywords
-        override fields of its config."""
+        """The scenario's filter (``self.filter``, its config from ``filter_options``) for ``model`` (default
+        ``self.make_model()``); keywords override fields of its config."""
         from .filters import make_filter
 
-        return make_filter(self.filter, model if model is not None else self.make_model(), **config)
+        return make_filter(self.filter, model if model is not None else self.make_model(),
+                           **{**dict(self.filter_options), **config})
+
+    def initial_particles(self, batch: int, particles: int, *, rng: RowRNG, model: Model | None = None):
+        """A :class:`~torchbamdp.filters.ParticleBelief` b_0 of ``particles`` equally weighted draws per row from
+        the prior of the true state (:meth:`sample_true_state`: the parameters held at the bounds, ``x0_std``),
+        particle j of row i on ``rng.split(particles)``'s stream i * K + j; ``rng`` (B rows) is the rows'
+        stream from then on."""
+        from .filters.particle import ParticleBelief
+
+        if not isinstance(rng, RowRNG) or rng.batch_size != batch:
+            raise ValueError(f"rng: expected a RowRNG of {batch} rows, got {getattr(rng, 'batch_size', rng)!r}")
+        model = model or self.make_model()
+        x = self.sample_true_state(batch * particles, generator=rng.split(particles), model=model,
+                                   dtype=model.dtype)
+        return ParticleBelief.from_particles(x.view(batch, particles, -1), rng)
 
     @property
     def uncertain_x0(self) -> bool:
@@ -308,6 +342,7 @@ class Scenario:
         d["param_mean"], d["param_std"], d["x0"] = list(self.param_mean), list(self.param_std), list(self.x0)
         d["model_options"] = dict(self.model_options)
         d["x0_std"] = None if self.x0_std is None else list(self.x0_std)
+        d["filter_options"] = dict(self.filter_options)
         return d
 
 

@@ -13,8 +13,9 @@ import torch
 from torch import Tensor
 
 from .belief import Belief
-from .filters.consistency import closed_loop_filter_step
+from .filters.consistency import closed_loop_belief_step, initial_belief
 from .filters.gaussian import GaussianFilter, nis_threshold
+from .filters.particle import ParticleFilter
 from .planners.base import Planner
 from .random import RowRNG
 from .scenarios import Scenario
@@ -111,7 +112,8 @@ def _check_memory(B: int, T: int, S: int) -> None:
 
 def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None, steps: int | None = None,
              generator: torch.Generator | None = None, planner_generator: torch.Generator | None = None,
-             trial_ids: Tensor | None = None, order: str = "propagate-first", filter: GaussianFilter | None = None,
+             trial_ids: Tensor | None = None, order: str = "propagate-first",
+             filter: GaussianFilter | ParticleFilter | None = None,
              on_step: Callable[[int, dict[str, Any]], None] | None = None, record: bool | str | Path = True,
              seed: int | None = None, planner_name: str | None = None, extra_config: dict | None = None,
              runs_dir: str | Path | None = None, oracle_params: bool = False) -> Trajectory:
@@ -144,7 +146,12 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
         filter: the filter of the closed loop (default ``scenario.make_filter(scenario.make_model())``, the
             scenario's ``filter``). A planner with a belief MDP (``planner.mdp.filter``) must use the same
             filter class and config (build it with ``make_planner(..., filter=scenario.make_filter(model))``),
-            else ValueError: one filter for every belief update of the run.
+            else ValueError: one filter for every belief update of the run. A
+            :class:`~torchbamdp.filters.ParticleFilter` runs the closed loop on a
+            :class:`~torchbamdp.filters.ParticleBelief` (K draws of the prior of the true state per trial, its
+            streams the environment's ``child((23,))``); planners read its weighted mean and covariance, and a
+            belief MDP's G must filter with the PF's Gaussian ``planning_filter`` (``make_planner`` hands it
+            over). ``oracle_params`` needs a Gaussian filter.
         on_step: called as ``on_step(t, record)`` after each step (progress bars, logging); ``record`` holds
             the step's tensors.
         record: MCAP recording (:mod:`torchbamdp.recording`), on by default: ``True`` writes a new folder
@@ -193,9 +200,10 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
     truth = scenario.make_model(for_filter=False)
     ekf = filter if filter is not None else scenario.make_filter(model)
     inner = getattr(getattr(planner, "mdp", None), "filter", None)
-    if inner is not None and inner.config_dict() != ekf.config_dict():
+    plan_filter = ekf.gaussian if isinstance(ekf, ParticleFilter) else ekf
+    if inner is not None and inner.config_dict() != plan_filter.config_dict():
         raise ValueError(f"planner: its belief MDP filters with {inner.config_dict()}, the closed loop with "
-                         f"{ekf.config_dict()}; build the planner with the run's filter "
+                         f"{plan_filter.config_dict()}; build the planner with the run's filter "
                          f"(make_planner(..., filter=scenario.make_filter(model)))")
     nis_max = nis_threshold(model.z_dim)
     env = RowRNG.from_generator(generator, B, row_ids=trial_ids)
@@ -205,8 +213,11 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
         planner_generator = torch.Generator().manual_seed(planner_seed)
     if not isinstance(oracle_params, bool):
         raise ValueError(f"oracle_params: expected True or False, got {oracle_params!r}")
+    if oracle_params and isinstance(ekf, ParticleFilter):
+        raise ValueError("oracle_params: needs a Gaussian filter (the oracle replaces the belief's parameter "
+                         "block by the truth at zero variance), got the particle filter")
     s = scenario.sample_true_state(B, generator=env, model=model)
-    b = scenario.initial_belief(B)
+    b = initial_belief(scenario, ekf, B, env)
     if oracle_params:
         b = _oracle_belief(b.mean, b.cov, s, model.x_dim)
     X = model.x_dim
@@ -260,9 +271,10 @@ def simulate(scenario: Scenario, planner: Planner, *, trials: int | None = None,
                 o = o + rstd * env.normal((_TAG_MEAS, t), model.z_dim, dtype=s.dtype)
             # a failed update (non-finite or not PSD) continues from the predicted belief, never hands the
             # planner a broken one; update_ok also flags an innovation far outside its covariance
-            nm, nc, valid, nis = closed_loop_filter_step(ekf, b.mean, b.cov, u, o)
+            b, valid, nis = closed_loop_belief_step(ekf, b, u, o)
             ok = valid & (nis <= nis_max)
-            b = _oracle_belief(nm, nc, s, X) if oracle_params else Belief(nm, nc)
+            if oracle_params:
+                b = _oracle_belief(b.mean, b.cov, s, X)
             update_ok.append(ok)
             states.append(s)
             means.append(b.mean)

@@ -13,9 +13,37 @@ from ..random import RowRNG
 from ..shapes import valid_gaussian_rows
 from .gaussian import GaussianFilter, nis_threshold
 
-__all__ = ["consistency", "summarize", "closed_loop_filter_step"]
+__all__ = ["consistency", "summarize", "closed_loop_filter_step", "closed_loop_belief_step", "initial_belief"]
 
 _TAG_PROCESS, _TAG_MEAS = 21, 22  # the closed loop's tags (simulation.py): the same noise for one seed
+_TAG_FILTER = 23  # the environment stream's child tag of a particle filter's streams (simulation.py too)
+
+
+def initial_belief(scenario, filt, batch: int, env: RowRNG):
+    """b_0 of a closed loop: ``scenario.initial_belief`` for a Gaussian filter; for a
+    :class:`~torchbamdp.filters.ParticleFilter`, ``K`` draws per row from the scenario's prior of the true state
+    (:meth:`~torchbamdp.Scenario.initial_particles`) on the rows' streams ``env.child((23,))``."""
+    from .particle import ParticleFilter
+
+    if isinstance(filt, ParticleFilter):
+        return scenario.initial_particles(batch, filt.config.particles, rng=env.child((_TAG_FILTER,)),
+                                          model=filt.model)
+    return scenario.initial_belief(batch)
+
+
+def closed_loop_belief_step(filt, belief, u: Tensor, o: Tensor):
+    """:func:`closed_loop_filter_step` on a belief of either kind: (new belief, valid (B,), nis (B,)). A
+    :class:`~torchbamdp.filters.ParticleFilter` takes its unchecked step (its recovery rule keeps the
+    pre-measurement particles where every particle is impossible); valid is False in those rows and where the
+    moments are not a valid Gaussian (they are then still the particles' moments)."""
+    from ..belief import Belief
+    from .particle import ParticleFilter
+
+    if isinstance(filt, ParticleFilter):
+        nb, inn = filt._step(belief, u, o)
+        return nb, ~nb.recovered & valid_gaussian_rows(nb.mean, nb.cov), inn.nis
+    nm, nc, ok, nis = closed_loop_filter_step(filt, belief.mean, belief.cov, u, o)
+    return Belief(nm, nc), ok, nis
 
 
 def closed_loop_filter_step(filt: GaussianFilter, mean: Tensor, cov: Tensor, u: Tensor, o: Tensor):
@@ -56,8 +84,10 @@ def consistency(scenario, filter: GaussianFilter | str | None = None, *, trials:
 
     Args:
         scenario: a :class:`~torchbamdp.Scenario`.
-        filter: a filter built on ``scenario.make_model()``, a name (``"ekf"``, ``"iekf"``, ``"ukf"``), or
-            None for the scenario's own (:meth:`~torchbamdp.Scenario.make_filter`).
+        filter: a filter built on ``scenario.make_model()``, a name (``"ekf"``, ``"iekf"``, ``"ukf"``,
+            ``"pf"`` with the scenario's ``filter_options``), or None for the scenario's own
+            (:meth:`~torchbamdp.Scenario.make_filter`). A particle filter starts from K draws of the prior
+            of the true state (:func:`initial_belief`); its NEES and NIS use the particles' weighted moments.
         trials: B, rows run side by side.
         steps: T (default ``scenario.steps``).
         policy: a :class:`~torchbamdp.planners.Planner` (``plan(belief, ...)``) or a callable mapping the belief
@@ -100,8 +130,7 @@ def consistency(scenario, filter: GaussianFilter | str | None = None, *, trials:
     env = RowRNG.from_generator(gen, B, row_ids=torch.arange(B))
     pgen = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=gen)))
     s = scenario.sample_true_state(B, generator=env, model=model)
-    b = scenario.initial_belief(B)
-    mean, cov = b.mean, b.cov
+    b = initial_belief(scenario, filt, B, env)
     X, P, Z = model.x_dim, model.p_dim, model.z_dim
     lq = torch.diagonal(truth.process_noise_cov())[:X].sqrt()
     rstd = truth.measurement_noise_std
@@ -111,25 +140,24 @@ def consistency(scenario, filter: GaussianFilter | str | None = None, *, trials:
     nis_mb = chi2.ppf([0.025, 0.975], B * Z) / B
     flag = nis_threshold(Z)
     rows = []
-    from ..belief import Belief
-
     ids = torch.arange(B)
 
-    def act(mean: Tensor, cov: Tensor) -> Tensor:
+    def act(b) -> Tensor:
         if hasattr(policy, "plan"):
-            return policy.plan(Belief(mean, cov), generator=pgen, row_ids=ids).action
-        return policy(mean)
+            return policy.plan(b, generator=pgen, row_ids=ids).action
+        return policy(b.mean)
 
     for t in range(T):
         with torch.no_grad():
-            u = act(mean, cov)
+            u = act(b)
             noise = torch.zeros_like(s)
             noise[:, :X] = lq * env.normal((_TAG_PROCESS, t), X, dtype=s.dtype)
             s = truth.dynamics(s, u) + noise
             o = truth.observe(s, u)
             if bool((rstd > 0).any()):
                 o = o + rstd * env.normal((_TAG_MEAS, t), Z, dtype=s.dtype)
-            mean, cov, ok, nis = closed_loop_filter_step(filt, mean, cov, u, o)
+            b, ok, nis = closed_loop_belief_step(filt, b, u, o)
+            mean, cov = b.mean, b.cov
             err = s[:, X:] - mean[:, X:]
             pp = cov[:, X:, X:]
             nees = _nees(err, pp)
