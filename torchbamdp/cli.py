@@ -120,6 +120,7 @@ def _scenario_from_args(args: argparse.Namespace):
                                 lambda s, v: s.replace(process_noise_std=v)),
                                ("--param-std", args.param_std, lambda s, v: s.with_mass_std(v)),
                                ("--filter", getattr(args, "filter", None), lambda s, v: s.replace(filter=v)),
+                               ("--particles", getattr(args, "particles", None), _with_particles),
                                ("--param-form", getattr(args, "param_form", None),
                                 lambda s, v: s.replace(model_options={**dict(s.model_options), "param_form": v}))):
         if value is not None:
@@ -130,10 +131,21 @@ def _scenario_from_args(args: argparse.Namespace):
     return sc
 
 
+def _with_particles(sc, k: int):
+    """The scenario with K particles (``--particles``): only with the particle filter."""
+    if sc.filter != "pf":
+        raise ValueError(f"needs the particle filter (--filter pf), the filter is {sc.filter!r}")
+    return sc.replace(filter_options={**dict(sc.filter_options), "particles": k})
+
+
 def _filter_options(p: argparse.ArgumentParser) -> None:
-    """--filter, --param-form: the filter of every belief update (closed loop and planner) and its coordinates."""
-    p.add_argument("--filter", choices=("ekf", "iekf", "ukf"), default=None,
-                   help="filter of every belief update, closed loop and planner (default: the scenario's)")
+    """--filter, --particles, --param-form: the filter of every belief update (closed loop and planner), its
+    particles and its coordinates."""
+    p.add_argument("--filter", choices=("ekf", "iekf", "ukf", "pf"), default=None,
+                   help="filter of every belief update, closed loop and planner (default: the scenario's); pf: the "
+                        "particle filter in the closed loop, planners' G on its mean and covariance (EKF)")
+    p.add_argument("--particles", type=_number("--particles", int, 2, "an integer >= 2", 2**31 - 1), default=None,
+                   help="particles per belief with --filter pf (default 1000)")
     p.add_argument("--param-form", choices=("mass", "inverse"), default=None,
                    help="parameter coordinates of the filter: m or 1/m (and J or 1/J) (default: the scenario's)")
 
@@ -367,6 +379,8 @@ def _sweep(args: argparse.Namespace) -> int:
             sw = sw.replace(iterations=tuple(args.iterations))
     except ValueError as e:
         raise UsageError(str(e)) from None
+    if args.particles is not None and args.filter != "pf":
+        raise UsageError(f"--particles {args.particles}: needs the particle filter (--filter pf)")
     popts = _planner_options(args, sw.planners)
     from .recording.writer import run_folder_name
 
@@ -401,6 +415,7 @@ def _sweep(args: argparse.Namespace) -> int:
     rows = run_sweep(sw, trials=args.trials, steps=args.steps, seed=args.seed, out=out, in_flight=args.in_flight,
                      record=not args.no_record, on_run=on_run, on_step=on_step, run_name=run_name,
                      filter=args.filter, param_form=args.param_form,
+                     filter_options=None if args.particles is None else {"particles": args.particles},
                      rollout_gains=args.rollout_gains, executor=executor, planner_options=popts,
                      oracle_params=args.oracle_params)
     csv_path = None if out is None else out / f"{run_name}.csv"

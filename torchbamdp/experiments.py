@@ -235,11 +235,12 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
               param_form: str | None = None,
               rollout_gains: str | Path | None = None, executor: Any = None,
               planner_options: Mapping[str, Mapping[str, Any]] | None = None,
-              oracle_params: bool = False) -> list[dict]:
+              oracle_params: bool = False, filter_options: Mapping[str, Any] | None = None) -> list[dict]:
     """Run every case with every planner on the same seed; return (and write as CSV) the result rows.
 
-    ``filter`` (``"ekf"``, ``"iekf"``, ``"ukf"``) and ``param_form`` (``"mass"``, ``"inverse"``) override the
-    cases' scenarios; the scenario's filter makes every belief update (closed loop and the planner's G).
+    ``filter`` (``"ekf"``, ``"iekf"``, ``"ukf"``, ``"pf"``), ``filter_options`` (fields of its config, e.g.
+    ``{"particles": 10000}``) and ``param_form`` (``"mass"``, ``"inverse"``) override the cases' scenarios; the
+    scenario's filter makes every belief update (closed loop and the planner's G).
 
     The sweep run gets one unique name ``run_name`` (default :func:`~torchbamdp.recording.run_folder_name`:
     time, sweep name, seed and a random tag). With ``out`` the rows are written to ``<out>/<run_name>.csv``
@@ -267,7 +268,8 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
             raise ValueError("rollout_gains: not supported with an executor yet; run the sweep locally")
         return _run_sweep_on(executor, sweep, trials=trials, steps=steps, seed=seed, out=out, in_flight=in_flight,
                              record=record, progress=progress, run_name=run_name, filter=filter,
-                             param_form=param_form, planner_options=planner_options, oracle_params=oracle_params)
+                             param_form=param_form, planner_options=planner_options, oracle_params=oracle_params,
+                             filter_options=filter_options)
     opts = {k: dict(v) for k, v in (planner_options or {}).items()}
 
     rows = []
@@ -277,7 +279,7 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
         root = Path(record) if not isinstance(record, bool) else (Path(out) if out is not None else default_runs_dir())
         folder = root / name
     for ci, case in enumerate(sweep.cases):
-        sc = _case_scenario(case, filter, param_form)
+        sc = _case_scenario(case, filter, param_form, filter_options)
         model = sc.make_model()
         flt = sc.make_filter(model)
         for pname in sweep.planners:
@@ -314,11 +316,15 @@ def run_sweep(sweep: Sweep, *, trials: int | None = None, steps: int | None = No
     return rows
 
 
-def _case_scenario(case, filter: str | None, param_form: str | None) -> Scenario:
-    """The case's scenario with a sweep-wide filter and parameter form applied (None: the case's own)."""
+def _case_scenario(case, filter: str | None, param_form: str | None,
+                   filter_options: Mapping[str, Any] | None = None) -> Scenario:
+    """The case's scenario with a sweep-wide filter, its options and parameter form applied (None: the case's
+    own)."""
     sc = case.scenario
     if filter is not None:
-        sc = sc.replace(filter=filter)
+        sc = sc.replace(filter=filter, **({} if filter_options is None else {"filter_options": dict(filter_options)}))
+    elif filter_options is not None:
+        sc = sc.replace(filter_options={**dict(sc.filter_options), **dict(filter_options)})
     if param_form is not None:
         sc = sc.replace(model_options={**dict(sc.model_options), "param_form": param_form})
     return sc
@@ -326,7 +332,7 @@ def _case_scenario(case, filter: str | None, param_form: str | None) -> Scenario
 
 def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight, record, progress,
                   run_name, filter=None, param_form=None, planner_options=None,
-                  oracle_params=False) -> list[dict]:
+                  oracle_params=False, filter_options=None) -> list[dict]:
     """run_sweep through an executor: one task per (case, planner), rows aggregated from its trials."""
     from .executors import PlannerSpec, Task
     from .recording.writer import default_runs_dir, run_folder_name
@@ -336,7 +342,7 @@ def _run_sweep_on(executor, sweep: Sweep, *, trials, steps, seed, out, in_flight
     folder = root / name
     tasks, meta = [], []
     for ci, case in enumerate(sweep.cases):
-        sc = _case_scenario(case, filter, param_form)
+        sc = _case_scenario(case, filter, param_form, filter_options)
         planar = sc.make_model().u_dim > 1
         for pname in sweep.planners:
             for n in (sweep.iterations if pname == "mcts" else (None,)):
