@@ -91,6 +91,19 @@ def systematic_resample(log_weights: Tensor, uniforms: Tensor) -> Tensor:
     return torch.searchsorted(cdf, pos, right=True).clamp_max_(k - 1)
 
 
+def _factor(a: Tensor) -> Tensor:
+    """A factor L (R, n, n), L L^T = a, of symmetric PSD rows a (R, n, n): the Cholesky factor, and for rows
+    without one (singular to rounding) :func:`~torchbamdp.filters.smallmat.eig_root` (NaN where that fails)."""
+    from .smallmat import eig_root
+
+    L, info = torch.linalg.cholesky_ex(a)
+    bad = info != 0
+    if bool(bad.any()):
+        L = L.clone()
+        L[bad] = eig_root(a[bad])
+    return L
+
+
 def _normalise(log_weights: Tensor) -> Tensor:
     return log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
 
@@ -402,47 +415,45 @@ class ParticleFilter(nn.Module):
     def _optimal_proposal(self, b: ParticleBelief, u: Tensor, o: Tensor
                           ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Particles (B, K, S) drawn from the linearised optimal proposal, their log-weight increments
-        log N(o; h(mu_k), S_k) (B, K), h(mu_k) (B, K, Z) and S_k (B, K, Z, Z) or (Z, Z)."""
-        from .smallmat import eig_root
+        log N(o; h(mu_k), S_k) (B, K), h(mu_k) (B, K, Z) and S_k (B, K, Z, Z) or (Z, Z).
 
+        The draw is Matheron's rule (pathwise conditioning): x~ = mu + L_Q e1 and o~ = h(mu) + H (x~ - mu) +
+        L_R e2 are jointly Gaussian with the linearised model's covariance, so x = x~ + G (o - o~) has exactly
+        the conditional law N(mu + G (o - h(mu)), (I - G H) Q): no factor of the proposal covariance is
+        needed, only the Cholesky factor of S (G = Q H^T S^-1 from it)."""
         m = self.model
-        lq, r, _ = self._noise()
+        lq, r, lr = self._noise()
         q = lq @ lq.T
         bb, k, s = b.particles.shape
         z = m.z_dim
         mu = self._flat_dyn(b.particles, u).reshape(bb * k, s)
         uf = u.repeat_interleave(k, 0)
+        e = b.rng().normal((_TAG_PREDICT, b.step), k, s + z, dtype=mu.dtype).view(bb * k, s + z)
+        dx = e[:, :s] @ lq.T  # (N, S) ~ N(0, Q)
+        dr = e[:, s:] @ lr.T  # (N, Z) ~ N(0, R)
         if m.constant_observation_jacobian:
             h = m.observe(mu, uf)
             _, H1 = value_and_jacobian(m.observe, mu[:1].detach(), uf[:1].detach(), z)
             H = H1[0]  # (Z, S), the same for every particle
             S = H @ q @ H.T + r
-            L = torch.linalg.cholesky(S)
+            L = torch.linalg.cholesky(0.5 * (S + S.T))
             G = torch.cholesky_solve(H @ q, L).T  # (S, Z) = Q H^T S^-1
-            IGH = torch.eye(s, dtype=q.dtype, device=q.device) - G @ H
-            P = IGH @ q @ IGH.T + G @ r @ G.T
             y = o.repeat_interleave(k, 0) - h
+            x = mu + dx + (y - dx @ H.T - dr) @ G.T
             wv = torch.linalg.solve_triangular(L, y.unsqueeze(-1), upper=False).squeeze(-1)
             logdet = 2.0 * torch.log(torch.diagonal(L)).sum()
-            root = eig_root(0.5 * (P + P.T).unsqueeze(0))[0]
-            eps = b.rng().normal((_TAG_PREDICT, b.step), k, s, dtype=mu.dtype).view(bb * k, s)
-            x = mu + y @ G.T + eps @ root.T
             Sk = S
         else:
             h, H = value_and_jacobian(m.observe, mu, uf, z)  # (N, Z), (N, Z, S)
             HQ = H @ q
             S = HQ @ H.transpose(1, 2) + r
-            S = 0.5 * (S + S.transpose(1, 2))
-            L, info = torch.linalg.cholesky_ex(S)
-            G = torch.cholesky_solve(HQ, L).transpose(1, 2)  # (N, S, Z)
-            IGH = torch.eye(s, dtype=q.dtype, device=q.device) - G @ H
-            P = IGH @ q @ IGH.transpose(1, 2) + G @ r @ G.transpose(1, 2)
+            L, info = torch.linalg.cholesky_ex(0.5 * (S + S.transpose(1, 2)))
             y = o.repeat_interleave(k, 0) - h
+            innov = y - (H @ dx.unsqueeze(-1)).squeeze(-1) - dr  # (N, Z)
+            # G (o - o~) = Q H^T S^-1 (o - o~): one solve with the factor of S
+            x = mu + dx + (HQ.transpose(1, 2) @ torch.cholesky_solve(innov.unsqueeze(-1), L)).squeeze(-1)
             wv = torch.linalg.solve_triangular(L, y.unsqueeze(-1), upper=False).squeeze(-1)
             logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-            root = eig_root(0.5 * (P + P.transpose(1, 2)))
-            eps = b.rng().normal((_TAG_PREDICT, b.step), k, s, dtype=mu.dtype).view(bb * k, s)
-            x = mu + (G @ y.unsqueeze(-1)).squeeze(-1) + (root @ eps.unsqueeze(-1)).squeeze(-1)
             bad = info != 0
             if bool(bad.any()):
                 logdet = torch.where(bad, torch.full_like(logdet, math.nan), logdet)
@@ -507,9 +518,7 @@ class ParticleFilter(nn.Module):
             a = (3 * delta - 1) / (2 * delta)
             hh = math.sqrt(1 - a * a)
             th, V = b.mean[:, X:], b.cov[:, X:, X:]
-            from .smallmat import eig_root
-
-            root = eig_root(V)  # (B, P, P), root root^T = V
+            root = _factor(V)  # (B, P, P), root root^T = V
             eps = rng.normal((_TAG_MOVE, b.step), k, self.model.p_dim, dtype=x.dtype)
             p = a * x[..., X:] + (1 - a) * th.unsqueeze(1) + hh * eps @ root.transpose(1, 2)
             x = _clamp_params(torch.cat([x[..., :X], p], -1), self.model)
