@@ -3,7 +3,8 @@
 Runs :func:`torchbamdp.filters.consistency` (independent truth simulations: true parameters drawn from the
 prior, the paper's roll-out position controller, a failed update continuing from the kept belief) with the
 particle filter and prints, at the steps asked, the mean parameter NEES (dof P) and the mean NIS (dof Z)
-against the two-sided 99% chi-square bounds of a mean over the trials (chi2(B dof) / B), the share of
+against the two-sided 99% chi-square bounds of a mean over the trials (chi2(B dof) / B), its median (a
+consistent filter's: the chi2(P) median, 0.455 for P = 1, 4.35 for P = 5), the share of
 parameter errors beyond 3 standard deviations, the updates whose particles were all impossible, and the
 wall time.
 
@@ -44,7 +45,7 @@ def run(model: str, form: str, particles: int, trials: int, steps: int, seed: in
         r = r.iloc[0]
         rows.append({"model": model, "form": form, "R std": measurement_std, "proposal": proposal, "K": particles,
                      "trials": trials, "t": t,
-                     "NEES": r.nees_mean, "NEES 99%": [float(nees_b[0]), float(nees_b[1])],
+                     "NEES": r.nees_mean, "NEES median": r.nees_median, "NEES 99%": [float(nees_b[0]), float(nees_b[1])],
                      "NEES in": bool(nees_b[0] <= r.nees_mean <= nees_b[1]), ">3sd": r.err3,
                      "NIS": r.nis_mean, "NIS 99%": [float(nis_b[0]), float(nis_b[1])],
                      "NIS in": bool(nis_b[0] <= r.nis_mean <= nis_b[1]),
@@ -71,7 +72,7 @@ def main() -> None:
     for r in rows:
         print(f"{r['model']:20s} {r['form']:8s} R={r['R std']:<5g} {r['proposal']:9s} K={r['K']:<6d} B={r['trials']:<5d} "
               f"t={r['t']:<4d} NEES {r['NEES']:.4g} [{r['NEES 99%'][0]:.3f}, {r['NEES 99%'][1]:.3f}] "
-              f"{'in ' if r['NEES in'] else 'OUT'} >3sd {r['>3sd']:.4f}  NIS {r['NIS']:.4g} "
+              f"{'in ' if r['NEES in'] else 'OUT'} median {r['NEES median']:.3g} >3sd {r['>3sd']:.4f}  NIS {r['NIS']:.4g} "
               f"[{r['NIS 99%'][0]:.3f}, {r['NIS 99%'][1]:.3f}] {'in ' if r['NIS in'] else 'OUT'} "
               f"invalid {r['invalid (all steps)']}/{r['updates']}  {r['s']:.0f} s "
               f"({r['particle-steps/s']:.3g} particle-steps/s)")

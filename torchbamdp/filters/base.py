@@ -13,7 +13,9 @@ __all__ = ["Filter"]
 
 @runtime_checkable
 class Filter(Protocol):
-    """A pure Bayes filter over Gaussian beliefs of a :class:`~torchbamdp.models.Model`.
+    """A pure Bayes filter over beliefs of a :class:`~torchbamdp.models.Model`: Gaussian (EKF, IEKF, UKF) or
+    particle (:class:`~torchbamdp.filters.ParticleFilter`, whose :class:`~torchbamdp.filters.ParticleBelief`
+    is a :class:`Belief` with the particles' weighted moments as mean and cov).
 
     Every method returns a new :class:`Belief` and leaves its inputs and the filter unchanged, so a
     search tree can hold one belief per node. Shapes: belief (B, S), u (B, U), o (B, Z).

@@ -89,6 +89,15 @@ def fit_noise(logs, model: Model | None = None, params: tuple[str, ...] = ("proc
     ``at_floor["measurement_noise_std"]`` is True. It means "no measurement noise detectable", not an
     estimate. The process noise is still fitted correctly in that case.
 
+    The replay is an EKF whatever filter recorded the logs. The particle filter's per-step likelihood
+    (``ParticleFilter.step_with_innovation(...)[1].log_likelihood``, log sum_k w_k p(o | particle k)) is not
+    usable here: L-BFGS and the Hessian standard error need a smooth objective with an autograd gradient,
+    and the particle estimate is neither: the filter runs without a graph, its resampling picks ancestors by
+    comparing cumulative weights with fixed uniforms (piecewise constant in theta, so the likelihood jumps
+    where an ancestor changes and its gradient is zero elsewhere), and the estimate carries Monte Carlo noise
+    of order 1/sqrt(ESS) per step. A particle fit would need a smooth resampling (e.g. Corenflos et al. 2021,
+    differentiable particle filtering via entropy-regularised optimal transport) or a gradient-free search.
+
     Args:
         logs: MCAP files or folders (:func:`~torchbamdp.recording.find_logs`) or :class:`LoggedTrajectories`.
         model: the filter's model (default: built from the runs' recorded scenario); not modified.
