@@ -297,6 +297,19 @@ def test_closed_loop_with_the_particle_filter_runs_and_logs(tmp_path):
         simulate(sc, make_planner("rollout", model), filter=flt, record=False, oracle_params=True)
 
 
+@pytest.mark.parametrize("planner", ["rollout", "mpc", pytest.param("mcts", marks=pytest.mark.slow)])
+def test_planners_meet_their_contract_on_a_particle_belief(planner):
+    from torchbamdp.experiments import make_planner
+    from torchbamdp.planners.check import check_planner
+
+    sc = Scenario(model_options={"param_form": "inverse"}, filter="pf", filter_options={"particles": 40})
+    model = sc.make_model()
+    pf = sc.make_filter(model)
+    b = sc.initial_particles(2, 40, rng=RowRNG.from_generator(torch.Generator().manual_seed(0), 2), model=model)
+    b = pf.step(b, torch.full((2, 1), 20.0, dtype=F64), torch.tensor([[1.0, 10.1], [0.5, 10.0]], dtype=F64))
+    check_planner(make_planner(planner, model, iterations=8, filter=pf), b)
+
+
 def test_cli_particles_need_the_particle_filter(capsys):
     from torchbamdp.cli import main
 
