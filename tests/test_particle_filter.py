@@ -254,6 +254,13 @@ def test_an_observation_no_particle_explains_keeps_the_prediction_and_is_flagged
     assert math.isnan(float(inn.log_likelihood[1])) and bool(torch.isfinite(inn.log_likelihood[[0, 2]]).all())
     _, ok, _ = closed_loop_belief_step(pf, b, u, o)
     assert ok.tolist() == [True, False, True]
+    # particles so large that the weighted moments overflow (finite, so the input check passes): the row keeps
+    # the belief handed in, flagged, and nothing infinite is passed on
+    big = b.particles.clone()
+    big[2, :, 1] = 1e200 * torch.linspace(1, 2, 32, dtype=F64)
+    out = pf.step(b._replace(particles=big), u, o)
+    assert out.recovered.tolist() == [False, True, True] and torch.equal(out.particles[2], big[2])
+    assert bool(torch.isfinite(out.mean[:2]).all() & torch.isfinite(out.cov[:2]).all())
 
 
 def test_the_log_likelihood_is_the_kalman_one_on_a_linear_model():

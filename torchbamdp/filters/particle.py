@@ -40,10 +40,11 @@ Pieces and their references:
   holds the true parameters at the bounds (a prior with an atom on the bound, which clamped particles
   represent).
 * **All particles impossible.** A row whose new weights are all zero or not finite (an observation no
-  particle explains, or dynamics that overflowed) keeps the particles and weights it had before the
-  measurement (the observation is ignored, as the Gaussian closed loop falls back to the prediction) and is
-  flagged in ``ParticleBelief.recovered``; a row with no finite particle at all keeps the belief handed in.
-  No NaN is passed on.
+  particle explains, or dynamics that overflowed), or whose weighted moments overflow, keeps the particles
+  and weights of the prediction without the measurement (the observation is ignored, as the Gaussian closed
+  loop falls back to the prediction; ``update`` alone: the particles handed in) and is flagged in
+  ``ParticleBelief.recovered``; a row whose prediction overflows too keeps the belief handed in. No NaN or
+  infinity is passed on.
 """
 
 from __future__ import annotations
@@ -102,6 +103,15 @@ def _factor(a: Tensor) -> Tensor:
         L = L.clone()
         L[bad] = eig_root(a[bad])
     return L
+
+
+def _finite_moments(particles: Tensor, log_weights: Tensor) -> Tensor:
+    """(B,) whether the rows' weighted mean and covariance are finite (no particle so large that they
+    overflow) and some weight is positive."""
+    ok = torch.isfinite(torch.logsumexp(log_weights, -1))
+    lw = torch.where(ok.unsqueeze(1), log_weights, torch.zeros_like(log_weights))
+    mean, cov = weighted_moments(torch.where(torch.isfinite(particles), particles, torch.zeros_like(particles)), lw)
+    return ok & torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(1).all(-1)
 
 
 def _normalise(log_weights: Tensor) -> Tensor:
@@ -463,22 +473,27 @@ class ParticleFilter(nn.Module):
         return x, ll.view(bb, k), h.view(bb, k, z), Sk
 
     def _reweight(self, prior: ParticleBelief, x: Tensor, ll: Tensor, h: Tensor, Sk: Tensor, o: Tensor,
-                  step: int, fallback=None) -> tuple[ParticleBelief, Innovation]:
+                  step: int, fallback=None, last: ParticleBelief | None = None) -> tuple[ParticleBelief, Innovation]:
         """New particles x (B, K, S) with log-likelihood increments ll (B, K) on ``prior``'s weights: the
         recovery rule, the innovation, then resampling where the ESS is low. ``fallback()``: the particles
-        and log-weights a recovered row keeps (default ``prior``'s)."""
+        and log-weights a recovered row keeps (default ``prior``'s); ``last``: the belief a row keeps when those
+        overflow too (default ``prior``)."""
         lw0 = prior.log_weights
         ll = torch.where(torch.isfinite(ll) & torch.isfinite(x).all(-1), ll, torch.full_like(ll, -math.inf))
         lw = lw0 + ll
         lse = torch.logsumexp(lw, -1)  # log p(o | past): the weights' normaliser
-        recovered = ~torch.isfinite(lse)
+        x = torch.where(torch.isfinite(x), x, torch.zeros_like(x))
+        recovered = ~torch.isfinite(lse) | ~_finite_moments(x, lw)
         if bool(recovered.any()):  # every particle impossible: ignore the observation in those rows
             keep = recovered.view(-1, 1)
             fx, flw = fallback() if fallback is not None else (prior.particles, lw0)
+            bad = ~_finite_moments(fx, flw)  # the fallback overflowed too: the belief handed in
+            last = prior if last is None else last
+            fx = torch.where(bad.view(-1, 1, 1), last.particles, fx)
+            flw = torch.where(bad.view(-1, 1), last.log_weights, flw)
             x = torch.where(keep.unsqueeze(-1), fx, x)
             lw = torch.where(keep, flw, lw)
             lse = torch.where(recovered, torch.full_like(lse, math.nan), lse)
-        x = torch.where(torch.isfinite(x), x, torch.zeros_like(x))
         lw = _normalise(lw)
         inn = self._innovation(lw0, h, Sk, o, lse)
         out = self._resample(prior._replace(particles=x, log_weights=lw, step=step, recovered=recovered))
@@ -624,7 +639,7 @@ class ParticleFilter(nn.Module):
         if self.config.proposal == "bootstrap":
             pred = self._predict(belief, u)
             ll, h, r = self._bootstrap_loglik(pred.particles, u, o)
-            return self._reweight(pred, pred.particles, ll, h, r, o, pred.step + 1)
+            return self._reweight(pred, pred.particles, ll, h, r, o, pred.step + 1, last=belief)
         x, ll, h, Sk = self._optimal_proposal(belief, u, o)
 
         def fallback():  # the transition's draws (the bootstrap prediction): the observation ignored
