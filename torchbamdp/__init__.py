@@ -4,7 +4,8 @@ Public API (shapes in :mod:`torchbamdp.shapes`):
 
 * :class:`Belief` - Gaussian beliefs over the augmented state (B, S).
 * :mod:`torchbamdp.models` - the :class:`~torchbamdp.models.Model` contract and the paper's systems.
-* :mod:`torchbamdp.filters` - the :class:`~torchbamdp.filters.EKF`.
+* :mod:`torchbamdp.filters` - the :class:`~torchbamdp.filters.EKF` (and IEKF, UKF) and the
+  :class:`~torchbamdp.filters.ParticleFilter` over :class:`~torchbamdp.filters.ParticleBelief` values.
 * :class:`BeliefMDP` - the generative model G(b, a) -> (b', r).
 * :class:`Scenario` - experiment settings as data.
 * :class:`RowRNG` - per-row counter-based random streams.
