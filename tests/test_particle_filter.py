@@ -317,8 +317,11 @@ def test_planners_meet_their_contract_on_a_particle_belief(planner):
     check_planner(make_planner(planner, model, iterations=8, filter=pf), b)
 
 
-def test_cli_particles_need_the_particle_filter(capsys):
+def test_cli_particles_need_the_particle_filter(capsys, tmp_path):
+    import json
+
     from torchbamdp.cli import main
+    from torchbamdp.recording import load_runs
 
     assert main(["run", "--planner", "rollout", "--particles", "10", "--trials", "1", "--steps", "1",
                  "--no-record"]) == 2
@@ -328,3 +331,13 @@ def test_cli_particles_need_the_particle_filter(capsys):
     assert e.value.code == 2 and "--particles expects an integer >= 2" in capsys.readouterr().err
     assert main(["run", "--planner", "rollout", "--filter", "pf", "--particles", "20", "--trials", "1",
                  "--steps", "2", "--no-record", "--json"]) == 0
+    spec = tmp_path / "s.json"
+    spec.write_text(json.dumps({"name": "pf", "base": {"model": "double-integrator"}, "swept": "process_noise_std",
+                                "values": [0.1], "planners": ["rollout"]}))
+    capsys.readouterr()
+    assert main(["sweep", str(spec), "--particles", "20", "--trials", "1", "--steps", "2", "--out", str(tmp_path)]) == 2
+    assert "--particles 20: needs the particle filter" in capsys.readouterr().err
+    assert main(["sweep", str(spec), "--filter", "pf", "--particles", "20", "--trials", "2", "--steps", "2",
+                 "--out", str(tmp_path), "--no-progress"]) == 0
+    runs = load_runs(tmp_path)
+    assert len(runs) == 2 and set(runs["filter.class"]) == {"ParticleFilter"} and set(runs["filter.particles"]) == {20}
