@@ -45,7 +45,8 @@ def run(model: str, form: str, particles: int, trials: int, steps: int, seed: in
         r = r.iloc[0]
         rows.append({"model": model, "form": form, "R std": measurement_std, "proposal": proposal, "K": particles,
                      "trials": trials, "t": t,
-                     "NEES": r.nees_mean, "NEES median": r.nees_median, "NEES 99%": [float(nees_b[0]), float(nees_b[1])],
+                     "NEES": r.nees_mean, "NEES median": r.nees_median,
+                     "NEES 99%": [float(nees_b[0]), float(nees_b[1])],
                      "NEES in": bool(nees_b[0] <= r.nees_mean <= nees_b[1]), ">3sd": r.err3,
                      "NIS": r.nis_mean, "NIS 99%": [float(nis_b[0]), float(nis_b[1])],
                      "NIS in": bool(nis_b[0] <= r.nis_mean <= nis_b[1]),
@@ -70,9 +71,10 @@ def main() -> None:
     torch.set_num_threads(1)
     rows = run(a.model, a.form, a.particles, a.trials, a.steps, a.seed, tuple(a.at), a.proposal, a.measurement_std)
     for r in rows:
-        print(f"{r['model']:20s} {r['form']:8s} R={r['R std']:<5g} {r['proposal']:9s} K={r['K']:<6d} B={r['trials']:<5d} "
-              f"t={r['t']:<4d} NEES {r['NEES']:.4g} [{r['NEES 99%'][0]:.3f}, {r['NEES 99%'][1]:.3f}] "
-              f"{'in ' if r['NEES in'] else 'OUT'} median {r['NEES median']:.3g} >3sd {r['>3sd']:.4f}  NIS {r['NIS']:.4g} "
+        print(f"{r['model']:20s} {r['form']:8s} R={r['R std']:<5g} {r['proposal']:9s} K={r['K']:<6d} "
+              f"B={r['trials']:<5d} t={r['t']:<4d} NEES {r['NEES']:.4g} [{r['NEES 99%'][0]:.3f}, {r['NEES 99%'][1]:.3f}] "
+              f"{'in ' if r['NEES in'] else 'OUT'} median {r['NEES median']:.3g} >3sd {r['>3sd']:.4f}  "
+              f"NIS {r['NIS']:.4g} "
               f"[{r['NIS 99%'][0]:.3f}, {r['NIS 99%'][1]:.3f}] {'in ' if r['NIS in'] else 'OUT'} "
               f"invalid {r['invalid (all steps)']}/{r['updates']}  {r['s']:.0f} s "
               f"({r['particle-steps/s']:.3g} particle-steps/s)")
