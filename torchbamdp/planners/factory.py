@@ -61,6 +61,10 @@ def make_planner(name: str, model: Model, *, iterations: int | None = None, in_f
             raise ValueError(f"{opt}: expected an integer >= 1 or None (the preset), got {v!r}")
     if name not in PLANNERS:
         raise ValueError(f"planner: expected one of {PLANNERS}, got {name!r}")
+    from ..filters.particle import ParticleFilter
+
+    if isinstance(filter, ParticleFilter):  # G stays Gaussian: the PF's planning filter, started from its moments
+        filter = filter.gaussian
     preset = preset_for(model)
     if name == "mcts":
         cfg = preset.dpw
