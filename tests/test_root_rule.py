@@ -134,32 +134,32 @@ def test_a_prior_planner_without_root_prior_mpc_is_refused():
 
 @pytest.mark.parametrize("descent", ["torch", "numba"])
 def test_common_random_numbers_pair_the_root_actions(descent):
-    # Candidates within 1e-12 N of each other: with root_crn the k-th child of every root action meets the same
-    # draws, so the children (beliefs and roll-out values) agree; without it each child has its descent's draws.
+    # Candidates within 1e-14 N of each other: with root_crn the k-th child of every root action meets the same
+    # draws, so the first children agree across actions while an action's own children differ (k-th vs (k+1)-th);
+    # without it each child has its descent's draws. Every tree of the batch, not only the first.
     if descent == "numba" and not numba_available():
         pytest.skip("numba not installed")
-    sc, model, b = _setup(2)
-    cfg = DPWConfig.paper_1d(n_iterations=60, depth=3, simulations_in_flight=6, action_proposal="policy_gaussian",
+    sc, model, b = _setup(3)
+    cfg = DPWConfig.paper_1d(n_iterations=90, depth=3, simulations_in_flight=6, action_proposal="policy_gaussian",
                              proposal_std=1e-14, descent=descent)
-    spread = {}
     for crn in (False, True):
         res = MCTSDPW(model, cfg.replace(root_crn=crn)).plan(b, generator=torch.Generator().manual_seed(2),
                                                              return_tree=True)
         tr = res.info["tree"]
-        first = (tr.parent[0, :int(tr.size[0])] == 0).nonzero().squeeze(1)
-        slots = tr.parent_slot[0, first]
-        _, pos = torch.unique(slots, return_inverse=True)
-        firsts = torch.stack([first[(pos == j).nonzero()[0, 0]] for j in range(int(pos.max()) + 1)])  # 1st child each
-        assert firsts.numel() >= 5
-        spread[crn] = float((tr.mean[0, firsts] - tr.mean[0, firsts[:1]]).abs().max())
-        if crn:
-            q = res.info["root_q"][0]
-            n = res.info["root_n"][0]
-            one = (n == 1).nonzero().squeeze(1)  # edges whose only return is their first child's
-            if one.numel() >= 2:
-                torch.testing.assert_close(q[one], q[one[:1]].expand(one.numel()), rtol=1e-9, atol=1e-6)
-    assert spread[True] < 1e-9 < 1e-3 < spread[False]
-
+        for row in range(3):
+            kids = (tr.parent[row, :int(tr.size[row])] == 0).nonzero().squeeze(1)
+            slots = tr.parent_slot[row, kids]
+            by_slot = {int(a): kids[slots == a] for a in torch.unique(slots)}  # children in creation order
+            firsts = torch.stack([c[0] for c in by_slot.values()])
+            seconds = [c[:2] for c in by_slot.values() if c.numel() >= 2]
+            assert firsts.numel() >= 5 and seconds
+            spread = float((tr.mean[row, firsts] - tr.mean[row, firsts[:1]]).abs().max())
+            own = min(float((tr.mean[row, c[1]] - tr.mean[row, c[0]]).abs().max()) for c in seconds)
+            assert own > 1e-3  # an action's children are different futures either way
+            if crn:
+                assert spread < 1e-9, (row, spread)
+            else:
+                assert spread > 1e-3, (row, spread)
 
 def test_sequential_halving_schedule():
     from torchbamdp.planners.mcts_dpw import _halving_schedule

@@ -733,8 +733,9 @@ class MCTSDPW:
         The other rows keep their descents' streams."""
         ri = root.nonzero().squeeze(1)
         oi = (~root).nonzero().squeeze(1)
-        tab = t.child_tab[tree_of[ri] * t.n1 + t.edge_id[ef[ri], es[ri]]]  # (r, Ks) the edges' children
-        k = (tab == nf[ri].unsqueeze(1)).to(torch.int64).argmax(1)  # which child of its edge each new one is
+        tab = t.child_tab[tree_of[ri] * t.n1 + t.edge_id[ef[ri], es[ri]]]  # (r, Ks) the edges' children (tree ids)
+        local = nf[ri] - t.base[tree_of[ri]]
+        k = (tab == local.unsqueeze(1)).to(torch.int64).argmax(1)  # which child of its edge each new one is
         keys = _mix(crn_keys[tree_of[ri]] + (k + 1) * _GOLD_CRN)
         out = self._children(pm[ri], pc[ri], u[ri], RowRNG(keys), (_TAG_EXPAND, _CRN_WAVE), (_TAG_ROLLOUT, _CRN_WAVE),
                              _CRN_WAVE, steps[ri])
