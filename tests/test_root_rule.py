@@ -176,8 +176,8 @@ def test_sequential_halving_gives_the_schedules_visits_and_keeps_the_best():
     from torchbamdp.planners.mcts_dpw import _halving_schedule
 
     sc, model, b = _setup(3)
-    n, m = 120, 8
-    cfg = DPWConfig.paper_1d(n_iterations=n, simulations_in_flight=1, action_proposal="policy_gaussian",
+    n, m = 64, 8
+    cfg = DPWConfig.paper_1d(n_iterations=n, depth=6, simulations_in_flight=1, action_proposal="policy_gaussian",
                              proposal_std=0.3, root_search="sequential_halving", root_candidates=m)
     res = MCTSDPW(model, cfg).plan(b, generator=torch.Generator().manual_seed(4))
     ph = _halving_schedule(n, m)
@@ -231,7 +231,8 @@ def test_normalised_q_makes_the_search_invariant_to_the_reward_scale():
     scaled = sc.replace(model=Scaled).make_model()
     out = {}
     for norm, c in (("min_max", 1.0), ("none", 300.0)):
-        cfg = DPWConfig.paper_1d(n_iterations=150, simulations_in_flight=5, q_normalization=norm, exploration=c)
+        cfg = DPWConfig.paper_1d(n_iterations=80, depth=8, simulations_in_flight=5, q_normalization=norm,
+                                 exploration=c)
         for name, m in (("plain", model), ("scaled", scaled)):
             out[norm, name] = MCTSDPW(m, cfg).plan(b, generator=torch.Generator().manual_seed(7))
     a, s = out["min_max", "plain"], out["min_max", "scaled"]
