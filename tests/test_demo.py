@@ -55,6 +55,7 @@ def test_demo_prints_what_its_logs_hold(tmp_path, capsys, monkeypatch):
     assert capsys.readouterr().out.count("complete") == 6
 
 
+@pytest.mark.slow
 def test_demo_no_record_writes_nothing_and_same_seed_same_run(tmp_path, capsys, monkeypatch):
     from torchbamdp.demo import DemoConfig, run_demo
 

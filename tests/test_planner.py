@@ -231,6 +231,7 @@ def _mcts_vs_rollout(n, W, trials):
     assert float(diff.mean()) > 2 * se, (mcts.total_reward, roll.total_reward)
 
 
+@pytest.mark.slow
 def test_mcts_beats_its_rollout_policy_in_closed_loop():
     # Paired seeds: the same true masses and noise for both controllers; 40 steps from p = 10 at sigma = 0.1.
     # The un-damped roll-out controller alone overshoots and keeps oscillating around the goal, which the

@@ -117,7 +117,7 @@ def _entrywise_step(model):
     return pl, comp, seen
 
 
-@pytest.mark.parametrize("model_name", ["double-integrator", "pendulum"])
+@pytest.mark.parametrize("model_name", ["double-integrator", pytest.param("pendulum", marks=pytest.mark.slow)])
 def test_the_entrywise_step_reads_no_entry_back_from_a_stack(model_name):
     # The real step (the model's functions, the autograd Jacobians by vjp, the EKF update, the draws), traced
     # with a symbolic row count: after the pass it computes the same outputs bit for bit at other row counts, no

@@ -153,6 +153,7 @@ def test_seed_seeds_every_generator_and_the_log_says_which(tmp_path):
 # ----- logs that cannot be mixed up ----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_two_processes_recording_into_one_out_folder_keep_their_files_apart(tmp_path):
     argv = [sys.executable, "-m", "torchbamdp", "run", "--planner", "rollout", "--trials", "3", "--steps", "5",
             "--no-progress", "--json", "--out", str(tmp_path)]
