@@ -216,6 +216,22 @@ def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(n)
 
 
+
+def check_input_tensors(named, device, dtype) -> None:
+    """The filters' input check: each (name, tensor or None) is a real tensor on ``device`` (promotable to
+    ``dtype``); a ValueError names the first that is not."""
+    for name, t in named:
+        if t is None:
+            continue
+        if not isinstance(t, Tensor):
+            raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+        if t.device != device:
+            raise ValueError(f"{name}: expected a tensor on the model's device {device}, got {t.device} "
+                             f"(move it with .to({str(device)!r}) or move the model)")
+        if not (t.dtype.is_floating_point or t.dtype in (torch.int32, torch.int64, torch.int16, torch.int8,
+                                                         torch.uint8)):
+            raise ValueError(f"{name}: expected a real tensor (promoted to the model's {dtype}), got {t.dtype}")
+
 class GaussianFilter(nn.Module):
     """Base of the Gaussian filters over s = (x, p) of a :class:`~torchbamdp.models.Model`.
 
@@ -409,17 +425,7 @@ class GaussianFilter(nn.Module):
             raise ValueError(f"belief: expected a torchbamdp.Belief, got {type(belief).__name__}")
         dt, dev = m.dtype, m.device
         b = belief.batch_size
-        for name, t in (("belief", belief.mean), ("u", u), ("o", o)):
-            if t is None:
-                continue
-            if not isinstance(t, Tensor):
-                raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
-            if t.device != dev:
-                raise ValueError(f"{name}: expected a tensor on the model's device {dev}, got {t.device} "
-                                 f"(move it with .to({str(dev)!r}) or move the model)")
-            if not (t.dtype.is_floating_point or t.dtype in (torch.int32, torch.int64, torch.int16, torch.int8,
-                                                             torch.uint8)):
-                raise ValueError(f"{name}: expected a real tensor (promoted to the model's {dt}), got {t.dtype}")
+        check_input_tensors((("belief", belief.mean), ("u", u), ("o", o)), dev, dt)
         mean, cov = _as(belief.mean, dt), _as(belief.cov, dt)
         u = _as(u, dt)
         o = _as(o, dt) if o is not None else None

@@ -59,7 +59,7 @@ from ..belief import Belief
 from ..models.base import Model
 from ..random import _GOLD, RowRNG, _mix
 from ..shapes import check_finite, check_tensor
-from .gaussian import Innovation
+from .gaussian import Innovation, check_input_tensors
 from .jacobian import value_and_jacobian
 
 __all__ = ["ParticleFilter", "PFConfig", "ParticleBelief", "PROPOSALS", "systematic_resample",
@@ -550,17 +550,7 @@ class ParticleFilter(nn.Module):
             raise ValueError(f"belief: expected a torchbamdp.filters.ParticleBelief (ParticleFilter.initial_belief "
                              f"makes one from a Gaussian belief), got {type(belief).__name__}")
         dt, dev = m.dtype, m.device
-        for name, t in (("belief.particles", belief.particles), ("u", u), ("o", o)):
-            if t is None:
-                continue
-            if not isinstance(t, Tensor):
-                raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
-            if t.device != dev:
-                raise ValueError(f"{name}: expected a tensor on the model's device {dev}, got {t.device} "
-                                 f"(move it with .to({str(dev)!r}) or move the model)")
-            if not (t.dtype.is_floating_point or t.dtype in (torch.int32, torch.int64, torch.int16, torch.int8,
-                                                             torch.uint8)):
-                raise ValueError(f"{name}: expected a real tensor (promoted to the model's {dt}), got {t.dtype}")
+        check_input_tensors((("belief.particles", belief.particles), ("u", u), ("o", o)), dev, dt)
         if belief.particles.dtype != dt:
             belief = belief.to(dt)
         u = u if u.dtype == dt else u.to(dt)
