@@ -118,6 +118,7 @@ def _run_child(folder: Path, sig: int, wait_steps: int = 6) -> None:
     assert seen >= wait_steps
 
 
+@pytest.mark.slow
 def test_sigkill_keeps_every_completed_step_and_recover_rewrites_them(tmp_path, capsys):
     _run_child(tmp_path / "killed", signal.SIGKILL)
     path = tmp_path / "killed" / "trial_001.mcap"
@@ -158,6 +159,7 @@ def _wait_for_a_step_on_disk(folder: Path, proc, deadline_s: float = 300.0) -> N
     raise AssertionError("no step reached the disk")
 
 
+@pytest.mark.slow
 def test_sigterm_in_the_cli_marks_the_run_interrupted(tmp_path):
     code = ("import sys; from torchbamdp.cli import main; "
             "sys.exit(main(['run', '--planner', 'rollout', '--trials', '2', '--steps', '1000000', "
