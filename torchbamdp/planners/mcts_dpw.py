@@ -30,8 +30,8 @@ from .tree import Tree
 __all__ = ["MCTSDPW", "SearchTree", "Wave", "numba_available"]
 
 _TAG_ROOT_ACTIONS, _TAG_CHILD, _TAG_EXPAND, _TAG_ACTIONS, _TAG_ROLLOUT, _TAG_ROOT_VALUE = 11, 12, 13, 14, 15, 16
-_CHILD_H0 = _tag_key((_TAG_CHILD,))
-_GOLD_CRN, _CRN_WAVE = 0x2545F4914F6CDD1D, -1000  # the root's common-random-number streams and their wave tag  # the prefix key of the child-choice tags (_TAG_CHILD, iteration)
+_CHILD_H0 = _tag_key((_TAG_CHILD,))  # the prefix key of the child-choice tags (_TAG_CHILD, iteration)
+_GOLD_CRN, _CRN_WAVE = 0x2545F4914F6CDD1D, -1000  # the root's common-random-number streams and their wave tag
 
 
 @functools.lru_cache(maxsize=None)
