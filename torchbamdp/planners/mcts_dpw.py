@@ -252,7 +252,9 @@ class MCTSDPW:
     beliefs (:func:`~torchbamdp.belief.valid_moments` fails) are terminal with a pessimistic value
     (:class:`DPWConfig`).
 
-    The root action is argmax Q over the visited root actions (``root_action="most_visited"``: argmax N).
+    The root action is argmax Q over the visited root actions (``root_action="most_visited"``: argmax N;
+    ``"prior_unless_better"``: the root prior's action unless another beats it with confidence). The root's own
+    options (``root_prior``, ``root_crn``, ``root_search="sequential_halving"``) are :class:`DPWConfig`'s.
     MCTS.jl's argmax also sees unlocked actions never visited (Q = 0); with W = 1 every unlocked root action
     is visited at once unless rewards can be positive, so the two agree for the paper's (negative) rewards.
 
