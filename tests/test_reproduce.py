@@ -351,6 +351,11 @@ def test_planner_options_reach_every_variant_of_their_kind_and_are_kept_in_the_m
     assert dict(specs["MPC"].mpc) == {"horizon": 5} and specs["rollout"] == exp.planners[1]
     with pytest.raises(ValueError, match="planner_options: planner 'rollout'"):
         with_planner_options(exp, {"rollout": {"kp": 1.0}})
+    pw = {s.label: s for s in with_planner_options(experiment("planners"), {
+        "pathwise-mpc": {"futures": 4, "learn_params": True}}).planners}  # PathwiseMPC fields live in `options`
+    assert dict(pw["PathwiseMPC no-learn"].options) == {"futures": 4, "learn_params": False}
+    made = pw["PathwiseMPC no-learn"].make(experiment("planners").cases[0].scenario)
+    assert made.config.futures == 4 and made.mdp.learn_params is False
     small = _tiny_experiment((1.0,), mpc=False)
     a = reproduce(tmp_path / "a", only=[small], trials=2, steps=2, figures=False,
                   planner_options={"mcts": {"exploration": 30.0}})

@@ -655,26 +655,28 @@ def with_planner_options(exp: Experiment, options: Mapping[str, Mapping[str, Any
     comparisons stay what they are.
 
     Raises:
-        ValueError: a planner kind that takes no config fields (``"rollout"``) or that no variant has.
+        ValueError: a planner kind that takes no config fields (``"rollout"``) or is not a planner.
     """
     if not options:
         return exp
-    kinds = {s.planner for s in exp.planners}
+    if "rollout" in options:
+        raise ValueError(f"planner_options: planner 'rollout' takes no config fields, got {sorted(options['rollout'])}")
+    unknown = sorted(set(options) - set(_SPEC_FIELD))
+    if unknown:
+        raise ValueError(f"planner_options: expected planner kinds from {sorted(_SPEC_FIELD)}, got {unknown}")
     specs = []
     for s in exp.planners:
         extra = options.get(s.planner)
         if not extra:
             specs.append(s)
-        elif s.planner == "mpc":
-            specs.append(replace(s, mpc={**dict(extra), **dict(s.mpc)}))
-        elif s.planner == "rollout":
-            raise ValueError(f"planner_options: planner 'rollout' takes no config fields, got {sorted(extra)}")
         else:
-            specs.append(replace(s, dpw={**dict(extra), **dict(s.dpw)}))
-    unused = sorted(set(options) - kinds - {"mcts", "mpc"})
-    if unused:
-        raise ValueError(f"planner_options: expected planner kinds of the experiments (mcts, mpc), got {unused}")
+            own = _SPEC_FIELD[s.planner]  # the PlannerSpec field that holds this kind's config fields
+            specs.append(replace(s, **{own: {**dict(extra), **dict(getattr(s, own))}}))
     return replace(exp, planners=tuple(specs))
+
+
+#: Where a PlannerSpec keeps the config fields of each planner kind.
+_SPEC_FIELD = {"mcts": "dpw", "mpc": "mpc", "pathwise-mpc": "options"}
 
 
 # ----- one reproduction per output folder ------------------------------------------------------------------
