@@ -46,7 +46,22 @@ def _check_options(options: dict | None) -> None:
                          f"{sorted(options)}")
 
 
-class BeliefEnv(gym.Env):
+class _OnLoop:
+    """What both envs read from their :class:`ClosedLoop` ``self.loop``."""
+
+    loop: ClosedLoop
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.loop.scenario
+
+    @property
+    def model(self):
+        """The filter's model (names, dimensions, ``s_dim`` for ``belief_from_observation``)."""
+        return self.loop.model
+
+
+class BeliefEnv(_OnLoop, gym.Env):
     """One closed-loop trial of ``scenario`` as a Gymnasium environment: the observation is the belief,
     the action goes to the true system.
 
@@ -87,15 +102,6 @@ class BeliefEnv(gym.Env):
         self.loop = ClosedLoop(scenario, 1, config=_config(config, fields), filter=filter)
         self.observation_space, self.action_space = _spaces(self.loop)
 
-    @property
-    def scenario(self) -> Scenario:
-        return self.loop.scenario
-
-    @property
-    def model(self):
-        """The filter's model (names, dimensions, ``s_dim`` for ``belief_from_observation``)."""
-        return self.loop.model
-
     def _info(self) -> dict:
         d = self.loop.info()
         return {"true_params": d["true_params"][0].numpy().copy(), "param_mean": d["param_mean"][0].numpy(),
@@ -120,7 +126,7 @@ class BeliefEnv(gym.Env):
         super().close()
 
 
-class BeliefVectorEnv(VectorEnv):
+class BeliefVectorEnv(_OnLoop, VectorEnv):
     """``num_envs`` closed-loop trials of ``scenario`` stepped together: one batched filter call per step.
 
     Row i is :class:`BeliefEnv` with ``first_trial + i`` (the same draws and, to rounding, the same beliefs:
@@ -154,14 +160,6 @@ class BeliefVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._autoreset = False
-
-    @property
-    def scenario(self) -> Scenario:
-        return self.loop.scenario
-
-    @property
-    def model(self):
-        return self.loop.model
 
     def _info(self, ok) -> dict:
         d = self.loop.info()
