@@ -72,14 +72,12 @@ class PlannerSpec:
     def make(self, scenario):
         """The planner for ``scenario`` (built on the scenario's model, or on the planner model's options)."""
         from .planners.factory import make_planner
-        from .planners.mpc import MPC, MPCConfig
-        from .planners.presets import preset_for
 
         sc = scenario if self.planner_model_options is None else \
             scenario.replace(model_options={**dict(scenario.model_options), **dict(self.planner_model_options)})
         model = sc.make_model()
-        if self.planner == "mpc":
-            return MPC(model, MPCConfig(**{"fallback_gain": preset_for(model).gain, **dict(self.mpc)}))
+        if self.planner == "mpc":  # (MPC takes no filter, iterations or roll-out policy)
+            return make_planner("mpc", model, **dict(self.mpc))
         policy = None if self.rollout_gains is None else _load_gains(self.rollout_gains, sc, model)
         return make_planner(self.planner, model, iterations=self.iterations, in_flight=self.in_flight,
                             filter=sc.make_filter(model), rollout_policy=policy, **dict(self.dpw),
